@@ -1,0 +1,1 @@
+"""Shipped study configurations (TOML), loadable by name: ``--config paper``."""
