@@ -1,0 +1,416 @@
+"""The device side of the motorid protocol as a pure state machine, independent of the link.
+
+:class:`EmulatedDevice` behaves as ``docs/protocol.md`` says a device does, driven by the
+same motor physics as the sim transport (:mod:`motorid.motor`, exact zero-order hold with
+the shaft angle as a state). A link layer (a pseudo-terminal with COBS frames, a CAN node)
+feeds it host messages and device time, and sends what it returns:
+
+- :meth:`EmulatedDevice.receive` — a host message arrived at device time ``now``; returns
+  the replies, preceded by any sample blocks that fell due before it;
+- :meth:`EmulatedDevice.poll` — SAMPLES, DONE and FAULT due by device time ``now``;
+- :meth:`EmulatedDevice.next_event_time` — when to poll next (``None`` while idle).
+
+Measurement model: the encoder count is ``floor(θ · encoder_cpr / 2π)``; at each sample
+instant the device reads the count, applies the new duty (clamped to ``±limit_duty``) and
+records ``(duty, count[k] − count[k−1])``. The motor voltage is
+``duty · supply / pwm_max`` and is held until the next instant.
+
+Faults for tests (:class:`DeviceFaults`): a lost block, a stall, a device that vanishes in
+the middle of an experiment, a wrong protocol version. Byte-level faults (corrupt bytes,
+garbage between frames) belong to the link layer.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from motorid.motor import PAPER_MOTOR, DCMotor
+from motorid.protocol.messages import (
+    PROTOCOL_VERSION,
+    Ack,
+    DeviceHeartbeat,
+    DeviceState,
+    Done,
+    DoneReason,
+    ErrorCode,
+    ExcitationKind,
+    Fault,
+    FaultCode,
+    Heartbeat,
+    Hello,
+    Info,
+    Message,
+    MessageType,
+    Nack,
+    ProtocolError,
+    Run,
+    Samples,
+    Stop,
+    decode_host_message,
+)
+
+__all__ = ["DeviceFaults", "EmulatedDevice", "run_duty", "DEFAULT_HOST_TIMEOUT_MS"]
+
+DEFAULT_HOST_TIMEOUT_MS = 500
+"""Host-silence watchdog used when RUN asks for 0."""
+
+_U32 = 1 << 32
+
+
+@dataclass(frozen=True)
+class DeviceFaults:
+    """Faults the emulated device injects, for tests of the host's handling of them.
+
+    Parameters
+    ----------
+    drop_blocks : frozenset of int
+        SAMPLES sequence numbers lost in every experiment (as if lost on the link: the
+        device counts them as sent, so only the host's gap count shows them).
+    stall_at : int, optional
+        Sample index at which streaming stops in every experiment: from the block that
+        holds it on, the device sends nothing more but stays running and answers
+        HEARTBEAT, until STOP or HELLO.
+    disconnect_after : int, optional
+        Experiments completed before the device vanishes: halfway through the next one it
+        stops answering and sets :attr:`EmulatedDevice.disconnected`; the link then closes.
+    protocol_version : int
+        Version announced in INFO.
+    """
+
+    drop_blocks: frozenset[int] = field(default_factory=frozenset)
+    stall_at: int | None = None
+    disconnect_after: int | None = None
+    protocol_version: int = PROTOCOL_VERSION
+
+
+def run_duty(run: Run) -> np.ndarray:
+    """The duty sequence (``int16``, before clamping) a device applies for ``run``.
+
+    Implements the STEP and PRBS definitions of ``docs/protocol.md`` directly from the RUN
+    fields, independently of the host's :mod:`motorid.signals`.
+    """
+    n, delay = run.n_samples, run.delay
+    duty = np.zeros(n, dtype=np.int16)
+    if run.kind == ExcitationKind.STEP:
+        duty[min(delay, n):] = run.level
+        return duty
+    if run.kind != ExcitationKind.PRBS:
+        raise ValueError(f"unknown excitation kind {run.kind}")
+    state, mask = run.seed, run.taps
+    for j in range(max(n - delay, 0)):
+        duty[delay + j] = run.high if state & 1 else run.low
+        if (j + 1) % run.clock_period == 0:
+            lsb = state & 1
+            state >>= 1
+            if lsb:
+                state ^= mask
+    return duty
+
+
+class _BlockPropagator:
+    """Exact ZOH propagation of the motor state over up to ``size`` samples at once."""
+
+    def __init__(self, motor: DCMotor, period: float, size: int) -> None:
+        d = motor.discretize(period)
+        ad, bu = d.Ad, d.Bd[:, 0]
+        self.apow = np.empty((size + 1, 3, 3))
+        self.apow[0] = np.eye(3)
+        for i in range(size):
+            self.apow[i + 1] = ad @ self.apow[i]
+        self.gain = np.einsum("mij,j->mi", self.apow[:size], bu)  # Ad^m · Bu
+        # angle at offset i from the inputs before it: sum_{j<i} gain[i-1-j][θ] u_j
+        self.theta_conv = np.zeros((size, size))
+        for i in range(1, size):
+            self.theta_conv[i, :i] = self.gain[i - 1::-1, 2][:i]
+
+    def advance(self, x0: np.ndarray, volts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Angles at the instants of ``volts`` (before each is applied) and the final state."""
+        n = len(volts)
+        theta = self.apow[:n, 2, :] @ x0 + self.theta_conv[:n, :n] @ volts
+        x_end = self.apow[n] @ x0 + self.gain[n - 1::-1].T @ volts
+        return theta, x_end
+
+
+@dataclass
+class _Experiment:
+    run: Run
+    duty: np.ndarray
+    t_first_us: int
+    host_timeout_us: int
+    propagator: _BlockPropagator
+    next_k: int = 0
+    seq: int = 0
+    n_blocks: int = 0
+    stalled: bool = False
+
+    def due_us(self, k_last: int) -> int:
+        return self.t_first_us + k_last * self.run.sample_period_us
+
+    def next_block_due_us(self) -> int:
+        n = min(self.run.block_size, self.run.n_samples - self.next_k)
+        return self.due_us(self.next_k + n - 1)
+
+
+class EmulatedDevice:
+    """A motorid device in software: a state machine fed with host messages and time.
+
+    Parameters
+    ----------
+    motor : DCMotor
+        Physics of the emulated motor.
+    encoder_cpr : int
+        Encoder counts per revolution (after ×4 decoding), at most 65535.
+    pwm_max : int
+        Full-scale duty.
+    supply_mv : int
+        H-bridge supply in millivolts.
+    min_period_us, max_period_us : int
+        Sample-period range announced in INFO.
+    max_block : int
+        Largest block the device accepts, 1..32.
+    clock_hz : int
+        CPU clock announced in INFO.
+    firmware_version : tuple of int
+        ``(major, minor, patch)`` announced in INFO.
+    faults : DeviceFaults
+        Faults to inject.
+    time_scale : float
+        Device seconds per host second when the link runs the device faster than real
+        time; the host-silence watchdog is stretched by it so host heartbeats still count.
+
+    Notes
+    -----
+    Device time ``now`` is in seconds since the device started; timestamps on the wire are
+    its microseconds modulo 2³².
+    """
+
+    def __init__(self, motor: DCMotor = PAPER_MOTOR, *, encoder_cpr: int = 16384,
+                 pwm_max: int = 255, supply_mv: int = 12000, min_period_us: int = 100,
+                 max_period_us: int = 1_000_000, max_block: int = 32,
+                 clock_hz: int = 16_000_000, firmware_version: tuple[int, int, int] = (0, 1, 0),
+                 faults: DeviceFaults | None = None, time_scale: float = 1.0) -> None:
+        if not 0 < encoder_cpr <= 0xFFFF:
+            raise ValueError(f"encoder_cpr must be in 1..65535, got {encoder_cpr}")
+        if not 0 < pwm_max <= 0x7FFF:
+            raise ValueError(f"pwm_max must be in 1..32767, got {pwm_max}")
+        if not 1 <= max_block <= 32:
+            raise ValueError(f"max_block must be in 1..32, got {max_block}")
+        if not 0 < min_period_us <= max_period_us:
+            raise ValueError("need 0 < min_period_us <= max_period_us")
+        if not time_scale > 0:
+            raise ValueError(f"time_scale must be > 0, got {time_scale}")
+        self.motor = motor
+        self.encoder_cpr = int(encoder_cpr)
+        self.pwm_max = int(pwm_max)
+        self.supply_mv = int(supply_mv)
+        self.min_period_us = int(min_period_us)
+        self.max_period_us = int(max_period_us)
+        self.max_block = int(max_block)
+        self.clock_hz = int(clock_hz)
+        self.firmware_version = tuple(firmware_version)
+        self.faults = faults or DeviceFaults()
+        self.time_scale = float(time_scale)
+        self.disconnected = False
+        """Set when the disconnect fault fires; the link must close and stop serving."""
+        self.experiments_completed = 0
+        self.latched_fault = FaultCode.NONE
+        self._exp: _Experiment | None = None
+        self._last_host_us = 0
+        self._x = np.zeros(3)  # motor state [i, ω, θ] at time _x_us with zero output
+        self._x_us = 0
+        self._count = 0
+        self._propagators: dict[tuple[int, int], _BlockPropagator] = {}
+
+    # -- public ------------------------------------------------------------------------
+    @property
+    def running(self) -> bool:
+        """Whether an experiment is in progress."""
+        return self._exp is not None
+
+    @property
+    def motor_state(self) -> np.ndarray:
+        """Motor state ``[i, ω, θ]`` at the last sample instant or idle update."""
+        return self._x.copy()
+
+    def info(self) -> Info:
+        """The INFO this device answers HELLO with."""
+        major, minor, patch = self.firmware_version
+        return Info(self.faults.protocol_version, major, minor, patch, self.clock_hz,
+                    self.min_period_us, self.max_period_us, self.encoder_cpr, self.pwm_max,
+                    self.supply_mv, self.max_block, int(self.latched_fault))
+
+    def receive_payload(self, payload: bytes, now: float) -> list[Message]:
+        """A frame with a valid CRC arrived: decode it and :meth:`receive`, or NACK it."""
+        try:
+            msg = decode_host_message(payload)
+        except ProtocolError:
+            if self.disconnected:
+                return []
+            kind = payload[0] if payload else 0
+            known = kind in (MessageType.HELLO, MessageType.RUN, MessageType.STOP,
+                             MessageType.HEARTBEAT)
+            error = ErrorCode.BAD_LENGTH if known else ErrorCode.UNKNOWN_TYPE
+            return [*self.poll(now), Nack(kind, error)]
+        return self.receive(msg, now)
+
+    def receive_bad_crc(self, now: float) -> list[Message]:
+        """A frame failed its CRC: ``NACK(0, BAD_CRC)`` (it does not feed the watchdog)."""
+        if self.disconnected:
+            return []
+        return [*self.poll(now), Nack(0, ErrorCode.BAD_CRC)]
+
+    def receive(self, msg: Message, now: float) -> list[Message]:
+        """Handle one host message at device time ``now`` (s); return what to send."""
+        if self.disconnected:
+            return []
+        out = self.poll(now)
+        if self.disconnected:
+            return out
+        now_us = self._us(now)
+        self._last_host_us = now_us
+        if isinstance(msg, Hello):
+            if self._exp is not None:
+                out.append(self._finish(DoneReason.STOPPED, now_us))
+            out.append(self.info())
+            if self.latched_fault != FaultCode.NONE:
+                out.append(Fault(int(self.latched_fault), now_us % _U32))
+                self.latched_fault = FaultCode.NONE
+        elif isinstance(msg, Run):
+            out.append(self._start(msg, now_us))
+        elif isinstance(msg, Stop):
+            if self._exp is not None:
+                out.append(self._finish(DoneReason.STOPPED, now_us))
+            out.append(Ack(MessageType.STOP))
+        elif isinstance(msg, Heartbeat):
+            state = (DeviceState.RUNNING if self._exp is not None
+                     else DeviceState.FAULT if self.latched_fault != FaultCode.NONE
+                     else DeviceState.IDLE)
+            out.append(DeviceHeartbeat(now_us % _U32, int(state)))
+        else:
+            out.append(Nack(int(getattr(msg, "TYPE", 0)), ErrorCode.UNKNOWN_TYPE))
+        return out
+
+    def poll(self, now: float) -> list[Message]:
+        """SAMPLES, DONE and FAULT due by device time ``now`` (s), in order."""
+        out: list[Message] = []
+        exp = self._exp
+        if exp is None or self.disconnected:
+            return out
+        now_us = self._us(now)
+        expiry = self._last_host_us + exp.host_timeout_us
+        while self._exp is not None and not exp.stalled:
+            due = exp.next_block_due_us()
+            if due > now_us or due > expiry:
+                break
+            block = self._next_block(exp)
+            if self.disconnected:
+                return out
+            if block is not None:
+                out.append(block)
+            if exp.next_k >= exp.run.n_samples:
+                out.append(self._finish(DoneReason.COMPLETE, due))
+        if self._exp is not None and expiry <= now_us:
+            out.append(Fault(FaultCode.HOST_TIMEOUT, expiry % _U32))
+            out.append(self._finish(DoneReason.FAULT, expiry))
+            self.latched_fault = FaultCode.HOST_TIMEOUT
+        return out
+
+    def next_event_time(self) -> float | None:
+        """Device time (s) of the next block, DONE or watchdog expiry; ``None`` when idle."""
+        exp = self._exp
+        if exp is None or self.disconnected:
+            return None
+        expiry = self._last_host_us + exp.host_timeout_us
+        t = expiry if exp.stalled else min(exp.next_block_due_us(), expiry)
+        return t * 1e-6
+
+    # -- internals -----------------------------------------------------------------------
+    @staticmethod
+    def _us(now: float) -> int:
+        return math.floor(now * 1e6 + 1e-6)
+
+    def _refuse(self, reason: ErrorCode) -> Nack:
+        return Nack(MessageType.RUN, reason)
+
+    def _start(self, run: Run, now_us: int) -> Ack | Nack:
+        if self._exp is not None:
+            return self._refuse(ErrorCode.BUSY)
+        ok = (self.min_period_us <= run.sample_period_us <= self.max_period_us
+              and run.n_samples >= 1 and 1 <= run.block_size <= self.max_block
+              and run.kind in (ExcitationKind.STEP, ExcitationKind.PRBS))
+        if ok and run.kind == ExcitationKind.PRBS:
+            ok = 2 <= run.order <= 16 and run.seed != 0 and run.clock_period != 0
+        if not ok:
+            return self._refuse(ErrorCode.BAD_PARAMETER)
+        limit = min(run.limit_duty, self.pwm_max)
+        duty = np.clip(run_duty(run), -limit, limit).astype(np.int16)
+        key = (run.sample_period_us, run.block_size)
+        if key not in self._propagators:
+            self._propagators[key] = _BlockPropagator(self.motor, run.sample_period_us * 1e-6,
+                                                      run.block_size)
+        timeout_ms = run.host_timeout_ms or DEFAULT_HOST_TIMEOUT_MS
+        t_first = now_us + run.sample_period_us
+        self._idle_until(now_us)
+        self._count = self._encoder_count(self._x[2])
+        self._idle_until(t_first)
+        self._exp = _Experiment(run, duty, t_first,
+                                round(timeout_ms * 1000 * self.time_scale),
+                                self._propagators[key])
+        return Ack(MessageType.RUN)
+
+    def _encoder_count(self, theta: float) -> int:
+        return math.floor(theta * self.encoder_cpr / (2.0 * math.pi))
+
+    def _idle_until(self, t_us: int) -> None:
+        """Let the motor coast with zero output up to device time ``t_us``."""
+        dt = (t_us - self._x_us) * 1e-6
+        if dt > 0 and np.any(self._x[:2] != 0.0):
+            d = self.motor.discretize(dt)
+            self._x = d.Ad @ self._x
+        self._x_us = max(self._x_us, t_us)
+
+    def _next_block(self, exp: _Experiment) -> Samples | None:
+        run, faults = exp.run, self.faults
+        k0 = exp.next_k
+        n = min(run.block_size, run.n_samples - k0)
+        if (faults.disconnect_after is not None
+                and self.experiments_completed >= faults.disconnect_after
+                and k0 + n > run.n_samples // 2):
+            self.disconnected = True
+            self._exp = None
+            return None
+        if faults.stall_at is not None and k0 <= faults.stall_at < k0 + n:
+            exp.stalled = True
+            return None
+        duty = exp.duty[k0:k0 + n]
+        volts = duty * (self.supply_mv / 1000.0 / self.pwm_max)
+        last = k0 + n == run.n_samples
+        if last:
+            # DONE follows the last sample instant at once and zeroes the output
+            volts = volts.copy()
+            volts[-1] = 0.0
+        theta, self._x = exp.propagator.advance(self._x, volts)
+        self._x_us = exp.due_us(k0 + n)
+        counts = np.floor(theta * (self.encoder_cpr / (2.0 * np.pi))).astype(np.int64)
+        dcount = np.diff(counts, prepend=self._count)
+        self._count = int(counts[-1])
+        exp.next_k = k0 + n
+        seq = exp.seq
+        exp.seq += 1
+        exp.n_blocks += 1
+        if seq in faults.drop_blocks:
+            return None
+        return Samples(run.experiment_id, seq & 0xFFFF, exp.due_us(k0) % _U32, k0,
+                       duty.copy(), np.clip(dcount, -32768, 32767).astype(np.int16))
+
+    def _finish(self, reason: DoneReason, t_us: int) -> Done:
+        exp = self._exp
+        assert exp is not None
+        self._exp = None
+        if reason == DoneReason.COMPLETE:
+            self.experiments_completed += 1
+        # the output is zero from here on
+        return Done(exp.run.experiment_id, exp.next_k, exp.n_blocks, 0, 0, int(reason))
