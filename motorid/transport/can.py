@@ -1,0 +1,301 @@
+"""CAN transport: protocol v1 on a CAN bus through python-can (``docs/protocol-can.md``).
+
+``create_transport("can", channel="socketcan:can0", node=3, bitrate=1_000_000)``. The
+channel is ``INTERFACE:CHANNEL`` in python-can's terms (``socketcan:can0``,
+``slcan:/dev/ttyACM0``, ``pcan:PCAN_USBBUS1``, ``virtual:bench``); whatever is not given
+(interface, channel, bitrate, interface options) comes from python-can's own configuration
+(``~/.canrc``, ``/etc/can.conf``, ``CAN_INTERFACE`` / ``CAN_CHANNEL`` / ``CAN_BITRATE`` /
+``CAN_CONFIG`` in the environment), as :func:`can.util.load_config` reads it.
+
+All protocol logic (handshake, RUN, SI conversion, DONE, host heartbeat, stall, FAULT,
+STOP) is :class:`~motorid.transport.device.DeviceProtocolTransport`'s; this module carries
+its messages as frames of one node id, with an acceptance filter for that node, and turns
+the failures of a CAN link into one line each: a missing interface package or driver, a
+channel that does not open, bus errors, bus-off, error frames, and a node whose heartbeat
+stops (reported after :attr:`CanTransport.silence_timeout`, 0.5 s by default).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Any
+
+import can
+
+from motorid.protocol.can import (
+    CanFrame,
+    DeviceMessageAssembler,
+    arbitration_id,
+    encode_host_message,
+    node_filter,
+)
+from motorid.protocol.messages import Hello, Message, Run
+from motorid.transport.base import DeviceNotFound, LinkLost
+from motorid.transport.device import DeviceProtocolTransport
+
+__all__ = ["CanTransport", "parse_channel", "SILENCE_TIMEOUT"]
+
+SILENCE_TIMEOUT = 0.5
+"""Seconds without any frame from the node (it heartbeats every 100 ms) before LinkLost."""
+
+_ERROR_FRAME_LIMIT = 50
+"""Error frames in a row, with no good frame between them, before the bus counts as broken."""
+
+# error classes in the arbitration id of a SocketCAN error frame (linux/can/error.h)
+_ERR_CLASSES = {0x001: "TX timeout", 0x002: "lost arbitration", 0x004: "controller problem",
+                0x008: "protocol violation", 0x010: "transceiver problem",
+                0x020: "no ACK on transmission", 0x040: "bus-off", 0x080: "bus error",
+                0x100: "controller restarted"}
+_ERR_BUSOFF = 0x040
+
+
+def parse_channel(spec: str | None) -> dict[str, Any]:
+    """``"INTERFACE:CHANNEL"`` → ``{"interface": ..., "channel": ...}`` for python-can.
+
+    ``"virtual"`` alone names only the interface (the channel then comes from python-can's
+    configuration); ``None`` or ``""`` leaves both to it.
+
+    Raises
+    ------
+    ValueError
+        An interface python-can does not know; the message lists the ones it does.
+    """
+    if not spec:
+        return {}
+    interface, sep, channel = spec.partition(":")
+    if interface not in can.VALID_INTERFACES:
+        raise ValueError(
+            f"unknown CAN interface {interface!r} in {spec!r}; use INTERFACE:CHANNEL with "
+            f"one of python-can's interfaces: {', '.join(sorted(can.VALID_INTERFACES))}"
+        )
+    out: dict[str, Any] = {"interface": interface}
+    if sep and channel:
+        out["channel"] = channel
+    return out
+
+
+def _describe_error_frame(msg: can.Message) -> str:
+    classes = [name for bit, name in _ERR_CLASSES.items() if msg.arbitration_id & bit]
+    return ", ".join(classes) or f"error class 0x{msg.arbitration_id:x}"
+
+
+class CanTransport(DeviceProtocolTransport):
+    """A motorid node on a CAN bus.
+
+    Parameters
+    ----------
+    channel : str, optional
+        ``INTERFACE:CHANNEL`` (``socketcan:can0``, ``slcan:/dev/ttyACM0``,
+        ``pcan:PCAN_USBBUS1``, ``virtual:bench``); missing parts come from python-can's
+        configuration.
+    node : int
+        Node id of the device, 0..63.
+    bitrate : int, optional
+        Bus bitrate in bit/s; ``None`` leaves it to python-can's configuration (and, for
+        interfaces such as socketcan, to how the interface was set up).
+    bus_options : dict, optional
+        Further keyword arguments for :class:`can.Bus` (for example
+        ``{"sleep_after_open": 0}`` for slcan adapters that do not reset on open).
+    silence_timeout : float
+        Seconds without a frame from the node before :class:`LinkLost`.
+    **protocol_options
+        ``handshake_timeout``, ``ack_timeout``, ``stall_timeout`` of
+        :class:`DeviceProtocolTransport`.
+    """
+
+    scheme = "can"
+
+    def __init__(self, channel: str | None = None, node: int | None = 0,
+                 bitrate: int | None = None, *, bus_options: dict[str, Any] | None = None,
+                 silence_timeout: float = SILENCE_TIMEOUT, **protocol_options: float) -> None:
+        super().__init__(**protocol_options)
+        node = 0 if node is None else int(node)
+        arbitration_id(node, 0)  # validates 0..63 with a clear message
+        if bitrate is not None and (int(bitrate) != bitrate or bitrate <= 0):
+            raise ValueError(f"bitrate must be a positive number of bit/s, got {bitrate!r}")
+        self.node = node
+        self.spec = channel or ""
+        self.silence_timeout = float(silence_timeout)
+        config = parse_channel(channel)
+        if bitrate is not None:
+            config["bitrate"] = int(bitrate)
+        config.update(bus_options or {})
+        self._requested = config
+        self._bus: can.BusABC | None = None
+        self._bus_config: dict[str, Any] = {}
+        self._software_filter = False
+        self._assembler = DeviceMessageAssembler(node)
+        self._pending: deque[Message] = deque()
+        self._error_frames = 0
+        self._error_run = 0
+        self._last_error = ""
+        self._last_seen: float | None = None
+        self._last_call_end = 0.0
+
+    # -- naming --------------------------------------------------------------------------
+    def _link_name(self) -> str:
+        cfg = self._bus_config or self._requested
+        where = f"{cfg.get('interface')}:{cfg.get('channel')}" if cfg else self.spec
+        return f"CAN node {self.node} on {where}"
+
+    def _no_answer_hint(self) -> str:
+        if self._error_frames:
+            return (f"the bus reported {self._error_frames} error frames ({self._last_error}): "
+                    "check that every node uses the same bitrate and that the bus is "
+                    "terminated (120 Ω at both ends)")
+        return (f"check that node {self.node} is powered and on this bus, its node id, and "
+                "the bitrate (--bitrate)")
+
+    # -- link hooks ----------------------------------------------------------------------
+    def _connect(self) -> None:
+        try:
+            config = dict(can.util.load_config(config=dict(self._requested)))
+        except (can.CanInterfaceNotImplementedError, ValueError) as exc:
+            raise DeviceNotFound(f"python-can configuration is not usable: {exc}") from None
+        interface, channel = config.get("interface"), config.get("channel")
+        if not interface:
+            raise DeviceNotFound(
+                "no CAN interface given: pass --can INTERFACE:CHANNEL (for example "
+                "socketcan:can0 or slcan:/dev/ttyACM0) or set interface and channel in "
+                "python-can's configuration (~/.canrc or CAN_INTERFACE / CAN_CHANNEL)"
+            )
+        self._bus_config = config
+        where = f"{interface}:{channel}"
+        # python-can filters in software on the virtual bus, and would drop error frames
+        # there; motorid filters by node itself, which is the same work.
+        self._software_filter = interface == "virtual"
+        if not self._software_filter:
+            config["can_filters"] = [node_filter(self.node)]
+        try:
+            self._bus = can.Bus(**config)
+        except can.CanInterfaceNotImplementedError as exc:
+            raise DeviceNotFound(
+                f"CAN interface {interface} is not usable on this machine ({exc}); install "
+                "its driver or python package, or choose another --can interface"
+            ) from None
+        except (can.CanInitializationError, OSError) as exc:
+            raise DeviceNotFound(
+                f"cannot open CAN channel {where}: {_one_line(exc)}; check that the adapter "
+                "is plugged in, the channel name, and (socketcan) that the interface is up"
+            ) from None
+        except (ValueError, TypeError) as exc:
+            raise DeviceNotFound(
+                f"cannot open CAN channel {where}: {_one_line(exc)}"
+            ) from None
+        except can.CanError as exc:
+            raise DeviceNotFound(f"cannot open CAN channel {where}: {_one_line(exc)}") from None
+        self._last_seen = None
+        self._last_call_end = time.monotonic()
+
+    def _disconnect(self) -> None:
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except Exception:  # shutting down a bus that already failed
+                pass
+
+    def _send_message(self, msg: Message) -> None:
+        bus = self._bus
+        if bus is None:
+            raise LinkLost(f"{self._link_name()} is closed")
+        if isinstance(msg, Hello):
+            self._assembler.reset()
+        elif isinstance(msg, Run):
+            self._assembler.expect(msg)
+            self._pending.clear()
+        for frame in encode_host_message(msg, self.node):
+            message = can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
+                                  is_extended_id=False)
+            try:
+                bus.send(message, timeout=0.2)
+            except can.CanError as exc:
+                raise LinkLost(
+                    f"CAN bus error on {self._link_name()} while sending "
+                    f"{type(msg).__name__.upper()}: {_one_line(exc)}; check the adapter, the "
+                    "cabling, the termination and that a node acknowledges frames"
+                ) from None
+
+    def _recv_message(self, timeout: float) -> Message | None:
+        bus = self._bus
+        if bus is None:
+            raise LinkLost(f"{self._link_name()} is closed")
+        start = time.monotonic()
+        if start - self._last_call_end > self.silence_timeout / 2 and self._last_seen:
+            self._last_seen = start  # nobody was listening meanwhile
+        deadline = start + max(timeout, 0.0)
+        try:
+            while not self._pending:
+                now = time.monotonic()
+                self._check_silence(now)
+                left = deadline - now
+                msg = self._recv_frame(bus, min(max(left, 0.0), 0.05))
+                if msg is None:
+                    if left <= 0:
+                        return None
+                    continue
+                self._pending.extend(self._assembler.feed(msg))
+            return self._pending.popleft()
+        finally:
+            self._last_call_end = time.monotonic()
+
+    def _link_counters(self) -> dict[str, int]:
+        counters = dict(self._assembler.counters)
+        counters["error_frames"] = self._error_frames
+        return counters
+
+    # -- internals -----------------------------------------------------------------------
+    def _check_silence(self, now: float) -> None:
+        if self._last_seen is not None and now - self._last_seen > self.silence_timeout:
+            raise LinkLost(
+                f"{self._link_name()} went silent: no frame for {now - self._last_seen:.2f} s "
+                "although a node heartbeats every 100 ms; check its power, wiring and node id"
+            )
+
+    def _recv_frame(self, bus: can.BusABC, timeout: float) -> CanFrame | None:
+        try:
+            msg = bus.recv(timeout=timeout)
+        except can.CanError as exc:
+            raise LinkLost(f"CAN bus error on {self._link_name()}: {_one_line(exc)}; check "
+                           "the adapter and its cable") from None
+        except (OSError, ValueError) as exc:  # a serial adapter unplugged mid-read
+            raise LinkLost(f"CAN adapter of {self._link_name()} is gone: "
+                           f"{_one_line(exc)}") from None
+        if msg is None:
+            return None
+        if msg.is_error_frame:
+            self._error_frame(msg)
+            return None
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
+            self._assembler.counters["foreign"] += 1
+            return None
+        if self._software_filter and msg.arbitration_id >> 5 != self.node:
+            self._assembler.counters["foreign"] += 1
+            return None
+        self._error_run = 0
+        frame = CanFrame(msg.arbitration_id, bytes(msg.data))
+        if msg.arbitration_id >> 5 == self.node:
+            self._last_seen = time.monotonic()
+        return frame
+
+    def _error_frame(self, msg: can.Message) -> None:
+        self._error_frames += 1
+        self._error_run += 1
+        self._last_error = _describe_error_frame(msg)
+        if msg.arbitration_id & _ERR_BUSOFF:
+            raise LinkLost(
+                f"CAN controller went bus-off on {self._link_name()} after too many errors: "
+                "check that every node uses the same bitrate, the termination (120 Ω at both "
+                "ends) and the wiring, then restart the interface"
+            )
+        if self._error_run >= _ERROR_FRAME_LIMIT:
+            raise LinkLost(
+                f"CAN bus errors on {self._link_name()}: {self._error_run} error frames in a "
+                f"row ({self._last_error}); check the bitrate, the termination and the wiring"
+            )
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
