@@ -76,6 +76,9 @@ HEARTBEAT_INTERVAL = 0.1
 HOST_TIMEOUT_MS = 500
 """Host-silence watchdog the host asks the device for, in milliseconds."""
 
+DONE_GRACE = 0.5
+"""Seconds to wait for DONE once every sample has arrived (a lost DONE ends it then)."""
+
 _U16 = 0xFFFF
 _U32 = 1 << 32
 
@@ -348,6 +351,12 @@ class DeviceProtocolTransport(Transport):
             last_progress = time.monotonic() + period
             while True:
                 left = last_progress + stall - time.monotonic()
+                if next_k >= request.n_samples:
+                    # every sample is in: wait a little for DONE, which may have been lost
+                    left = min(left, last_progress + DONE_GRACE - time.monotonic())
+                    if left <= 0:
+                        stats.link["done_lost"] = 1
+                        return
                 if left <= 0:
                     raise StallTimeout(
                         f"experiment {request.experiment_id}: no samples from {self._link_name()}"

@@ -1,0 +1,186 @@
+"""``motorid emulate``: a simulated device on a pseudo-terminal (``--serial``, ``--slcan``).
+
+With ``--serial`` the first line of stdout is the pty path to pass to ``motorid run --port``;
+the emulator then serves until it is killed (or, with ``--disconnect-after``, until it
+vanishes on purpose). The motor comes from ``--config`` (its ``[sim]`` table: the same
+physics as ``motorid run --sim``) and the ``--J/--b/--R/--L/--K1/--K2`` overrides.
+
+:func:`add_arguments` and :func:`main` are what ``motorid.cli`` wires in;
+:func:`device_from_args` builds the :class:`~motorid.emulator.device.EmulatedDevice` for any
+link (the slcan mode uses it too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import signal
+import sys
+import threading
+from importlib import import_module
+
+from motorid.emulator.device import DeviceFaults, EmulatedDevice
+from motorid.motor import PAPER_MOTOR, DCMotor
+
+__all__ = ["add_arguments", "main", "device_from_args"]
+
+_MOTOR_PARAMS = ("J", "b", "R", "L", "K1", "K2")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number ≥ 1, got {value}")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number ≥ 0, got {value}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``emulate`` options to ``parser``."""
+    mode = parser.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--serial", action="store_true",
+                      help="serve on a pseudo-terminal; its path is the first line of stdout")
+    mode.add_argument("--slcan", action="store_true",
+                      help="serve as a CAN node behind an slcan adapter on a pseudo-terminal")
+    dev = parser.add_argument_group("device")
+    dev.add_argument("--config", default=None, metavar="NAME",
+                     help="take the motor and rig (encoder, supply, PWM) from this config's "
+                          "[sim] table (default: the paper's motor)")
+    for name in _MOTOR_PARAMS:
+        dev.add_argument(f"--{name}", type=float, default=None, metavar="VALUE",
+                         help=f"motor parameter {name} (SI units), overriding the config")
+    dev.add_argument("--encoder-cpr", type=_positive_int, default=None,
+                     help="encoder counts per revolution after ×4 (default: config or 16384)")
+    dev.add_argument("--supply", type=float, default=None, metavar="VOLTS",
+                     help="H-bridge supply voltage (default: config or 12)")
+    dev.add_argument("--pwm-max", type=_positive_int, default=None,
+                     help="full-scale PWM duty (default: config or 255)")
+    dev.add_argument("--min-period-us", type=_positive_int, default=100,
+                     help="shortest sample period the device accepts (default 100 µs)")
+    dev.add_argument("--max-period-us", type=_positive_int, default=1_000_000,
+                     help="longest sample period the device accepts (default 1 s)")
+    dev.add_argument("--time-scale", type=float, default=1.0, metavar="FACTOR",
+                     help="device seconds per wall second (default 1: real time)")
+    faults = parser.add_argument_group("faults (for tests)")
+    faults.add_argument("--drop-block", type=_count, action="append", default=[], metavar="SEQ",
+                        help="lose the SAMPLES block with this sequence number in every "
+                             "experiment (repeatable)")
+    faults.add_argument("--corrupt-every", type=_positive_int, default=None, metavar="N",
+                        help="flip a byte in every Nth frame sent")
+    faults.add_argument("--garbage-every", type=_positive_int, default=None, metavar="N",
+                        help="send random bytes and a delimiter before every Nth frame")
+    faults.add_argument("--stall-at", type=_count, default=None, metavar="K",
+                        help="stop streaming at sample K of every experiment (stay running)")
+    faults.add_argument("--disconnect-after", type=_count, default=None, metavar="N",
+                        help="vanish halfway through the experiment after N complete ones")
+    faults.add_argument("--protocol-version", type=_count, default=None, metavar="V",
+                        help="announce this protocol version in INFO")
+    faults.add_argument("--fault-seed", type=int, default=0,
+                        help="seed of the byte-fault generator (default 0)")
+
+
+def device_from_args(args: argparse.Namespace) -> EmulatedDevice:
+    """The emulated device the ``emulate`` options describe.
+
+    Raises
+    ------
+    ValueError
+        A bad option value; the message names it.
+    """
+    motor, cpr, supply, pwm_max = PAPER_MOTOR, 16384, 12.0, 255
+    if args.config:
+        from motorid.config import load_config
+
+        sim = load_config(args.config).sim
+        motor = sim.motor
+        cpr = sim.rig.encoder_cpr or cpr
+        supply = sim.rig.supply_voltage or supply
+        pwm_max = sim.rig.pwm_max or pwm_max
+    overrides = {n: getattr(args, n) for n in _MOTOR_PARAMS if getattr(args, n) is not None}
+    if overrides:
+        motor = DCMotor(**{**dataclasses.asdict(motor), **overrides})
+    cpr = args.encoder_cpr or cpr
+    supply = supply if args.supply is None else args.supply
+    pwm_max = args.pwm_max or pwm_max
+    if not 0 < supply <= 65.535:
+        raise ValueError(f"--supply {supply:g} V is outside 0..65.535 V (INFO carries mV in "
+                         "16 bits)")
+    if not args.time_scale > 0:
+        raise ValueError(f"--time-scale must be > 0, got {args.time_scale:g}")
+    faults = DeviceFaults(
+        drop_blocks=frozenset(args.drop_block),
+        stall_at=args.stall_at,
+        disconnect_after=args.disconnect_after,
+        **({} if args.protocol_version is None
+           else {"protocol_version": args.protocol_version}),
+    )
+    return EmulatedDevice(motor, encoder_cpr=cpr, pwm_max=pwm_max,
+                          supply_mv=round(supply * 1000), min_period_us=args.min_period_us,
+                          max_period_us=args.max_period_us, faults=faults,
+                          time_scale=args.time_scale)
+
+
+def _serve_serial(args: argparse.Namespace, device: EmulatedDevice) -> int:
+    from motorid.emulator.serial_pty import LinkFaults, PtyDeviceServer
+
+    link_faults = LinkFaults(args.corrupt_every, args.garbage_every, args.fault_seed)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    with PtyDeviceServer(device, link_faults) as server:
+        print(server.path, flush=True)
+        print(f"motorid emulator: serving on {server.path}; motor {device.motor}, "
+              f"{device.encoder_cpr} counts/rev, {device.supply_mv / 1000:g} V, "
+              f"pwm_max {device.pwm_max}", file=sys.stderr, flush=True)
+        server.serve_forever(stop)
+        if device.disconnected:
+            print("motorid emulator: disconnected on purpose (--disconnect-after)",
+                  file=sys.stderr, flush=True)
+    return 0
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``motorid emulate`` with parsed ``args``; return the exit status."""
+    try:
+        device = device_from_args(args)
+    except ValueError as err:
+        print(f"motorid emulate: {err}", file=sys.stderr)
+        return 2
+    if args.slcan:
+        try:
+            slcan = import_module("motorid.emulator.slcan")
+        except ModuleNotFoundError as err:
+            if err.name != "motorid.emulator.slcan":
+                raise
+            print("motorid emulate: --slcan needs motorid.emulator.slcan, which this install "
+                  "does not have; use --serial", file=sys.stderr)
+            return 2
+        return int(slcan.serve(args) or 0)
+    return _serve_serial(args, device)
+
+
+def _standalone(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m motorid.emulator.cli",
+                                     description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return main(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(_standalone())
