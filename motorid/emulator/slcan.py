@@ -1,0 +1,262 @@
+"""An slcan (Lawicel ASCII) USB-CAN adapter with an emulated motorid node behind it, on a pty.
+
+``motorid emulate --slcan`` (or ``python -m motorid.emulator.slcan``) opens a
+pseudo-terminal that behaves like a CANable-style adapter plugged into a bus on which one
+emulated node (:class:`~motorid.emulator.can_node.CanNode`) sits; it prints the pty path as
+the first line of stdout and serves until killed. ``motorid run --can slcan:<pty>`` then
+drives it through python-can's own slcan interface.
+
+Commands understood (each ends with CR; the answer is CR for success, BEL for an error):
+
+===========  =====================================================================
+``O`` / ``L``  open the channel (``L``: listen only)            ``C``  close it
+``S0``-``S8``  bitrate 10k, 20k, 50k, 100k, 125k, 250k, 500k, 750k, 1M (``S9``: 83.3k)
+``sXXYY``    SJA1000 BTR0/BTR1 bit timing at 8 MHz               ``F``  status flags
+``V`` ``v`` ``N``  hardware/software version, firmware version, serial number
+``Z0``/``Z1``  time stamps off/on (4 hex digits of milliseconds after each frame)
+``tIIIL…`` ``TIIIIIIIIL…`` ``rIIIL`` ``RIIIIIIIIL``  transmit (answer ``z``/``Z`` + CR)
+===========  =====================================================================
+
+Received frames are sent as ``tIIIL<data>`` lines. Frames pass only while the channel is
+open and its bitrate is the node's (as on a real bus, a wrong bitrate lets nothing through;
+``F`` then reports bus errors).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import select
+import sys
+import time
+import tty
+from collections.abc import Iterable
+
+from motorid.emulator.can_node import CanNode
+from motorid.emulator.device import DeviceFaults, EmulatedDevice
+from motorid.protocol.can import CanFrame
+
+__all__ = ["BITRATE_COMMANDS", "SlcanAdapter", "encode_frame", "serve", "main"]
+
+BITRATE_COMMANDS: dict[str, int] = {
+    "S0": 10_000, "S1": 20_000, "S2": 50_000, "S3": 100_000, "S4": 125_000,
+    "S5": 250_000, "S6": 500_000, "S7": 750_000, "S8": 1_000_000, "S9": 83_300,
+}
+"""Lawicel bitrate commands (``S9`` is the 83.3 kbit/s extension python-can sends)."""
+
+OK = b"\r"
+ERROR = b"\a"
+_HEX = frozenset("0123456789abcdefABCDEF")
+_FLAG_BUS_ERROR = 0x80
+_FLAG_ERROR_PASSIVE = 0x20
+
+
+def encode_frame(frame: CanFrame, timestamp_ms: int | None = None) -> bytes:
+    """The slcan line of a received standard data frame: ``tIIIL<data>[TTTT]`` + CR."""
+    line = f"t{frame.arbitration_id:03X}{len(frame.data)}{frame.data.hex().upper()}"
+    if timestamp_ms is not None:
+        line += f"{timestamp_ms % 60000:04X}"
+    return line.encode("ascii") + OK
+
+
+def _is_hex(text: str) -> bool:
+    return bool(text) and all(c in _HEX for c in text)
+
+
+class SlcanAdapter:
+    """Lawicel protocol state machine of an adapter on a bus with one emulated node.
+
+    Parameters
+    ----------
+    node : CanNode
+        The node on the bus.
+    bus_bitrate : int
+        Bitrate of the bus (the node's); the adapter passes frames only at this bitrate.
+    """
+
+    def __init__(self, node: CanNode, bus_bitrate: int = 1_000_000) -> None:
+        self.node = node
+        self.bus_bitrate = int(bus_bitrate)
+        self.bitrate: int | None = None
+        self.is_open = False
+        self.listen_only = False
+        self.timestamps = False
+        self.counters = {"commands": 0, "errors": 0, "frames_to_host": 0,
+                         "frames_from_host": 0, "frames_dropped_closed": 0}
+        self._line = bytearray()
+
+    @property
+    def on_bus(self) -> bool:
+        """Whether frames pass: the channel is open at the bus's bitrate."""
+        return self.is_open and self.bitrate == self.bus_bitrate
+
+    def feed(self, data: bytes, now: float) -> bytes:
+        """Bytes from the host at device time ``now`` (s); returns the bytes to answer."""
+        out = bytearray()
+        for byte in data:
+            if byte == 0x0D:
+                out += self.command(self._line.decode("ascii", "replace"), now)
+                self._line.clear()
+            elif byte != 0x0A:
+                self._line.append(byte)
+                if len(self._line) > 64:  # no command is this long
+                    self._line.clear()
+                    out += ERROR
+        return bytes(out)
+
+    def poll(self, now: float) -> bytes:
+        """What the node sends by device time ``now``, as slcan lines."""
+        return self.to_host(self.node.poll(now), now)
+
+    def to_host(self, frames: Iterable[CanFrame], now: float) -> bytes:
+        """Frames seen on the bus, encoded for the host (nothing while off the bus)."""
+        frames = list(frames)
+        if not self.on_bus:
+            self.counters["frames_dropped_closed"] += len(frames)
+            return b""
+        stamp = int(now * 1000) if self.timestamps else None
+        self.counters["frames_to_host"] += len(frames)
+        return b"".join(encode_frame(f, stamp) for f in frames)
+
+    def command(self, line: str, now: float) -> bytes:
+        """Execute one command line (without its CR) and return the answer."""
+        self.counters["commands"] += 1
+        answer = self._command(line, now)
+        if answer == ERROR:
+            self.counters["errors"] += 1
+        return answer
+
+    def _command(self, line: str, now: float) -> bytes:
+        if not line:
+            return OK
+        head, rest = line[0], line[1:]
+        if head in "tTrR":
+            return self._transmit(head, rest, now)
+        if line in BITRATE_COMMANDS:
+            if self.is_open:
+                return ERROR
+            self.bitrate = BITRATE_COMMANDS[line]
+            return OK
+        if head == "s" and len(rest) == 4 and _is_hex(rest):
+            if self.is_open:
+                return ERROR
+            btr0, btr1 = int(rest[:2], 16), int(rest[2:], 16)
+            brp = (btr0 & 0x3F) + 1
+            tseg1, tseg2 = (btr1 & 0x0F) + 1, ((btr1 >> 4) & 0x07) + 1
+            self.bitrate = round(8_000_000 / (brp * (1 + tseg1 + tseg2)))
+            return OK
+        if line in ("O", "L"):
+            if self.is_open or self.bitrate is None:
+                return ERROR
+            self.is_open, self.listen_only = True, line == "L"
+            return OK
+        if line == "C":
+            if not self.is_open:
+                return ERROR
+            self.is_open = False
+            return OK
+        if line == "V":
+            return b"V1013" + OK
+        if line == "v":
+            return b"v0107" + OK
+        if line == "N":
+            return b"NM0ID" + OK
+        if line == "F":
+            if not self.is_open:
+                return ERROR
+            flags = 0 if self.on_bus else _FLAG_BUS_ERROR | _FLAG_ERROR_PASSIVE
+            return f"F{flags:02X}".encode() + OK
+        if line in ("Z0", "Z1"):
+            if self.is_open:
+                return ERROR
+            self.timestamps = line == "Z1"
+            return OK
+        return ERROR
+
+    def _transmit(self, head: str, rest: str, now: float) -> bytes:
+        extended = head in "TR"
+        id_len = 8 if extended else 3
+        if len(rest) < id_len + 1 or not _is_hex(rest[:id_len]) or not rest[id_len].isdigit():
+            return ERROR
+        can_id, dlc = int(rest[:id_len], 16), int(rest[id_len])
+        data_hex = rest[id_len + 1:]
+        remote = head in "rR"
+        if can_id > (0x1FFFFFFF if extended else 0x7FF) or dlc > 8:
+            return ERROR
+        if not remote and (len(data_hex) != 2 * dlc or (dlc and not _is_hex(data_hex))):
+            return ERROR
+        if not self.is_open or self.listen_only:
+            return ERROR
+        answer = (b"Z" if extended else b"z") + OK
+        if not self.on_bus or extended or remote:
+            return answer  # no motorid frame: the node ignores it (or nobody hears it)
+        self.counters["frames_from_host"] += 1
+        replies = self.node.handle(CanFrame(can_id, bytes.fromhex(data_hex)), now)
+        return answer + self.to_host(replies, now)
+
+
+def _device_from_args(args: argparse.Namespace) -> EmulatedDevice:
+    faults = DeviceFaults(
+        drop_blocks=frozenset(getattr(args, "drop_blocks", None) or ()),
+        stall_at=getattr(args, "stall_at", None),
+        disconnect_after=getattr(args, "disconnect_after", None),
+    )
+    return EmulatedDevice(faults=faults)
+
+
+def serve(args: argparse.Namespace) -> int:
+    """Serve an slcan adapter with an emulated node on a new pty until killed.
+
+    Reads ``node`` (0), ``bitrate`` (1,000,000) and the device faults ``drop_blocks``,
+    ``stall_at``, ``disconnect_after`` from ``args`` where present. Prints the pty path as
+    the first line of stdout.
+    """
+    node_id = getattr(args, "node", None) or 0
+    bitrate = getattr(args, "bitrate", None) or 1_000_000
+    lose = frozenset(getattr(args, "lose_samples", None) or ())
+    node = CanNode(_device_from_args(args), node_id, lose_samples=lose)
+    adapter = SlcanAdapter(node, bitrate)
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    print(os.ttyname(slave), flush=True)
+    t0 = time.monotonic()
+    try:
+        while True:
+            now = time.monotonic() - t0
+            _write_all(master, adapter.poll(now))
+            wait = min(max(node.next_event_time() - (time.monotonic() - t0), 0.0), 0.05)
+            ready, _, _ = select.select([master], [], [], wait)
+            if ready:
+                data = os.read(master, 4096)
+                _write_all(master, adapter.feed(data, time.monotonic() - t0))
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        os.close(slave)
+        os.close(master)
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m motorid.emulator.slcan [--node N] [--bitrate B] [faults]``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m motorid.emulator.slcan",
+        description="slcan adapter on a pty with an emulated motorid CAN node behind it")
+    parser.add_argument("--node", type=int, default=0, help="node id, 0..63 (default 0)")
+    parser.add_argument("--bitrate", type=int, default=1_000_000,
+                        help="bus bitrate of the node in bit/s (default 1000000)")
+    parser.add_argument("--lose-samples", type=int, nargs="*", default=(),
+                        help="sample indices whose SAMPLE frame is lost")
+    parser.add_argument("--stall-at", type=int, help="sample at which streaming stops")
+    parser.add_argument("--disconnect-after", type=int,
+                        help="experiments completed before the node falls silent")
+    return serve(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
