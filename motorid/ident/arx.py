@@ -1,0 +1,123 @@
+"""ARX least squares: batched normal equations for many fits, QR for one pooled fit.
+
+``theta`` minimises ``Σ (y_k − φ_kᵀ θ)²`` over the rows of each group (see
+:mod:`motorid.ident.regressors`). The batched path forms the augmented Gram matrix
+``Σ [y_k, φ_k][y_k, φ_k]ᵀ`` of every group with one batched matrix product per chunk and
+solves all groups at once; the pooled path solves the stacked rows with ``lstsq``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from motorid.ident.errors import POOR_EXCITATION_HINT, PoorExcitation
+from motorid.ident.experiment import Blocks, Orders
+from motorid.ident.normal_equations import RANK_TOLERANCE, inverse_spd, solve_spd
+from motorid.ident.regressors import gram_chunk_size, lag_stack
+
+__all__ = ["LinearFit", "augmented_gram", "least_squares_batch", "least_squares_pooled"]
+
+
+@dataclass
+class LinearFit:
+    """Result of a (batched) linear estimate; every array has one row per group."""
+
+    theta: np.ndarray          # (G, p), NaN where not ok
+    ok: np.ndarray             # (G,)
+    rss: np.ndarray            # (G,) residual sum of squares
+    n_rows: np.ndarray         # (G,)
+    covariance: np.ndarray     # (G, p, p)
+    reason: np.ndarray         # (G,) object: failure reason or ""
+
+    @property
+    def noise_variance(self) -> np.ndarray:
+        dof = np.maximum(self.n_rows - self.theta.shape[1], 1)
+        return self.rss / dof
+
+    @property
+    def loss(self) -> np.ndarray:
+        return self.rss / np.maximum(self.n_rows, 1)
+
+
+def augmented_gram(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray],
+                   orders: Orders) -> tuple[np.ndarray, np.ndarray]:
+    """``Σ [y_k, φ_k][y_k, φ_k]ᵀ`` per group, summed over blocks; and the row counts."""
+    g = blocks_y[0].shape[0]
+    c = orders.n_params + 1
+    out = np.zeros((g, c, c))
+    rows = 0
+    for y, u in zip(blocks_y, blocks_u, strict=True):
+        e, n = y.shape[1], y.shape[2]
+        rows += e * (n - orders.first_row)
+        step = gram_chunk_size(g, c, e * (n - orders.first_row))
+        for s in range(0, g, step):
+            x = lag_stack(y[s:s + step], u[s:s + step], orders, target=True)
+            out[s:s + step] += x @ np.swapaxes(x, 1, 2)
+    return out, np.full(g, rows)
+
+
+def least_squares_batch(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray],
+                        orders: Orders) -> LinearFit:
+    """Least squares for every group at once by its normal equations.
+
+    A group whose Gram matrix is numerically rank deficient gets ``ok = False`` and the
+    poor-excitation reason; the other groups are unaffected.
+    """
+    gram, n_rows = augmented_gram(blocks_y, blocks_u, orders)
+    r = gram[:, 1:, 0]
+    a = gram[:, 1:, 1:]
+    theta, ok, min_pivot = solve_spd(a, r)
+    syy = gram[:, 0, 0]
+    rss = np.where(ok, syy - np.einsum("gi,gi->g", np.where(ok[:, None], theta, 0.0), r), np.nan)
+    # cancellation leaves rounding-level negatives for exact data
+    rss = np.where(ok, np.maximum(rss, 0.0), np.nan)
+    inv, _ = inverse_spd(a)
+    dof = np.maximum(n_rows - orders.n_params, 1)
+    cov = inv * (rss / dof)[:, None, None]
+    reason = np.full(len(ok), "", dtype=object)
+    for i in np.flatnonzero(~ok):
+        reason[i] = (f"{POOR_EXCITATION_HINT} (smallest scaled pivot {min_pivot[i]:.1e} ≤ "
+                     f"{RANK_TOLERANCE:.0e})")
+    return LinearFit(theta, ok, rss, n_rows, cov, reason)
+
+
+def stacked_regressors(blocks: Blocks, orders: Orders) -> tuple[np.ndarray, np.ndarray]:
+    """``Φ`` (rows × p) and target of the single group of ``blocks`` (all rows stacked)."""
+    phis, ts = [], []
+    for y, u in zip(blocks.y, blocks.u, strict=True):
+        x = lag_stack(y, u, orders, target=True)[0]
+        phis.append(x[1:].T)
+        ts.append(x[0])
+    return np.concatenate(phis), np.concatenate(ts)
+
+
+def least_squares_pooled(blocks: Blocks, orders: Orders) -> LinearFit:
+    """Least squares over every row of the single group of ``blocks`` (QR/SVD, ``lstsq``).
+
+    Raises
+    ------
+    PoorExcitation
+        When the stacked regressor matrix is numerically rank deficient.
+    """
+    phi, t = stacked_regressors(blocks, orders)
+    scale = np.sqrt(np.einsum("ij,ij->j", phi, phi))
+    if np.any(scale == 0):
+        col = int(np.flatnonzero(scale == 0)[0])
+        raise PoorExcitation(f"regressor column {col} is all zero; {POOR_EXCITATION_HINT}")
+    scaled = phi / scale
+    sol, _res, rank, sv = np.linalg.lstsq(scaled, t, rcond=None)
+    p = orders.n_params
+    if rank < p or sv[-1] ** 2 <= RANK_TOLERANCE * sv[0] ** 2:
+        raise PoorExcitation(f"regressor matrix has numerical rank {rank} of {p} (reciprocal "
+                             f"condition {sv[-1] / sv[0]:.1e}); {POOR_EXCITATION_HINT}")
+    theta = sol / scale
+    e = t - phi @ theta
+    rss = float(e @ e)
+    n = len(t)
+    vt_inv = np.linalg.inv(scaled.T @ scaled)
+    inv = vt_inv / np.outer(scale, scale)
+    cov = inv * (rss / max(n - p, 1))
+    return LinearFit(theta[None], np.ones(1, bool), np.array([rss]), np.array([n]),
+                     cov[None], np.array([""], dtype=object))

@@ -1,0 +1,168 @@
+"""``fit`` (one model pooled over experiments) and ``fit_each`` (one model per experiment).
+
+=========  ==============================================================================
+method     estimator
+=========  ==============================================================================
+"arx"      least squares on the ARX regressors (the paper; biased under output noise)
+"iv"       instrumental variables, instruments from the simulation of the last estimate
+"sriv"     simplified refined IV (prefiltered by 1/Â), iterated from ARX
+"oe"       output error by prediction-error minimisation, started from SRIV (default)
+=========  ==============================================================================
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+
+import numpy as np
+
+from motorid.ident.arx import LinearFit, least_squares_batch, least_squares_pooled
+from motorid.ident.errors import DegenerateFit, PoorExcitation
+from motorid.ident.experiment import Experiment, check_orders, each_blocks, pooled_blocks
+from motorid.ident.filtering import denominators, is_stable
+from motorid.ident.iv import IterativeOptions, instrumental_variables, sriv
+from motorid.ident.model import Model, ModelBatch
+from motorid.ident.oe import output_error
+
+__all__ = ["METHODS", "DEFAULT_METHOD", "fit", "fit_each"]
+
+METHODS = ("arx", "iv", "sriv", "oe")
+"""Estimators accepted by :func:`fit` and :func:`fit_each`."""
+
+DEFAULT_METHOD = "oe"
+"""The estimator that reaches the Cramér–Rao bound under white output noise."""
+
+
+def _check_method(method: str) -> None:
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
+
+
+def _run(method, start_fn, orders, blocks_y, blocks_u, options, solver) -> LinearFit:
+    fit0 = start_fn()
+    if method == "arx":
+        return fit0
+    if method == "iv":
+        return instrumental_variables(fit0, orders, blocks_y, blocks_u, options)
+    fit1 = sriv(fit0, orders, blocks_y, blocks_u, options)
+    if method == "sriv":
+        return fit1
+    return output_error(fit1, orders, blocks_y, blocks_u, options, solver)
+
+
+def fit(experiments: Experiment | Sequence[Experiment], method: str = DEFAULT_METHOD,
+        na: int = 2, nb: int = 2, nk: int = 1, *, max_iterations: int = 30,
+        tolerance: float = 1e-9, solver: str = "lm") -> Model:
+    """Fit one model to the rows of every experiment pooled together.
+
+    Parameters
+    ----------
+    experiments : Experiment or list of Experiment
+        A 2-D :class:`Experiment` counts as its rows. Regressor rows start where every lag
+        exists in each experiment and never span two experiments.
+    method : {"arx", "iv", "sriv", "oe"}
+        See the module table; default :data:`DEFAULT_METHOD`.
+    na, nb, nk : int
+        Orders (``na ≥ 0``, ``nb ≥ 1``) and input delay in samples (``nk ≥ 0``).
+    max_iterations, tolerance : optional
+        Stopping rule of the iterative methods.
+    solver : {"lm", "least_squares"}
+        Output-error solver: the vectorised Levenberg–Marquardt, or
+        :func:`scipy.optimize.least_squares`.
+
+    Returns
+    -------
+    Model
+
+    Raises
+    ------
+    ValueError
+        Bad orders, too few samples, mismatched ``dt``.
+    PoorExcitation
+        The data does not determine the parameters.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from motorid.ident import Experiment, fit
+    >>> u = np.r_[0.0, np.ones(31)]
+    >>> y = Model([-0.92439, 0.12873, 0.05414, 0.0276], 2, 2, 1, 0.1).simulate(u)
+    >>> np.round(fit(Experiment(u, y, 0.1), method="arx").theta, 5)
+    array([-0.92439,  0.12873,  0.05414,  0.0276 ])
+    """
+    _check_method(method)
+    orders = check_orders(na, nb, nk)
+    blocks = pooled_blocks(experiments, orders)
+    options = IterativeOptions(max_iterations, tolerance)
+    result = _run(method, lambda: least_squares_pooled(blocks, orders), orders, blocks.y,
+                  blocks.u, options, solver)
+    if not result.ok[0]:
+        raise PoorExcitation(str(result.reason[0]))
+    theta = result.theta[0]
+    if method != "arx" and not is_stable(denominators(theta[None], orders.na))[0]:
+        raise DegenerateFit(f"{method} ended with an unstable model (poles "
+                            f"{np.roots(np.r_[1.0, theta[:orders.na]])}); the data may not fit "
+                            "an output-error model of these orders")
+    return Model(theta, orders.na, orders.nb, orders.nk, blocks.dt, method,
+                 result.covariance[0], float(result.noise_variance[0]),
+                 int(result.n_rows[0]), float(result.loss[0]))
+
+
+def fit_each(experiments: Experiment | Sequence[Experiment], method: str = "arx",
+             na: int = 2, nb: int = 2, nk: int = 1, *, max_iterations: int = 30,
+             tolerance: float = 1e-9, solver: str = "lm") -> ModelBatch:
+    """Fit one model per experiment, all at once.
+
+    Parameters
+    ----------
+    experiments : Experiment or list of Experiment
+        A 2-D :class:`Experiment` (experiments × samples) or a list; records of equal length
+        are solved together with no Python-level work per experiment.
+    method, na, nb, nk, max_iterations, tolerance, solver
+        As in :func:`fit`; the default method is ``"arx"`` (the paper's per-experiment LS).
+
+    Returns
+    -------
+    ModelBatch
+        ``.theta`` has shape (experiments, na + nb); an experiment whose data does not
+        determine the parameters is listed in ``.failures`` (and warned about once) while
+        the others are fitted.
+    """
+    _check_method(method)
+    orders = check_orders(na, nb, nk)
+    blocks = each_blocks(experiments, orders)
+    options = IterativeOptions(max_iterations, tolerance)
+    total = sum(len(i) for i in blocks.index)
+    p = orders.n_params
+    theta = np.full((total, p), np.nan)
+    cov = np.full((total, p, p), np.nan)
+    nv = np.full(total, np.nan)
+    loss = np.full(total, np.nan)
+    n_rows = np.zeros(total, dtype=int)
+    ok = np.zeros(total, dtype=bool)
+    failures: dict[int, str] = {}
+    for y, u, index in zip(blocks.y, blocks.u, blocks.index, strict=True):
+        by, bu = [y], [u]
+        res = _run(method, lambda by=by, bu=bu: least_squares_batch(by, bu, orders), orders,
+                   by, bu, options, solver)
+        good = res.ok.copy()
+        if method != "arx":
+            stable = is_stable(denominators(np.where(good[:, None], res.theta, 0.0), orders.na))
+            for j in np.flatnonzero(good & ~stable):
+                res.reason[j] = f"{method} ended with an unstable model"
+            good &= stable
+        theta[index] = np.where(good[:, None], res.theta, np.nan)
+        cov[index] = res.covariance
+        nv[index] = res.noise_variance
+        loss[index] = res.loss
+        n_rows[index] = res.n_rows
+        ok[index] = good
+        for j in np.flatnonzero(~good):
+            failures[int(index[j])] = str(res.reason[j])
+    if failures:
+        first = min(failures)
+        warnings.warn(f"{len(failures)} of {total} experiments could not be fitted (first: "
+                      f"experiment {first}: {failures[first]})", RuntimeWarning, stacklevel=2)
+    return ModelBatch(theta, orders.na, orders.nb, orders.nk, blocks.dt, method, cov, nv,
+                      n_rows, loss, ok, failures)

@@ -1,0 +1,265 @@
+"""Identification data: :class:`Experiment` (input ``u``, output ``y``, sample period ``dt``).
+
+An :class:`Experiment` holds one record (1-D ``u`` and ``y``) or a batch of records of equal
+length (2-D, experiments × samples). The estimators group experiments into blocks of equal
+length, shaped ``(groups, experiments, samples)``: a *group* is one independent fit, the
+experiments of a group are pooled (rows stacked, never spanning an experiment boundary).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Experiment", "Orders", "check_orders", "Blocks", "as_experiments",
+           "pooled_blocks", "each_blocks"]
+
+
+@dataclass(frozen=True)
+class Orders:
+    """Model orders of ``y_k + a1 y_{k-1} + ... = b1 u_{k-nk} + ... + b_nb u_{k-nk-nb+1}``."""
+
+    na: int
+    nb: int
+    nk: int
+
+    @property
+    def n_params(self) -> int:
+        """Number of parameters, ``na + nb``."""
+        return self.na + self.nb
+
+    @property
+    def first_row(self) -> int:
+        """First sample index (0-based) whose every lag exists: ``max(na, nk + nb − 1)``."""
+        return max(self.na, self.nk + self.nb - 1)
+
+
+def check_orders(na: int, nb: int, nk: int) -> Orders:
+    """Validate model orders and return them as :class:`Orders`.
+
+    Raises
+    ------
+    ValueError
+        If an order is not an integer, ``na < 0``, ``nb < 1`` or ``nk < 0``.
+    """
+    for name, value, low in (("na", na, 0), ("nb", nb, 1), ("nk", nk, 0)):
+        if isinstance(value, bool) or int(value) != value:
+            raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
+        if value < low:
+            raise ValueError(f"{name} must be ≥ {low}, got {value!r}")
+    return Orders(int(na), int(nb), int(nk))
+
+
+def _finite_array(name: str, value: object) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim not in (1, 2):
+        raise ValueError(f"{name} must be 1-D (samples) or 2-D (experiments × samples), "
+                         f"got shape {arr.shape}")
+    if not np.isfinite(arr).all():
+        bad = np.flatnonzero(~np.isfinite(arr.ravel()))[0]
+        raise ValueError(f"{name} contains NaN or inf (first at flat index {bad}); drop or "
+                         "interpolate those samples before fitting")
+    return arr
+
+
+class Experiment:
+    """Input/output record(s) sampled every ``dt`` seconds.
+
+    Parameters
+    ----------
+    u : array_like, shape (n,) or (experiments, n)
+        Input (volts).
+    y : array_like, same shape as ``u``
+        Output (rad/s).
+    dt : float
+        Sample period in seconds, > 0.
+    t : array_like, optional
+        Sample times in seconds (same length as the samples); default ``dt * arange(n)``.
+
+    Raises
+    ------
+    ValueError
+        On a shape or length mismatch, NaN/inf, or a non-positive ``dt``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> e = Experiment(np.ones(32), np.zeros(32), dt=0.1)
+    >>> e.n_samples, e.n_experiments
+    (32, 1)
+    """
+
+    __slots__ = ("u", "y", "dt", "_t")
+
+    def __init__(self, u: object, y: object, dt: float, t: object | None = None) -> None:
+        u_arr = _finite_array("u", u)
+        y_arr = _finite_array("y", y)
+        if u_arr.shape != y_arr.shape:
+            raise ValueError(f"u and y must have the same shape, got u {u_arr.shape} and "
+                             f"y {y_arr.shape}")
+        if isinstance(dt, bool) or not np.isscalar(dt) or not np.isfinite(dt) or not dt > 0:
+            raise ValueError(f"dt (sample period, s) must be a finite number > 0, got {dt!r}")
+        t_arr = None
+        if t is not None:
+            t_arr = np.asarray(t, dtype=float)
+            if t_arr.shape not in (u_arr.shape, u_arr.shape[-1:]):
+                raise ValueError(f"t must have {u_arr.shape[-1]} samples like u and y, got "
+                                 f"shape {t_arr.shape}")
+            if not np.isfinite(t_arr).all():
+                raise ValueError("t contains NaN or inf")
+        u_arr.setflags(write=False)
+        y_arr.setflags(write=False)
+        object.__setattr__(self, "u", u_arr)
+        object.__setattr__(self, "y", y_arr)
+        object.__setattr__(self, "dt", float(dt))
+        object.__setattr__(self, "_t", t_arr)
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise AttributeError("Experiment is immutable")
+
+    def __repr__(self) -> str:
+        return (f"Experiment(n_experiments={self.n_experiments}, n_samples={self.n_samples}, "
+                f"dt={self.dt!r})")
+
+    @property
+    def t(self) -> np.ndarray:
+        """Sample times in seconds."""
+        if self._t is not None:
+            return self._t
+        return self.dt * np.arange(self.n_samples)
+
+    @property
+    def is_batch(self) -> bool:
+        """True when ``u`` and ``y`` are 2-D (experiments × samples)."""
+        return self.u.ndim == 2
+
+    @property
+    def n_samples(self) -> int:
+        """Samples per experiment."""
+        return self.u.shape[-1]
+
+    @property
+    def n_experiments(self) -> int:
+        """Number of records held (1 for 1-D data)."""
+        return self.u.shape[0] if self.is_batch else 1
+
+    def __len__(self) -> int:
+        return self.n_experiments
+
+    def __iter__(self) -> Iterator[Experiment]:
+        """Yield each record as a 1-D :class:`Experiment`."""
+        if not self.is_batch:
+            yield self
+            return
+        t = self._t
+        for i in range(self.n_experiments):
+            ti = None if t is None else (t[i] if t.ndim == 2 else t)
+            yield Experiment(self.u[i], self.y[i], self.dt, ti)
+
+    def __getitem__(self, index: int) -> Experiment:
+        if not self.is_batch:
+            if index in (0, -1):
+                return self
+            raise IndexError(f"experiment index {index} out of range for 1 experiment")
+        return Experiment(self.u[index], self.y[index], self.dt)
+
+
+@dataclass
+class Blocks:
+    """Experiments grouped into equal-length blocks for the estimators.
+
+    ``u[b]`` and ``y[b]`` have shape ``(groups, experiments_b, samples_b)``; every block has
+    the same number of groups. For per-experiment fits ``index[b]`` gives, for each group
+    of block ``b``, its position in the caller's list.
+    """
+
+    u: list[np.ndarray]
+    y: list[np.ndarray]
+    dt: float
+    index: list[np.ndarray]
+
+    @property
+    def n_groups(self) -> int:
+        return self.u[0].shape[0]
+
+
+def as_experiments(experiments: Experiment | Sequence[Experiment]) -> list[Experiment]:
+    """Normalise ``experiments`` to a non-empty list of :class:`Experiment`."""
+    if isinstance(experiments, Experiment):
+        return [experiments]
+    if isinstance(experiments, (str, bytes)) or not isinstance(experiments, Sequence):
+        raise ValueError("experiments must be an Experiment or a list of Experiment, got "
+                         f"{type(experiments).__name__}")
+    items = list(experiments)
+    if not items:
+        raise ValueError("experiments is empty; pass at least one Experiment")
+    for i, e in enumerate(items):
+        if not isinstance(e, Experiment):
+            raise ValueError(f"experiments[{i}] must be an Experiment, got {type(e).__name__}")
+    dt = items[0].dt
+    for i, e in enumerate(items):
+        if not np.isclose(e.dt, dt, rtol=1e-9, atol=0.0):
+            raise ValueError(f"experiments[{i}].dt = {e.dt!r} differs from experiments[0].dt "
+                             f"= {dt!r}; fit experiments of one sample period together")
+    return items
+
+
+def _check_length(n: int, orders: Orders, what: str) -> None:
+    rows = n - orders.first_row
+    if rows < 1:
+        raise ValueError(f"{what} has {n} samples but orders na={orders.na}, nb={orders.nb}, "
+                         f"nk={orders.nk} need more than {orders.first_row} (lags) samples")
+
+
+def pooled_blocks(experiments: Experiment | Sequence[Experiment], orders: Orders) -> Blocks:
+    """One group pooling every experiment; blocks by record length."""
+    items = as_experiments(experiments)
+    by_len: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for i, e in enumerate(items):
+        _check_length(e.n_samples, orders, f"experiments[{i}]")
+        u2 = e.u if e.is_batch else e.u[None, :]
+        y2 = e.y if e.is_batch else e.y[None, :]
+        by_len.setdefault(e.n_samples, []).append((u2, y2))
+    total_rows = sum((n - orders.first_row) * sum(len(p[0]) for p in parts)
+                     for n, parts in by_len.items())
+    if total_rows < orders.n_params:
+        raise ValueError(f"{total_rows} regression rows for {orders.n_params} parameters: "
+                         "record more samples or lower na/nb")
+    us, ys = [], []
+    for _n, parts in sorted(by_len.items()):
+        us.append(np.concatenate([p[0] for p in parts])[None])
+        ys.append(np.concatenate([p[1] for p in parts])[None])
+    return Blocks(us, ys, items[0].dt, [np.zeros(1, dtype=int)] * len(us))
+
+
+def each_blocks(experiments: Experiment | Sequence[Experiment], orders: Orders) -> Blocks:
+    """One group per experiment (record); blocks by record length.
+
+    The blocks here are separate batches (each block has its own number of groups), so
+    callers iterate over them one at a time.
+    """
+    items = as_experiments(experiments)
+    by_len: dict[int, list[tuple[int, np.ndarray, np.ndarray]]] = {}
+    position = 0
+    for i, e in enumerate(items):
+        _check_length(e.n_samples, orders, f"experiments[{i}]")
+        if e.n_samples - orders.first_row < orders.n_params:
+            raise ValueError(f"experiments[{i}] gives {e.n_samples - orders.first_row} "
+                             f"regression rows for {orders.n_params} parameters: record more "
+                             "samples or lower na/nb")
+        u2 = e.u if e.is_batch else e.u[None, :]
+        y2 = e.y if e.is_batch else e.y[None, :]
+        by_len.setdefault(e.n_samples, []).append((position, u2, y2))
+        position += len(u2)
+    us, ys, idx = [], [], []
+    for _n, parts in sorted(by_len.items()):
+        if len(parts) == 1:
+            us.append(parts[0][1][:, None, :])
+            ys.append(parts[0][2][:, None, :])
+        else:
+            us.append(np.concatenate([p[1] for p in parts])[:, None, :])
+            ys.append(np.concatenate([p[2] for p in parts])[:, None, :])
+        idx.append(np.concatenate([p[0] + np.arange(len(p[1])) for p in parts]))
+    return Blocks(us, ys, items[0].dt, idx)
