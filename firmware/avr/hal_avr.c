@@ -1,0 +1,216 @@
+/* core/hal.h for the ATmega328P at 16 MHz. */
+#include "hal_avr.h"
+
+#include <avr/interrupt.h>
+#include <avr/io.h>
+#include <avr/sleep.h>
+#include <avr/wdt.h>
+
+#include "../core/device.h"
+#include "../core/hal.h"
+
+#ifndef BAUD
+#define BAUD 1000000UL
+#endif
+#ifndef PWM_PRESCALER
+#define PWM_PRESCALER 1 /* 1: 62.5 kHz (TB6612FNG); 8: 7.8 kHz (L298N) */
+#endif
+
+#if PWM_PRESCALER == 1
+#define PWM_CS _BV(CS00)
+#elif PWM_PRESCALER == 8
+#define PWM_CS _BV(CS01)
+#elif PWM_PRESCALER == 64
+#define PWM_CS (_BV(CS01) | _BV(CS00))
+#else
+#error "PWM_PRESCALER must be 1, 8 or 64"
+#endif
+
+/* double-speed UART: UBRR = F_CPU / (8 BAUD) - 1, rounded (1 Mbaud: 1; 115200: 16) */
+#define UBRR_VALUE ((F_CPU + 4UL * BAUD) / (8UL * BAUD) - 1UL)
+
+#define PWM_BIT _BV(PD6)
+#define DIR1_BIT _BV(PD7)
+#define DIR2_BIT _BV(PB0)
+#define ENC_MASK (_BV(PD2) | _BV(PD3))
+
+#define RX_RING_SIZE 64u
+
+static volatile int16_t encoder_count;
+static uint8_t encoder_state;
+static volatile uint8_t rx_buf[RX_RING_SIZE];
+static volatile uint8_t rx_head;
+static uint8_t rx_tail;
+volatile uint16_t hal_rx_overflows;
+
+/* x4 quadrature: index (previous << 2 | current), state = A | B << 1 */
+static const int8_t quadrature_step[16] = {
+    0, +1, -1, 0,
+    -1, 0, 0, +1,
+    +1, 0, 0, -1,
+    0, -1, +1, 0,
+};
+
+void hal_init(void)
+{
+    /* output zero before anything else: PWM pin and direction pins low */
+    PORTD &= (uint8_t)~(PWM_BIT | DIR1_BIT);
+    PORTB &= (uint8_t)~DIR2_BIT;
+    DDRD |= PWM_BIT | DIR1_BIT;
+    DDRB |= DIR2_BIT;
+
+    /* Timer0 fast PWM (mode 3, TOP 0xFF); OC0A connected only while 0 < |duty| < 256 */
+    TCCR0A = _BV(WGM01) | _BV(WGM00);
+    TCCR0B = PWM_CS;
+    OCR0A = 0;
+
+    /* encoder: inputs with pull-ups, INT0/INT1 on any change */
+    DDRD &= (uint8_t)~ENC_MASK;
+    PORTD |= ENC_MASK;
+    encoder_state = (uint8_t)((PIND & ENC_MASK) >> PD2);
+    EICRA = _BV(ISC00) | _BV(ISC10);
+    EIFR = _BV(INTF0) | _BV(INTF1);
+    EIMSK = _BV(INT0) | _BV(INT1);
+
+    /* UART0: U2X before UBRR, 8N1, receive interrupt; transmit interrupt on demand */
+    UCSR0A = _BV(U2X0);
+    UBRR0H = (uint8_t)(UBRR_VALUE >> 8);
+    UBRR0L = (uint8_t)UBRR_VALUE;
+    UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
+    UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
+
+    set_sleep_mode(SLEEP_MODE_IDLE);
+}
+
+void hal_pwm_set(int16_t duty)
+{
+    uint16_t magnitude = (uint16_t)(duty < 0 ? -duty : duty);
+    if (duty > 0) {
+        PORTB &= (uint8_t)~DIR2_BIT;
+        PORTD |= DIR1_BIT;
+    } else if (duty < 0) {
+        PORTD &= (uint8_t)~DIR1_BIT;
+        PORTB |= DIR2_BIT;
+    } else {
+        PORTD &= (uint8_t)~DIR1_BIT;
+        PORTB &= (uint8_t)~DIR2_BIT;
+    }
+    if (magnitude == 0) {
+        TCCR0A = _BV(WGM01) | _BV(WGM00);
+        PORTD &= (uint8_t)~PWM_BIT;
+    } else if (magnitude >= DEVICE_PWM_MAX) {
+        TCCR0A = _BV(WGM01) | _BV(WGM00);
+        PORTD |= PWM_BIT;
+    } else {
+        /* fast PWM, non-inverting: high for OCR0A + 1 of 256 timer counts */
+        OCR0A = (uint8_t)(magnitude - 1u);
+        TCCR0A = _BV(COM0A1) | _BV(WGM01) | _BV(WGM00);
+    }
+}
+
+int16_t hal_encoder_count(void)
+{
+    uint8_t s = hal_irq_save();
+    int16_t count = encoder_count;
+    hal_irq_restore(s);
+    return count;
+}
+
+void hal_sample_timer_start(uint16_t period_us)
+{
+    /* Timer1 CTC (mode 4), prescaler 8: 2 counts per microsecond */
+    TCCR1B = 0;
+    TCCR1A = 0;
+    TCNT1 = 0;
+    OCR1A = (uint16_t)(2u * period_us - 1u);
+    TIFR1 = _BV(OCF1A);
+    TIMSK1 = _BV(OCIE1A);
+    TCCR1B = _BV(WGM12) | _BV(CS11);
+}
+
+uint16_t hal_sample_timer_elapsed_us(void)
+{
+    uint32_t counts = TCNT1;
+    if (TIFR1 & _BV(OCF1A)) { /* a tick is pending: count its whole period too */
+        counts = (uint32_t)TCNT1 + OCR1A + 1u;
+    }
+    return (uint16_t)(counts >> 1);
+}
+
+void hal_tx_kick(void)
+{
+    uint8_t s = hal_irq_save();
+    UCSR0B |= _BV(UDRIE0);
+    hal_irq_restore(s);
+}
+
+void hal_tx_wait(void)
+{
+    wdt_reset(); /* the UART interrupt is draining the ring: bounded wait */
+}
+
+uint8_t hal_irq_save(void)
+{
+    uint8_t sreg = SREG;
+    cli();
+    return sreg;
+}
+
+void hal_irq_restore(uint8_t state)
+{
+    SREG = state;
+}
+
+int16_t hal_rx_byte(void)
+{
+    uint8_t tail = rx_tail;
+    if (tail == rx_head) {
+        return -1;
+    }
+    uint8_t byte = rx_buf[tail];
+    rx_tail = (uint8_t)((tail + 1u) & (RX_RING_SIZE - 1u));
+    return byte;
+}
+
+bool hal_rx_empty(void)
+{
+    return rx_tail == rx_head;
+}
+
+ISR(TIMER1_COMPA_vect)
+{
+    dev_tick(encoder_count);
+}
+
+ISR(INT0_vect)
+{
+    uint8_t state = (uint8_t)((PIND & ENC_MASK) >> PD2);
+    encoder_count += quadrature_step[(uint8_t)(encoder_state << 2) | state];
+    encoder_state = state;
+}
+
+ISR(INT1_vect, ISR_ALIASOF(INT0_vect));
+
+ISR(USART_RX_vect)
+{
+    uint8_t byte = UDR0;
+    uint8_t head = rx_head;
+    uint8_t next = (uint8_t)((head + 1u) & (RX_RING_SIZE - 1u));
+    if (next == rx_tail) {
+        hal_rx_overflows++; /* the frame then fails its CRC and is answered with NACK */
+        return;
+    }
+    rx_buf[head] = byte;
+    rx_head = next;
+}
+
+ISR(USART_UDRE_vect)
+{
+    uint8_t tail = dev_tx.tail;
+    if (tail != dev_tx.head) {
+        UDR0 = dev_tx.data[tail];
+        dev_tx.tail = (uint8_t)(tail + 1u);
+    } else {
+        UCSR0B &= (uint8_t)~_BV(UDRIE0);
+    }
+}

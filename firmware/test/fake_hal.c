@@ -1,0 +1,55 @@
+#include "fake_hal.h"
+
+#include <string.h>
+
+#include "../core/device.h"
+#include "../core/hal.h"
+
+int16_t fake_pwm = 0x7FFF; /* anything but 0: dev_init() must zero it */
+int16_t fake_encoder;
+uint16_t fake_timer_period_us;
+uint16_t fake_elapsed_us;
+uint8_t fake_wire[FAKE_WIRE_MAX];
+size_t fake_wire_len;
+unsigned fake_tx_waits;
+
+void hal_pwm_set(int16_t duty) { fake_pwm = duty; }
+int16_t hal_encoder_count(void) { return fake_encoder; }
+void hal_sample_timer_start(uint16_t period_us)
+{
+    fake_timer_period_us = period_us;
+    fake_elapsed_us = 0;
+}
+uint16_t hal_sample_timer_elapsed_us(void) { return fake_elapsed_us; }
+void hal_tx_kick(void) {}
+void hal_tx_wait(void)
+{
+    fake_tx_waits++;
+    fake_uart_drain();
+}
+uint8_t hal_irq_save(void) { return 0; }
+void hal_irq_restore(uint8_t state) { (void)state; }
+
+void fake_uart_drain(void)
+{
+    while (dev_tx.tail != dev_tx.head) {
+        if (fake_wire_len < FAKE_WIRE_MAX) {
+            fake_wire[fake_wire_len++] = dev_tx.data[dev_tx.tail];
+        }
+        dev_tx.tail++;
+    }
+}
+
+void fake_tick(void)
+{
+    fake_elapsed_us = 0;
+    dev_tick(fake_encoder);
+}
+
+void fake_reset(void)
+{
+    fake_wire_len = 0;
+    fake_tx_waits = 0;
+    fake_encoder = 0;
+    memset(&dev_counters, 0, sizeof dev_counters);
+}

@@ -1,0 +1,26 @@
+/* Host stand-in for the chip: records what core/ asks of it (test/fake_hal.c). */
+#ifndef MOTORID_FAKE_HAL_H
+#define MOTORID_FAKE_HAL_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#define FAKE_WIRE_MAX 65536u
+
+extern int16_t fake_pwm;               /* last applied duty */
+extern int16_t fake_encoder;           /* encoder count the next tick reads */
+extern uint16_t fake_timer_period_us;  /* last hal_sample_timer_start() */
+extern uint16_t fake_elapsed_us;       /* what hal_sample_timer_elapsed_us() returns */
+extern uint8_t fake_wire[FAKE_WIRE_MAX]; /* bytes the UART sent */
+extern size_t fake_wire_len;
+extern unsigned fake_tx_waits;         /* times core waited for transmit room */
+
+/* The UART sends everything in the transmit ring. */
+void fake_uart_drain(void);
+
+/* One sample-timer interrupt. */
+void fake_tick(void);
+
+void fake_reset(void);
+
+#endif
