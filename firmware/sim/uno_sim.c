@@ -1,0 +1,391 @@
+/* uno-sim: the real motorid firmware ELF on a simulated Arduino Uno, driving a simulated
+ * DC motor with a quadrature encoder, UART0 bridged to a pseudo-terminal.
+ *
+ *   uno-sim --elf build/motorid-uno.elf --pty-file /tmp/x/pty --log /tmp/x/log \
+ *           --J 2e-5 --b 1e-5 --R 2 --L 2e-3 --K1 0.05 --K2 0.05 --supply 12 --cpr 1200
+ *
+ * The pty path is printed on stdout ("pty /dev/pts/N") and written to --pty-file once the
+ * device is ready; hand it to the host (`motorid run --port ...`). Physics: the bridge
+ * output is supply x direction x (PWM pin high) cycle by cycle, averaged over each sub-step
+ * (--step-us, default 4 us), and the motor of motorid.motor is advanced with its exact
+ * zero-order hold over that sub-step; the encoder pins follow floor(theta * cpr / 2 pi).
+ * Simulated time is paced to the wall clock.
+ *
+ * The log (--log) gets one line per change of the applied duty, measured over windows of
+ * 16384 cycles (1.024 ms):
+ *   duty <sim_us> <wall_monotonic_ns> <sim_us_of_last_received_byte> <duty_of_256>
+ * and on exit (SIGTERM, SIGINT or --duration):
+ *   isr <count> <min_cycles> <max_cycles> <mean_cycles>   (Timer1 compare A, entry to reti)
+ *   cpu <busy_fraction>  time <sim_s> <wall_s>  uart <rx_bytes> <tx_bytes>  encoder <counts>
+ */
+#define _GNU_SOURCE
+#include <getopt.h>
+#include <math.h>
+#include <signal.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <avr_ioport.h>
+#include <avr_uart.h>
+#include <parts/uart_pty.h>
+#include <sim_avr.h>
+#include <sim_elf.h>
+#include <sim_interrupts.h>
+
+#include "motor_plant.h"
+
+#define FREQUENCY 16000000u
+#define TIMER1_COMPA_VECTOR 11 /* ATmega328P */
+#define DUTY_WINDOW_CYCLES 16384u
+
+typedef struct {
+    avr_t *avr;
+    uart_pty_t uart;
+    motor_plant_t plant;
+    double supply;
+    double counts_per_rad;
+    avr_cycle_count_t step_cycles;
+    FILE *log;
+
+    /* bridge inputs */
+    int pwm_level, dir1, dir2;
+    avr_cycle_count_t pwm_since, high_cycles;
+
+    /* encoder outputs */
+    avr_irq_t *enc_a, *enc_b;
+    long long encoder_count;
+
+    /* applied-duty log */
+    double window_signed_high;
+    avr_cycle_count_t window_cycles;
+    long last_duty;
+    int logged_any;
+
+    /* measurements */
+    avr_cycle_count_t isr_start, isr_min, isr_max, isr_total, isr_count;
+    avr_cycle_count_t sleep_cycles, last_rx_cycle, last_step_cycle;
+    unsigned long rx_bytes, tx_bytes;
+    long long wall_start_ns;
+} sim_t;
+
+static sim_t sim;
+static volatile sig_atomic_t stop_requested;
+
+static long long monotonic_ns(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (long long)ts.tv_sec * 1000000000LL + ts.tv_nsec;
+}
+
+static unsigned long long cycles_to_us(avr_cycle_count_t c)
+{
+    return (unsigned long long)(c / (FREQUENCY / 1000000u));
+}
+
+/* Keep simulated time at or behind the wall clock. */
+static void pace(void)
+{
+    long long target = sim.wall_start_ns + (long long)(sim.avr->cycle * (1e9 / FREQUENCY));
+    if (target > monotonic_ns() + 1000000LL) {
+        struct timespec ts = {target / 1000000000LL, target % 1000000000LL};
+        clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL);
+    }
+}
+
+static void on_sleep(avr_t *avr, avr_cycle_count_t how_long)
+{
+    (void)avr;
+    sim.sleep_cycles += how_long;
+    pace();
+}
+
+static void on_pwm_pin(avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq;
+    (void)param;
+    int level = value != 0;
+    if (level == sim.pwm_level) {
+        return;
+    }
+    avr_cycle_count_t now = sim.avr->cycle;
+    if (sim.pwm_level) {
+        sim.high_cycles += now - sim.pwm_since;
+    }
+    sim.pwm_since = now;
+    sim.pwm_level = level;
+}
+
+static void on_dir1(avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq;
+    (void)param;
+    sim.dir1 = value != 0;
+}
+
+static void on_dir2(avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq;
+    (void)param;
+    sim.dir2 = value != 0;
+}
+
+static void on_isr(avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq;
+    (void)param;
+    if (value) {
+        sim.isr_start = sim.avr->cycle;
+        return;
+    }
+    avr_cycle_count_t d = sim.avr->cycle - sim.isr_start;
+    if (sim.isr_count == 0 || d < sim.isr_min) {
+        sim.isr_min = d;
+    }
+    if (d > sim.isr_max) {
+        sim.isr_max = d;
+    }
+    sim.isr_total += d;
+    sim.isr_count++;
+}
+
+static void on_uart_rx(avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq;
+    (void)value;
+    (void)param;
+    sim.last_rx_cycle = sim.avr->cycle;
+    sim.rx_bytes++;
+}
+
+static void on_uart_tx(avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq;
+    (void)value;
+    (void)param;
+    sim.tx_bytes++;
+}
+
+/* quadrature phase of a count: A leads B for positive rotation */
+static void drive_encoder(long long count)
+{
+    static const int a_of_phase[4] = {0, 1, 1, 0};
+    static const int b_of_phase[4] = {0, 0, 1, 1};
+    int phase = (int)(count & 3);
+    avr_raise_irq(sim.enc_a, (uint32_t)a_of_phase[phase]);
+    avr_raise_irq(sim.enc_b, (uint32_t)b_of_phase[phase]);
+}
+
+static void log_duty(avr_cycle_count_t now)
+{
+    long duty = lround(sim.window_signed_high * 256.0 / (double)sim.window_cycles);
+    if (!sim.logged_any || duty != sim.last_duty) {
+        fprintf(sim.log, "duty %llu %lld %llu %ld\n", cycles_to_us(now), monotonic_ns(),
+                cycles_to_us(sim.last_rx_cycle), duty);
+        sim.last_duty = duty;
+        sim.logged_any = 1;
+    }
+    sim.window_signed_high = 0;
+    sim.window_cycles = 0;
+}
+
+static avr_cycle_count_t on_step(avr_t *avr, avr_cycle_count_t when, void *param)
+{
+    (void)param;
+    avr_cycle_count_t now = avr->cycle;
+    sim.last_step_cycle = now;
+    if (sim.pwm_level) {
+        sim.high_cycles += now - sim.pwm_since;
+        sim.pwm_since = now;
+    }
+    double high = (double)sim.high_cycles / (double)sim.step_cycles;
+    sim.high_cycles = 0;
+    if (high > 1.0) {
+        high = 1.0;
+    }
+    int direction = (sim.dir1 && !sim.dir2) ? 1 : ((sim.dir2 && !sim.dir1) ? -1 : 0);
+    motor_plant_step(&sim.plant, sim.supply * direction * high);
+
+    /* one encoder transition per sub-step at most, as a real encoder's edges are spaced */
+    long long target = (long long)floor(sim.plant.x[2] * sim.counts_per_rad);
+    if (target != sim.encoder_count) {
+        sim.encoder_count += target > sim.encoder_count ? 1 : -1;
+        drive_encoder(sim.encoder_count);
+    }
+
+    sim.window_signed_high += direction * high * (double)sim.step_cycles;
+    sim.window_cycles += sim.step_cycles;
+    if (sim.window_cycles >= DUTY_WINDOW_CYCLES) {
+        log_duty(now);
+    }
+    return when + sim.step_cycles;
+}
+
+static void on_signal(int sig)
+{
+    (void)sig;
+    stop_requested = 1;
+}
+
+static void finish(void)
+{
+    double sim_s = (double)sim.avr->cycle / FREQUENCY;
+    double wall_s = (double)(monotonic_ns() - sim.wall_start_ns) / 1e9;
+    double mean = sim.isr_count ? (double)sim.isr_total / (double)sim.isr_count : 0.0;
+    fprintf(sim.log, "isr %llu %llu %llu %.1f\n", (unsigned long long)sim.isr_count,
+            (unsigned long long)sim.isr_min, (unsigned long long)sim.isr_max, mean);
+    fprintf(sim.log, "cpu %.4f\n",
+            sim.avr->cycle ? 1.0 - (double)sim.sleep_cycles / (double)sim.avr->cycle : 0.0);
+    fprintf(sim.log, "time %.6f %.6f\n", sim_s, wall_s);
+    fprintf(sim.log, "uart %lu %lu\n", sim.rx_bytes, sim.tx_bytes);
+    fprintf(sim.log, "encoder %lld\n", sim.encoder_count);
+    fflush(sim.log);
+    fflush(stdout);
+    /* uart_pty_stop() hangs in simavr 1.6: leave its thread to the exit */
+    _exit(0);
+}
+
+static void usage(const char *prog)
+{
+    fprintf(stderr,
+            "usage: %s --elf FILE [--pty-file FILE] [--log FILE] [--J kg*m^2] [--b N*m*s]\n"
+            "       [--R ohm] [--L H] [--K1 V*s] [--K2 N*m/A] [--supply V] [--cpr counts]\n"
+            "       [--step-us us] [--duration s]\n",
+            prog);
+    exit(2);
+}
+
+int main(int argc, char **argv)
+{
+    /* a small geared hobby motor; the paper's motor is far too slow for kHz sampling */
+    motor_params_t p = {.J = 2e-5, .b = 1e-5, .R = 2.0, .L = 2e-3, .K1 = 0.05, .K2 = 0.05};
+    const char *elf = NULL, *pty_file = NULL, *log_path = NULL;
+    double cpr = 1200, step_us = 4, duration = 0;
+    sim.supply = 12.0;
+    static const struct option options[] = {
+        {"elf", required_argument, 0, 'e'}, {"pty-file", required_argument, 0, 'p'},
+        {"log", required_argument, 0, 'l'}, {"J", required_argument, 0, 'J'},
+        {"b", required_argument, 0, 'b'}, {"R", required_argument, 0, 'R'},
+        {"L", required_argument, 0, 'L'}, {"K1", required_argument, 0, '1'},
+        {"K2", required_argument, 0, '2'}, {"supply", required_argument, 0, 's'},
+        {"cpr", required_argument, 0, 'c'}, {"step-us", required_argument, 0, 'h'},
+        {"duration", required_argument, 0, 'd'}, {0, 0, 0, 0},
+    };
+    int opt;
+    while ((opt = getopt_long(argc, argv, "", options, NULL)) != -1) {
+        switch (opt) {
+        case 'e': elf = optarg; break;
+        case 'p': pty_file = optarg; break;
+        case 'l': log_path = optarg; break;
+        case 'J': p.J = atof(optarg); break;
+        case 'b': p.b = atof(optarg); break;
+        case 'R': p.R = atof(optarg); break;
+        case 'L': p.L = atof(optarg); break;
+        case '1': p.K1 = atof(optarg); break;
+        case '2': p.K2 = atof(optarg); break;
+        case 's': sim.supply = atof(optarg); break;
+        case 'c': cpr = atof(optarg); break;
+        case 'h': step_us = atof(optarg); break;
+        case 'd': duration = atof(optarg); break;
+        default: usage(argv[0]);
+        }
+    }
+    if (!elf) {
+        usage(argv[0]);
+    }
+    sim.step_cycles = (avr_cycle_count_t)llround(step_us * FREQUENCY / 1e6);
+    if (sim.step_cycles < 16 || cpr < 1 || sim.supply <= 0
+        || motor_plant_init(&sim.plant, &p, (double)sim.step_cycles / FREQUENCY) != 0) {
+        fprintf(stderr, "uno-sim: need J, R, L, K2 > 0, b, K1 >= 0, supply > 0, cpr >= 1 and "
+                        "--step-us >= 1\n");
+        return 2;
+    }
+    sim.counts_per_rad = cpr / (2.0 * M_PI);
+    sim.log = log_path ? fopen(log_path, "w") : stderr;
+    if (!sim.log) {
+        perror(log_path);
+        return 2;
+    }
+    setvbuf(sim.log, NULL, _IOLBF, 0);
+
+    elf_firmware_t fw;
+    memset(&fw, 0, sizeof fw);
+    if (elf_read_firmware(elf, &fw) != 0) {
+        fprintf(stderr, "uno-sim: cannot read firmware %s (build it with make -C firmware)\n", elf);
+        return 2;
+    }
+    strcpy(fw.mmcu, "atmega328p");
+    fw.frequency = FREQUENCY;
+    avr_t *avr = avr_make_mcu_by_name(fw.mmcu);
+    if (!avr) {
+        fprintf(stderr, "uno-sim: simavr has no atmega328p\n");
+        return 2;
+    }
+    sim.avr = avr;
+    avr_init(avr);
+    avr_load_firmware(avr, &fw);
+    avr->frequency = FREQUENCY;
+    avr->sleep = on_sleep;
+
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 6), on_pwm_pin, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 7), on_dir1, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 0), on_dir2, NULL);
+    sim.enc_a = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 2);
+    sim.enc_b = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 3);
+    drive_encoder(0);
+    avr_irq_register_notify(avr_get_interrupt_irq(avr, TIMER1_COMPA_VECTOR) + AVR_INT_IRQ_RUNNING,
+                            on_isr, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT),
+                            on_uart_rx, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT),
+                            on_uart_tx, NULL);
+
+    uart_pty_init(avr, &sim.uart);
+    uart_pty_connect(&sim.uart, '0');
+
+    signal(SIGTERM, on_signal);
+    signal(SIGINT, on_signal);
+
+    sim.wall_start_ns = monotonic_ns();
+    avr_cycle_timer_register(avr, sim.step_cycles, on_step, NULL);
+
+    printf("pty %s\n", sim.uart.pty.slavename);
+    fflush(stdout);
+    if (pty_file) {
+        char tmp[4096];
+        snprintf(tmp, sizeof tmp, "%s.tmp", pty_file);
+        FILE *f = fopen(tmp, "w");
+        if (!f || fprintf(f, "%s\n", sim.uart.pty.slavename) < 0 || fclose(f) != 0
+            || rename(tmp, pty_file) != 0) {
+            perror(pty_file);
+            return 2;
+        }
+    }
+
+    avr_cycle_count_t end = duration > 0 ? (avr_cycle_count_t)(duration * FREQUENCY) : 0;
+    unsigned long iterations = 0;
+    while (!stop_requested) {
+        int state = avr_run(avr);
+        if (state == cpu_Done || state == cpu_Crashed) {
+            fprintf(sim.log, "cpu stopped state %d\n", state);
+            break;
+        }
+        if ((++iterations & 4095u) == 0) {
+            pace();
+            if (avr->cycle - sim.last_step_cycle > 16 * sim.step_cycles) {
+                /* a watchdog reset clears cycle timers: the motor keeps turning */
+                fprintf(sim.log, "reset %llu\n", cycles_to_us(avr->cycle));
+                sim.last_step_cycle = avr->cycle;
+                avr_cycle_timer_register(avr, sim.step_cycles, on_step, NULL);
+            }
+        }
+        if (end && avr->cycle >= end) {
+            break;
+        }
+    }
+    finish();
+    return 0;
+}
