@@ -5,7 +5,7 @@ The server owns the master side of an ``os.openpty()`` pair and hands out the sl
 through a :class:`~motorid.protocol.frames.StreamDecoder` into the device; the device's
 messages are framed and written back, paced to the device clock (wall clock × ``time_scale``).
 
-Byte-level faults live here (:class:`LinkFaults`): corrupting a byte of every Nth frame,
+Byte-level faults live here (:class:`LinkFaults`): corrupting a byte of every Nth block,
 inserting garbage (ended by a delimiter) before every Nth frame.
 """
 
@@ -22,7 +22,7 @@ import numpy as np
 
 from motorid.emulator.device import EmulatedDevice
 from motorid.protocol.frames import StreamDecoder, encode_message
-from motorid.protocol.messages import Message
+from motorid.protocol.messages import Message, Samples
 
 __all__ = ["LinkFaults", "PtyDeviceServer"]
 
@@ -36,7 +36,8 @@ class LinkFaults:
     Parameters
     ----------
     corrupt_every : int, optional
-        Flip one byte (never into 0x00) in every Nth frame the device sends.
+        Flip one byte (never into 0x00) in every Nth SAMPLES frame the device sends (the
+        block is lost; the other messages pass, so the run goes on).
     garbage_every : int, optional
         Before every Nth frame, send 1..20 random bytes followed by a 0x00 delimiter.
     seed : int
@@ -65,6 +66,8 @@ class PtyDeviceServer:
         Byte-level faults to inject.
     time_scale : float
         Device seconds per wall-clock second (default: ``device.time_scale``).
+    start_time : float
+        Device time (s) when the server starts; its microseconds wrap at 2³² on the wire.
 
     Attributes
     ----------
@@ -73,7 +76,7 @@ class PtyDeviceServer:
     """
 
     def __init__(self, device: EmulatedDevice, faults: LinkFaults | None = None,
-                 time_scale: float | None = None) -> None:
+                 time_scale: float | None = None, start_time: float = 0.0) -> None:
         self.device = device
         self.faults = faults or LinkFaults()
         self.time_scale = float(device.time_scale if time_scale is None else time_scale)
@@ -83,16 +86,20 @@ class PtyDeviceServer:
         self.path = os.ttyname(self._slave)
         self.decoder = StreamDecoder()
         self.frames_sent = 0
+        self.blocks_sent = 0
         self.frames_corrupted = 0
         self.garbage_sent = 0
         self.bytes_dropped = 0
+        self.corrupted: list[str] = []
+        """Message class names of the frames corrupted so far, in order."""
         self._rng = np.random.default_rng(self.faults.seed)
         self._t0 = time.monotonic()
+        self._start_time = float(start_time)
         self._closed = False
 
     def now(self) -> float:
         """Device time in seconds."""
-        return (time.monotonic() - self._t0) * self.time_scale
+        return self._start_time + (time.monotonic() - self._t0) * self.time_scale
 
     def _wall_until(self, device_time: float) -> float:
         return (device_time - self.now()) / self.time_scale
@@ -109,13 +116,17 @@ class PtyDeviceServer:
                 junk = self._rng.integers(1, 256, int(self._rng.integers(1, 21)), dtype=np.uint8)
                 chunks.append(junk.tobytes() + b"\x00")
                 self.garbage_sent += len(junk)
-            if faults.corrupt_every and self.frames_sent % faults.corrupt_every == 0:
+            if isinstance(msg, Samples):
+                self.blocks_sent += 1
+            if (faults.corrupt_every and isinstance(msg, Samples)
+                    and self.blocks_sent % faults.corrupt_every == 0):
                 buf = bytearray(frame)
                 i = len(buf) // 2
                 flipped = buf[i] ^ 0x5A
                 buf[i] = flipped if flipped else buf[i] ^ 0xA5
                 frame = bytes(buf)
                 self.frames_corrupted += 1
+                self.corrupted.append(type(msg).__name__)
             chunks.append(frame)
         data = memoryview(b"".join(chunks))
         while data:

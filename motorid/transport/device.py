@@ -151,7 +151,7 @@ def build_run(request: ExperimentRequest, info: DeviceInfo) -> Run:
         limit_duty=limit,
         host_timeout_ms=HOST_TIMEOUT_MS,
     )
-    if exc.delay > _U16 or exc.delay < 0:
+    if isinstance(exc, (Step, PRBS)) and not 0 <= exc.delay <= _U16:
         raise UnsupportedRequest(f"excitation delay {exc.delay} is outside 0..65535 samples")
     if isinstance(exc, Step):
         level = int(volts_to_duty(exc.amplitude, supply, pwm_max))
