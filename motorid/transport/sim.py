@@ -116,6 +116,11 @@ class SimTransport(Transport):
         limit = request.voltage_limit
         u_req = np.clip(request.excitation.generate(n, dt), -limit, limit)
         u = rig.applied_voltage(u_req)
+        if self.rig_options.pwm_max:
+            # like a device, clamp the duty to the largest step inside the limit
+            step = self.rig_options.supply_voltage / self.rig_options.pwm_max
+            limit_duty = np.floor(limit / step + 1e-9)
+            u = np.clip(u, -limit_duty * step, limit_duty * step)
         # the motor runs down between experiments (the first one starts from rest)
         if self._ran_before:
             rest = self.rest_seconds
