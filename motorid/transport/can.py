@@ -152,14 +152,15 @@ class CanTransport(DeviceProtocolTransport):
         try:
             config = dict(can.util.load_config(config=dict(self._requested)))
         except (can.CanInterfaceNotImplementedError, ValueError) as exc:
-            raise DeviceNotFound(f"python-can configuration is not usable: {exc}") from None
+            if "None" in str(exc):  # python-can found no interface anywhere
+                raise DeviceNotFound(
+                    "no CAN interface given: pass --can INTERFACE:CHANNEL (for example "
+                    "socketcan:can0 or slcan:/dev/ttyACM0) or set interface and channel in "
+                    "python-can's configuration (~/.canrc or CAN_INTERFACE / CAN_CHANNEL)"
+                ) from None
+            raise DeviceNotFound(f"python-can configuration is not usable: {exc}; fix "
+                                 "~/.canrc or the CAN_* environment variables") from None
         interface, channel = config.get("interface"), config.get("channel")
-        if not interface:
-            raise DeviceNotFound(
-                "no CAN interface given: pass --can INTERFACE:CHANNEL (for example "
-                "socketcan:can0 or slcan:/dev/ttyACM0) or set interface and channel in "
-                "python-can's configuration (~/.canrc or CAN_INTERFACE / CAN_CHANNEL)"
-            )
         self._bus_config = config
         where = f"{interface}:{channel}"
         # python-can filters in software on the virtual bus, and would drop error frames
@@ -174,17 +175,15 @@ class CanTransport(DeviceProtocolTransport):
                 f"CAN interface {interface} is not usable on this machine ({exc}); install "
                 "its driver or python package, or choose another --can interface"
             ) from None
-        except (can.CanInitializationError, OSError) as exc:
-            raise DeviceNotFound(
-                f"cannot open CAN channel {where}: {_one_line(exc)}; check that the adapter "
-                "is plugged in, the channel name, and (socketcan) that the interface is up"
-            ) from None
-        except (ValueError, TypeError) as exc:
-            raise DeviceNotFound(
-                f"cannot open CAN channel {where}: {_one_line(exc)}"
-            ) from None
-        except can.CanError as exc:
-            raise DeviceNotFound(f"cannot open CAN channel {where}: {_one_line(exc)}") from None
+        except Exception as exc:  # python-can backends raise many kinds; name it in one line
+            text = _one_line(exc)
+            if "librar" in text.lower() or isinstance(exc, (NameError, ImportError)):
+                hint = "install the adapter's driver library, or choose another --can interface"
+            else:
+                hint = ("check that the adapter is plugged in, the channel name, and "
+                        "(socketcan) that the interface is up: ip link set can0 up type can "
+                        "bitrate 1000000")
+            raise DeviceNotFound(f"cannot open CAN channel {where}: {text}; {hint}") from None
         self._last_seen = None
         self._last_call_end = time.monotonic()
 
