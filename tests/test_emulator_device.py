@@ -125,7 +125,7 @@ def test_blocks_carry_sequence_index_and_device_time():
     assert [b.t0_us for b in blocks] == [2_501_000 + 10_000 * i for i in range(10)]
     done = out[-1]
     assert done == Done(1, 95, 10, 0, 0, DoneReason.COMPLETE)
-    assert t_end == pytest.approx(2.5 + 95e-3)
+    assert t_end == pytest.approx(2.5 + 96e-3)  # output zeroed and DONE at instant 95
 
 
 def test_timestamps_wrap_at_32_bits():

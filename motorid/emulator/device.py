@@ -13,7 +13,8 @@ feeds it host messages and device time, and sends what it returns:
 Measurement model: the encoder count is ``floor(θ · encoder_cpr / 2π)``; at each sample
 instant the device reads the count, applies the new duty (clamped to ``±limit_duty``) and
 records ``(duty, count[k] − count[k−1])``. The motor voltage is
-``duty · supply / pwm_max`` and is held until the next instant.
+``duty · supply / pwm_max`` and is held until the next instant; the last duty is held for
+one period, then the output goes to zero and DONE is sent (as the firmware does).
 
 Faults for tests (:class:`DeviceFaults`): a lost block, a stall, a device that vanishes in
 the middle of an experiment, a wrong protocol version. Byte-level faults (corrupt bytes,
@@ -149,9 +150,12 @@ class _Experiment:
     def due_us(self, k_last: int) -> int:
         return self.t_first_us + k_last * self.run.sample_period_us
 
-    def next_block_due_us(self) -> int:
-        n = min(self.run.block_size, self.run.n_samples - self.next_k)
-        return self.due_us(self.next_k + n - 1)
+    def next_event_us(self) -> int:
+        """When the next block is complete, or (all sent) when the output zeroes and DONE goes."""
+        left = self.run.n_samples - self.next_k
+        if left <= 0:
+            return self.due_us(self.run.n_samples)
+        return self.due_us(self.next_k + min(self.run.block_size, left) - 1)
 
 
 class EmulatedDevice:
@@ -302,16 +306,17 @@ class EmulatedDevice:
         now_us = self._us(now)
         expiry = self._last_host_us + exp.host_timeout_us
         while self._exp is not None and not exp.stalled:
-            due = exp.next_block_due_us()
+            due = exp.next_event_us()
             if due > now_us or due > expiry:
+                break
+            if exp.next_k >= exp.run.n_samples:
+                out.append(self._finish(DoneReason.COMPLETE, due))
                 break
             block = self._next_block(exp)
             if self.disconnected:
                 return out
             if block is not None:
                 out.append(block)
-            if exp.next_k >= exp.run.n_samples:
-                out.append(self._finish(DoneReason.COMPLETE, due))
         if self._exp is not None and expiry <= now_us:
             out.append(Fault(FaultCode.HOST_TIMEOUT, expiry % _U32))
             out.append(self._finish(DoneReason.FAULT, expiry))
@@ -324,7 +329,7 @@ class EmulatedDevice:
         if exp is None or self.disconnected:
             return None
         expiry = self._last_host_us + exp.host_timeout_us
-        t = expiry if exp.stalled else min(exp.next_block_due_us(), expiry)
+        t = expiry if exp.stalled else min(exp.next_event_us(), expiry)
         return t * 1e-6
 
     # -- internals -----------------------------------------------------------------------
@@ -387,11 +392,6 @@ class EmulatedDevice:
             return None
         duty = exp.duty[k0:k0 + n]
         volts = duty * (self.supply_mv / 1000.0 / self.pwm_max)
-        last = k0 + n == run.n_samples
-        if last:
-            # DONE follows the last sample instant at once and zeroes the output
-            volts = volts.copy()
-            volts[-1] = 0.0
         theta, self._x = exp.propagator.advance(self._x, volts)
         self._x_us = exp.due_us(k0 + n)
         counts = np.floor(theta * (self.encoder_cpr / (2.0 * np.pi))).astype(np.int64)
