@@ -187,7 +187,7 @@ def test_bad_frames_from_the_bus_are_ignored_and_counted(channel):
 def test_bus_off_is_one_clear_line(channel):
     with _node(channel, 8), CanTransport(f"virtual:{channel}", node=8) as tr, \
             can.Bus(interface="virtual", channel=channel) as controller:
-        with pytest.raises(LinkLost, match="bus-off on CAN node 8") as err:
+        with pytest.raises(LinkLost, match="CAN node 8 .* went bus-off") as err:
             for _ in tr.run(_request(0, 200)):
                 controller.send(can.Message(arbitration_id=0x040, is_error_frame=True,
                                             data=bytes(8)))

@@ -53,8 +53,9 @@ _ERR_BUSOFF = 0x040
 def parse_channel(spec: str | None) -> dict[str, Any]:
     """``"INTERFACE:CHANNEL"`` → ``{"interface": ..., "channel": ...}`` for python-can.
 
-    ``"virtual"`` alone names only the interface (the channel then comes from python-can's
-    configuration); ``None`` or ``""`` leaves both to it.
+    A bare word is the interface when python-can knows it by that name (``"virtual"``),
+    otherwise the channel (``"can0"``); the other part then comes from python-can's
+    configuration. ``None`` or ``""`` leaves both to it.
 
     Raises
     ------
@@ -64,13 +65,15 @@ def parse_channel(spec: str | None) -> dict[str, Any]:
     if not spec:
         return {}
     interface, sep, channel = spec.partition(":")
+    if not sep:
+        return {"interface": spec} if spec in can.VALID_INTERFACES else {"channel": spec}
     if interface not in can.VALID_INTERFACES:
         raise ValueError(
             f"unknown CAN interface {interface!r} in {spec!r}; use INTERFACE:CHANNEL with "
             f"one of python-can's interfaces: {', '.join(sorted(can.VALID_INTERFACES))}"
         )
     out: dict[str, Any] = {"interface": interface}
-    if sep and channel:
+    if channel:
         out["channel"] = channel
     return out
 
@@ -154,7 +157,8 @@ class CanTransport(DeviceProtocolTransport):
         except (can.CanInterfaceNotImplementedError, ValueError) as exc:
             if "None" in str(exc):  # python-can found no interface anywhere
                 raise DeviceNotFound(
-                    "no CAN interface given: pass --can INTERFACE:CHANNEL (for example "
+                    f"no CAN interface given{_for_channel(self._requested)}: pass --can "
+                    "INTERFACE:CHANNEL (for example "
                     "socketcan:can0 or slcan:/dev/ttyACM0) or set interface and channel in "
                     "python-can's configuration (~/.canrc or CAN_INTERFACE / CAN_CHANNEL)"
                 ) from None
@@ -211,8 +215,8 @@ class CanTransport(DeviceProtocolTransport):
                 bus.send(message, timeout=0.2)
             except can.CanError as exc:
                 raise LinkLost(
-                    f"CAN bus error on {self._link_name()} while sending "
-                    f"{type(msg).__name__.upper()}: {_one_line(exc)}; check the adapter, the "
+                    f"{self._link_name()}: CAN bus error while sending "
+                    f"{type(msg).__name__.upper()} ({_one_line(exc)}); check the adapter, the "
                     "cabling, the termination and that a node acknowledges frames"
                 ) from None
 
@@ -256,11 +260,11 @@ class CanTransport(DeviceProtocolTransport):
         try:
             msg = bus.recv(timeout=timeout)
         except can.CanError as exc:
-            raise LinkLost(f"CAN bus error on {self._link_name()}: {_one_line(exc)}; check "
-                           "the adapter and its cable") from None
+            raise LinkLost(f"{self._link_name()}: CAN bus error ({_one_line(exc)}); check "
+                           "the adapter, its cable and the bus wiring") from None
         except (OSError, ValueError) as exc:  # a serial adapter unplugged mid-read
-            raise LinkLost(f"CAN adapter of {self._link_name()} is gone: "
-                           f"{_one_line(exc)}") from None
+            raise LinkLost(f"{self._link_name()}: the CAN adapter is gone "
+                           f"({_one_line(exc)}); check its cable") from None
         if msg is None:
             return None
         if msg.is_error_frame:
@@ -284,15 +288,19 @@ class CanTransport(DeviceProtocolTransport):
         self._last_error = _describe_error_frame(msg)
         if msg.arbitration_id & _ERR_BUSOFF:
             raise LinkLost(
-                f"CAN controller went bus-off on {self._link_name()} after too many errors: "
+                f"{self._link_name()}: the CAN controller went bus-off after too many errors; "
                 "check that every node uses the same bitrate, the termination (120 Ω at both "
                 "ends) and the wiring, then restart the interface"
             )
         if self._error_run >= _ERROR_FRAME_LIMIT:
             raise LinkLost(
-                f"CAN bus errors on {self._link_name()}: {self._error_run} error frames in a "
-                f"row ({self._last_error}); check the bitrate, the termination and the wiring"
+                f"{self._link_name()}: {self._error_run} CAN error frames in a row "
+                f"({self._last_error}); check the bitrate, the termination and the wiring"
             )
+
+
+def _for_channel(config: dict[str, Any]) -> str:
+    return f" for channel {config['channel']}" if config.get("channel") else ""
 
 
 def _one_line(exc: BaseException) -> str:
