@@ -14,9 +14,15 @@
  * The log (--log) gets one line per change of the applied duty, measured over windows of
  * 16384 cycles (1.024 ms):
  *   duty <sim_us> <wall_monotonic_ns> <sim_us_of_last_received_byte> <duty_of_256>
- * and on exit (SIGTERM, SIGINT or --duration):
- *   isr <count> <min_cycles> <max_cycles> <mean_cycles>   (Timer1 compare A, entry to reti)
- *   cpu <busy_fraction>  time <sim_s> <wall_s>  uart <rx_bytes> <tx_bytes>  encoder <counts>
+ * with --trace also "tick <sim_us> <encoder_count>" at every Timer1 interrupt entry and
+ * "rx <sim_us> <byte>" for every byte handed to the UART, and on exit (SIGTERM, SIGINT or
+ * --duration):
+ *   isr sample <count> <min_cycles> <max_cycles> <mean_cycles>  (Timer1 compare A, entry to reti)
+ *   isr encoder <count> <min_cycles> <max_cycles> <mean_cycles> (INT0 and INT1)
+ *   cpu <busy_fraction>
+ *   time <sim_s> <wall_s> <lag_dropped_s>
+ *   uart <rx_bytes> <tx_bytes>
+ *   encoder <counts>
  */
 #define _GNU_SOURCE
 #include <getopt.h>
@@ -39,7 +45,13 @@
 
 #define FREQUENCY 16000000u
 #define TIMER1_COMPA_VECTOR 11 /* ATmega328P */
+#define INT0_VECTOR 1
+#define INT1_VECTOR 2
 #define DUTY_WINDOW_CYCLES 16384u
+
+typedef struct {
+    avr_cycle_count_t start, min, max, total, count;
+} isr_stats_t;
 
 typedef struct {
     avr_t *avr;
@@ -49,6 +61,7 @@ typedef struct {
     double counts_per_rad;
     avr_cycle_count_t step_cycles;
     FILE *log;
+    int trace;
 
     /* bridge inputs */
     int pwm_level, dir1, dir2;
@@ -64,11 +77,17 @@ typedef struct {
     long last_duty;
     int logged_any;
 
+    /* host -> device bytes */
+    avr_irq_t *uart_xon;
+    unsigned steps;
+
     /* measurements */
-    avr_cycle_count_t isr_start, isr_min, isr_max, isr_total, isr_count;
+    isr_stats_t isr_sample, isr_encoder;
     avr_cycle_count_t sleep_cycles, last_rx_cycle, last_step_cycle;
     unsigned long rx_bytes, tx_bytes;
-    long long wall_start_ns;
+    long long wall_start_ns;  /* wall time of cycle 0, moved on by dropped lag */
+    long long wall_origin_ns; /* wall time at start */
+    long long lag_dropped_ns;
 } sim_t;
 
 static sim_t sim;
@@ -86,13 +105,19 @@ static unsigned long long cycles_to_us(avr_cycle_count_t c)
     return (unsigned long long)(c / (FREQUENCY / 1000000u));
 }
 
-/* Keep simulated time at or behind the wall clock. */
+/* Keep simulated time on the wall clock. When the simulation falls behind (the machine is
+ * busy), the lag is dropped rather than caught up: a burst faster than real time would
+ * squeeze device time against the host's wall-clock heartbeats. */
 static void pace(void)
 {
     long long target = sim.wall_start_ns + (long long)(sim.avr->cycle * (1e9 / FREQUENCY));
-    if (target > monotonic_ns() + 1000000LL) {
+    long long now = monotonic_ns();
+    if (target > now + 1000000LL) {
         struct timespec ts = {target / 1000000000LL, target % 1000000000LL};
         clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL);
+    } else if (now - target > 2000000LL) {
+        sim.lag_dropped_ns += now - target;
+        sim.wall_start_ns += now - target;
     }
 }
 
@@ -136,27 +161,39 @@ static void on_dir2(avr_irq_t *irq, uint32_t value, void *param)
 static void on_isr(avr_irq_t *irq, uint32_t value, void *param)
 {
     (void)irq;
-    (void)param;
+    isr_stats_t *st = param;
     if (value) {
-        sim.isr_start = sim.avr->cycle;
+        st->start = sim.avr->cycle;
+        if (sim.trace && st == &sim.isr_sample) {
+            fprintf(sim.log, "tick %llu %lld\n", cycles_to_us(sim.avr->cycle), sim.encoder_count);
+        }
         return;
     }
-    avr_cycle_count_t d = sim.avr->cycle - sim.isr_start;
-    if (sim.isr_count == 0 || d < sim.isr_min) {
-        sim.isr_min = d;
+    avr_cycle_count_t d = sim.avr->cycle - st->start;
+    if (st->count == 0 || d < st->min) {
+        st->min = d;
     }
-    if (d > sim.isr_max) {
-        sim.isr_max = d;
+    if (d > st->max) {
+        st->max = d;
     }
-    sim.isr_total += d;
-    sim.isr_count++;
+    st->total += d;
+    st->count++;
+}
+
+static void print_isr(const char *name, const isr_stats_t *st)
+{
+    fprintf(sim.log, "isr %s %llu %llu %llu %.1f\n", name, (unsigned long long)st->count,
+            (unsigned long long)st->min, (unsigned long long)st->max,
+            st->count ? (double)st->total / (double)st->count : 0.0);
 }
 
 static void on_uart_rx(avr_irq_t *irq, uint32_t value, void *param)
 {
     (void)irq;
-    (void)value;
     (void)param;
+    if (sim.trace) {
+        fprintf(sim.log, "rx %llu %02x\n", cycles_to_us(sim.avr->cycle), value);
+    }
     sim.last_rx_cycle = sim.avr->cycle;
     sim.rx_bytes++;
 }
@@ -175,6 +212,12 @@ static void drive_encoder(long long count)
     static const int a_of_phase[4] = {0, 1, 1, 0};
     static const int b_of_phase[4] = {0, 0, 1, 1};
     int phase = (int)(count & 3);
+    /* simavr 1.6 re-drives a pulled-up input pin to 1 on every PORTD write unless the pin's
+     * "external" level is set: keep that level equal to the encoder's output */
+    avr_ioport_external_t ext = {.name = 'D', .mask = (1u << 2) | (1u << 3),
+                                 .value = (unsigned)((a_of_phase[phase] << 2)
+                                                     | (b_of_phase[phase] << 3))};
+    avr_ioctl(sim.avr, AVR_IOCTL_IOPORT_SET_EXTERNAL('D'), &ext);
     avr_raise_irq(sim.enc_a, (uint32_t)a_of_phase[phase]);
     avr_raise_irq(sim.enc_b, (uint32_t)b_of_phase[phase]);
 }
@@ -216,6 +259,15 @@ static avr_cycle_count_t on_step(avr_t *avr, avr_cycle_count_t when, void *param
         drive_encoder(sim.encoder_count);
     }
 
+    /* simavr 1.6 tells uart_pty that the UART has room only when the firmware reads UCSR0A
+     * with nothing received; an interrupt-driven firmware never does, and reception stalls
+     * after the UART's input FIFO filled once. Say so here, from the simulation thread, and
+     * close the gate again so the pty thread does not feed the UART concurrently. */
+    if ((++sim.steps & 15u) == 0) {
+        avr_raise_irq(sim.uart_xon, 1);
+        sim.uart.xon = 0;
+    }
+
     sim.window_signed_high += direction * high * (double)sim.step_cycles;
     sim.window_cycles += sim.step_cycles;
     if (sim.window_cycles >= DUTY_WINDOW_CYCLES) {
@@ -233,13 +285,12 @@ static void on_signal(int sig)
 static void finish(void)
 {
     double sim_s = (double)sim.avr->cycle / FREQUENCY;
-    double wall_s = (double)(monotonic_ns() - sim.wall_start_ns) / 1e9;
-    double mean = sim.isr_count ? (double)sim.isr_total / (double)sim.isr_count : 0.0;
-    fprintf(sim.log, "isr %llu %llu %llu %.1f\n", (unsigned long long)sim.isr_count,
-            (unsigned long long)sim.isr_min, (unsigned long long)sim.isr_max, mean);
+    double wall_s = (double)(monotonic_ns() - sim.wall_origin_ns) / 1e9;
+    print_isr("sample", &sim.isr_sample);
+    print_isr("encoder", &sim.isr_encoder);
     fprintf(sim.log, "cpu %.4f\n",
             sim.avr->cycle ? 1.0 - (double)sim.sleep_cycles / (double)sim.avr->cycle : 0.0);
-    fprintf(sim.log, "time %.6f %.6f\n", sim_s, wall_s);
+    fprintf(sim.log, "time %.6f %.6f %.6f\n", sim_s, wall_s, (double)sim.lag_dropped_ns / 1e9);
     fprintf(sim.log, "uart %lu %lu\n", sim.rx_bytes, sim.tx_bytes);
     fprintf(sim.log, "encoder %lld\n", sim.encoder_count);
     fflush(sim.log);
@@ -253,7 +304,7 @@ static void usage(const char *prog)
     fprintf(stderr,
             "usage: %s --elf FILE [--pty-file FILE] [--log FILE] [--J kg*m^2] [--b N*m*s]\n"
             "       [--R ohm] [--L H] [--K1 V*s] [--K2 N*m/A] [--supply V] [--cpr counts]\n"
-            "       [--step-us us] [--duration s]\n",
+            "       [--step-us us] [--duration s] [--trace]\n",
             prog);
     exit(2);
 }
@@ -272,7 +323,8 @@ int main(int argc, char **argv)
         {"L", required_argument, 0, 'L'}, {"K1", required_argument, 0, '1'},
         {"K2", required_argument, 0, '2'}, {"supply", required_argument, 0, 's'},
         {"cpr", required_argument, 0, 'c'}, {"step-us", required_argument, 0, 'h'},
-        {"duration", required_argument, 0, 'd'}, {0, 0, 0, 0},
+        {"duration", required_argument, 0, 'd'}, {"trace", no_argument, 0, 't'},
+        {0, 0, 0, 0},
     };
     int opt;
     while ((opt = getopt_long(argc, argv, "", options, NULL)) != -1) {
@@ -290,6 +342,7 @@ int main(int argc, char **argv)
         case 'c': cpr = atof(optarg); break;
         case 'h': step_us = atof(optarg); break;
         case 'd': duration = atof(optarg); break;
+        case 't': sim.trace = 1; break;
         default: usage(argv[0]);
         }
     }
@@ -337,7 +390,11 @@ int main(int argc, char **argv)
     sim.enc_b = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 3);
     drive_encoder(0);
     avr_irq_register_notify(avr_get_interrupt_irq(avr, TIMER1_COMPA_VECTOR) + AVR_INT_IRQ_RUNNING,
-                            on_isr, NULL);
+                            on_isr, &sim.isr_sample);
+    avr_irq_register_notify(avr_get_interrupt_irq(avr, INT0_VECTOR) + AVR_INT_IRQ_RUNNING, on_isr,
+                            &sim.isr_encoder);
+    avr_irq_register_notify(avr_get_interrupt_irq(avr, INT1_VECTOR) + AVR_INT_IRQ_RUNNING, on_isr,
+                            &sim.isr_encoder);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT),
                             on_uart_rx, NULL);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT),
@@ -345,11 +402,13 @@ int main(int argc, char **argv)
 
     uart_pty_init(avr, &sim.uart);
     uart_pty_connect(&sim.uart, '0');
+    sim.uart_xon = avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XON);
+    sim.uart.xon = 0;
 
     signal(SIGTERM, on_signal);
     signal(SIGINT, on_signal);
 
-    sim.wall_start_ns = monotonic_ns();
+    sim.wall_start_ns = sim.wall_origin_ns = monotonic_ns();
     avr_cycle_timer_register(avr, sim.step_cycles, on_step, NULL);
 
     printf("pty %s\n", sim.uart.pty.slavename);
