@@ -8,14 +8,15 @@ solves all groups at once; the pooled path solves the stacked rows with ``lstsq`
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from motorid.ident.errors import POOR_EXCITATION_HINT, PoorExcitation
 from motorid.ident.experiment import Blocks, Orders
-from motorid.ident.normal_equations import RANK_TOLERANCE, inverse_spd, solve_spd
-from motorid.ident.regressors import gram_chunk_size, lag_stack
+from motorid.ident.normal_equations import RANK_TOLERANCE, inverse_spd, solve_spd_entry_major
+from motorid.ident.regressors import arx_columns, lag_stack, lagged_products
 
 __all__ = ["LinearFit", "augmented_gram", "least_squares_batch", "least_squares_pooled"]
 
@@ -28,7 +29,7 @@ class LinearFit:
     ok: np.ndarray             # (G,)
     rss: np.ndarray            # (G,) residual sum of squares
     n_rows: np.ndarray         # (G,)
-    covariance: np.ndarray     # (G, p, p)
+    covariance: np.ndarray | Callable[[], np.ndarray]   # (G, p, p), or computed on demand
     reason: np.ndarray         # (G,) object: failure reason or ""
 
     @property
@@ -43,18 +44,21 @@ class LinearFit:
 
 def augmented_gram(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray],
                    orders: Orders) -> tuple[np.ndarray, np.ndarray]:
-    """``Σ [y_k, φ_k][y_k, φ_k]ᵀ`` per group, summed over blocks; and the row counts."""
+    """``Σ [y_k, φ_k][y_k, φ_k]ᵀ`` per group, summed over blocks; and the row counts.
+
+    Returns
+    -------
+    gram : ndarray, shape (p + 1, p + 1, groups)
+        Entry-major, so that each entry is a contiguous vector over the groups.
+    rows : ndarray, shape (groups,)
+    """
     g = blocks_y[0].shape[0]
-    c = orders.n_params + 1
-    out = np.zeros((g, c, c))
+    cols = arx_columns(orders, 0, 1, target=0)
+    out = np.zeros((len(cols), len(cols), g))
     rows = 0
     for y, u in zip(blocks_y, blocks_u, strict=True):
-        e, n = y.shape[1], y.shape[2]
-        rows += e * (n - orders.first_row)
-        step = gram_chunk_size(g, c, e * (n - orders.first_row))
-        for s in range(0, g, step):
-            x = lag_stack(y[s:s + step], u[s:s + step], orders, target=True)
-            out[s:s + step] += x @ np.swapaxes(x, 1, 2)
+        rows += y.shape[1] * (y.shape[2] - orders.first_row)
+        lagged_products([y, u], cols, cols, orders.first_row, out=out)
     return out, np.full(g, rows)
 
 
@@ -66,16 +70,19 @@ def least_squares_batch(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray],
     poor-excitation reason; the other groups are unaffected.
     """
     gram, n_rows = augmented_gram(blocks_y, blocks_u, orders)
-    r = gram[:, 1:, 0]
-    a = gram[:, 1:, 1:]
-    theta, ok, min_pivot = solve_spd(a, r)
-    syy = gram[:, 0, 0]
-    rss = np.where(ok, syy - np.einsum("gi,gi->g", np.where(ok[:, None], theta, 0.0), r), np.nan)
+    r = gram[1:, 0]
+    a = gram[1:, 1:]
+    theta_t, ok, min_pivot = solve_spd_entry_major(a, r)
+    rss = gram[0, 0] - np.einsum("ig,ig->g", np.where(ok, theta_t, 0.0), r)
     # cancellation leaves rounding-level negatives for exact data
     rss = np.where(ok, np.maximum(rss, 0.0), np.nan)
-    inv, _ = inverse_spd(a)
+    theta = np.ascontiguousarray(theta_t.T)
     dof = np.maximum(n_rows - orders.n_params, 1)
-    cov = inv * (rss / dof)[:, None, None]
+
+    def cov() -> np.ndarray:
+        inv = inverse_spd(np.moveaxis(a, -1, 0))[0]
+        return inv * (rss / dof)[:, None, None]
+
     reason = np.full(len(ok), "", dtype=object)
     for i in np.flatnonzero(~ok):
         reason[i] = (f"{POOR_EXCITATION_HINT} (smallest scaled pivot {min_pivot[i]:.1e} ≤ "

@@ -25,7 +25,10 @@ from motorid.ident.iv import IterativeOptions, instrumental_variables, sriv
 from motorid.ident.model import Model, ModelBatch
 from motorid.ident.oe import output_error
 
-__all__ = ["METHODS", "DEFAULT_METHOD", "fit", "fit_each"]
+__all__ = ["METHODS", "DEFAULT_METHOD", "fit", "fit_each", "fit_groups"]
+
+SRIV_START_ITERATIONS = 6
+"""SRIV iterations that start the output-error search (it converges from there)."""
 
 METHODS = ("arx", "iv", "sriv", "oe")
 """Estimators accepted by :func:`fit` and :func:`fit_each`."""
@@ -43,12 +46,42 @@ def _run(method, start_fn, orders, blocks_y, blocks_u, options, solver) -> Linea
     fit0 = start_fn()
     if method == "arx":
         return fit0
+    # the iterative estimators work on sample-major blocks (samples, groups, experiments)
+    blocks_y = [np.ascontiguousarray(np.moveaxis(y, -1, 0)) for y in blocks_y]
+    blocks_u = [np.ascontiguousarray(np.moveaxis(u, -1, 0)) for u in blocks_u]
+    if method == "oe":
+        start_options = IterativeOptions(min(options.max_iterations, SRIV_START_ITERATIONS),
+                                         options.tolerance)
+        fit1 = sriv(fit0, orders, blocks_y, blocks_u, start_options)
+        return output_error(fit1, orders, blocks_y, blocks_u, options, solver)
     if method == "iv":
         return instrumental_variables(fit0, orders, blocks_y, blocks_u, options)
-    fit1 = sriv(fit0, orders, blocks_y, blocks_u, options)
-    if method == "sriv":
-        return fit1
-    return output_error(fit1, orders, blocks_y, blocks_u, options, solver)
+    return sriv(fit0, orders, blocks_y, blocks_u, options)
+
+
+def fit_groups(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray], method: str,
+               na: int = 2, nb: int = 2, nk: int = 1, *, max_iterations: int = 30,
+               tolerance: float = 1e-9, solver: str = "lm") -> LinearFit:
+    """Fit many independent groups, each pooled over its experiments (the engine).
+
+    Parameters
+    ----------
+    blocks_y, blocks_u : list of ndarray, shape (groups, experiments_b, samples_b)
+        Every block has the same number of groups; group ``g`` pools the experiments of
+        ``blocks[b][g]`` for every block ``b``.
+    method, na, nb, nk, max_iterations, tolerance, solver
+        As in :func:`fit`.
+
+    Returns
+    -------
+    LinearFit
+        One row per group (``ok``, ``reason`` mark failures).
+    """
+    _check_method(method)
+    orders = check_orders(na, nb, nk)
+    options = IterativeOptions(max_iterations, tolerance)
+    return _run(method, lambda: least_squares_batch(blocks_y, blocks_u, orders), orders,
+                blocks_y, blocks_u, options, solver)
 
 
 def fit(experiments: Experiment | Sequence[Experiment], method: str = DEFAULT_METHOD,
@@ -136,7 +169,7 @@ def fit_each(experiments: Experiment | Sequence[Experiment], method: str = "arx"
     total = sum(len(i) for i in blocks.index)
     p = orders.n_params
     theta = np.full((total, p), np.nan)
-    cov = np.full((total, p, p), np.nan)
+    covs = []
     nv = np.full(total, np.nan)
     loss = np.full(total, np.nan)
     n_rows = np.zeros(total, dtype=int)
@@ -153,7 +186,7 @@ def fit_each(experiments: Experiment | Sequence[Experiment], method: str = "arx"
                 res.reason[j] = f"{method} ended with an unstable model"
             good &= stable
         theta[index] = np.where(good[:, None], res.theta, np.nan)
-        cov[index] = res.covariance
+        covs.append((index, res.covariance))
         nv[index] = res.noise_variance
         loss[index] = res.loss
         n_rows[index] = res.n_rows
@@ -164,5 +197,12 @@ def fit_each(experiments: Experiment | Sequence[Experiment], method: str = "arx"
         first = min(failures)
         warnings.warn(f"{len(failures)} of {total} experiments could not be fitted (first: "
                       f"experiment {first}: {failures[first]})", RuntimeWarning, stacklevel=2)
-    return ModelBatch(theta, orders.na, orders.nb, orders.nk, blocks.dt, method, cov, nv,
-                      n_rows, loss, ok, failures)
+
+    def covariance() -> np.ndarray:
+        out = np.full((total, p, p), np.nan)
+        for index, c in covs:
+            out[index] = c() if callable(c) else c
+        return out
+
+    return ModelBatch(theta, orders.na, orders.nb, orders.nk, blocks.dt, method,
+                      covariance, nv, n_rows, loss, ok, failures)

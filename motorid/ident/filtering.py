@@ -1,7 +1,8 @@
 """Batched linear filters from rest: ``1/A(q)`` and ``B(q)`` applied along the sample axis.
 
-Signals have shape ``(groups, experiments, samples)``; every group has its own polynomial,
-shared by its experiments. One group uses :func:`scipy.signal.lfilter`; many groups of short
+Signals are sample-major, shape ``(samples, groups, experiments)``, so that one time step
+of every record is a contiguous array; every group has its own polynomial, shared by its
+experiments. One group uses :func:`scipy.signal.lfilter`; many groups of short
 records run one vectorised recursion over the samples; many groups of long records run
 ``lfilter`` per group, whichever costs fewer Python-level steps.
 """
@@ -31,58 +32,57 @@ def iir(a: np.ndarray, x: np.ndarray) -> np.ndarray:
     ----------
     a : ndarray, shape (n + 1,) or (groups, n + 1)
         Monic denominators ``[1, a1, …, a_n]``.
-    x : ndarray, shape (groups, experiments, samples)
+    x : ndarray, shape (samples, groups, experiments)
+        Sample-major signals (see the module docstring).
 
     Returns
     -------
     ndarray, shape of ``x``
     """
     x = np.asarray(x, dtype=float)
-    g, e, n = x.shape
+    n, g, e = x.shape
     a = _as_groups(a, g)
     na = a.shape[1] - 1
     if na == 0:
         return x.copy()
-    shared = a.shape[0] == 1 or bool(np.all(a == a[0]))
-    if shared:
-        return lfilter([1.0], a[0], x, axis=-1)
-    # cost model: a recursion step per sample vs an lfilter call per group
+    if a.shape[0] == 1 or bool(np.all(a == a[0])):
+        return lfilter([1.0], a[0], x, axis=0)
+    # cost model: a vectorised recursion step per sample vs an lfilter call per group
     if n * na * (1.0 + 1e-3 * g * e) <= g * (5.0 + 2e-3 * e * n):
-        xt = np.ascontiguousarray(np.moveaxis(x, -1, 0))  # (samples, groups, experiments)
-        w = np.empty_like(xt)
-        coeff = [a[:, i][:, None] for i in range(1, na + 1)]
+        w = np.empty_like(x)
+        coeff = [np.ascontiguousarray(a[:, i][:, None]) for i in range(1, na + 1)]
+        tmp = np.empty((g, e))
         for k in range(n):
-            acc = xt[k].copy()
+            wk = w[k]
+            np.copyto(wk, x[k])
             for i in range(1, min(na, k) + 1):
-                acc -= coeff[i - 1] * w[k - i]
-            w[k] = acc
-        return np.ascontiguousarray(np.moveaxis(w, 0, -1))
+                np.multiply(coeff[i - 1], w[k - i], out=tmp)
+                wk -= tmp
+        return w
     out = np.empty_like(x)
     for j in range(g):
-        out[j] = lfilter([1.0], a[j], x[j], axis=-1)
+        out[:, j] = lfilter([1.0], a[j], x[:, j], axis=0)
     return out
 
 
 def fir(b: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Apply ``B(q) = b_0 + b_1 q^{-1} + …`` (per group) to ``x`` from rest.
+    """Apply ``B(q) = b_0 + b_1 q^{-1} + …`` (per group) to sample-major ``x`` from rest.
 
     Parameters
     ----------
     b : ndarray, shape (m,) or (groups, m)
         Coefficients by delay 0, 1, …, m − 1.
-    x : ndarray, shape (groups, experiments, samples)
+    x : ndarray, shape (samples, groups, experiments)
     """
     x = np.asarray(x, dtype=float)
-    g, _e, n = x.shape
+    n, g, _e = x.shape
     b = _as_groups(b, g)
     out = np.zeros_like(x)
-    for d in range(b.shape[1]):
-        if d >= n:
-            break
+    for d in range(min(b.shape[1], n)):
         col = b[:, d]
         if not np.any(col):
             continue
-        out[..., d:] += col[:, None, None] * x[..., : n - d]
+        out[d:] += col[:, None] * x[: n - d]
     return out
 
 
@@ -163,7 +163,7 @@ def simulate(theta: np.ndarray, na: int, nk: int, u: np.ndarray) -> tuple[np.nda
 
     Returns
     -------
-    y_sim, w : ndarray, shape of ``u`` (groups, experiments, samples)
+    y_sim, w : ndarray, shape of ``u`` (samples, groups, experiments)
     """
     w = iir(denominators(theta, na), u)
     return fir(numerators(theta, na, nk), w), w

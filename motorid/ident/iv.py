@@ -45,7 +45,7 @@ class IterativeOptions:
 def _sum_blocks(fn, blocks_y, blocks_u, active):
     total = None
     for y, u in zip(blocks_y, blocks_u, strict=True):
-        part = fn(y[active], u[active])
+        part = fn(y[:, active], u[:, active])
         total = part if total is None else total + part
     return total
 
@@ -71,9 +71,9 @@ def output_error_statistics(theta: np.ndarray, orders: Orders, blocks_y: list[np
     a = denominators(theta, orders.na)
     for y, u in zip(blocks_y, blocks_u, strict=True):
         y_sim, w = simulate(theta, orders.na, orders.nk, u)
-        e = y[..., k0:] - y_sim[..., k0:]
-        rss += np.einsum("gen,gen->g", e, e)
-        rows += e.shape[1] * e.shape[2]
+        e = y[k0:] - y_sim[k0:]
+        rss += np.einsum("kge,kge->g", e, e)
+        rows += e.shape[0] * e.shape[2]
         v = iir(a, y_sim)
         info += cross_sums(v, w, v, w, orders)[:, :, :p]
     inv, _ = inverse_spd(info)
@@ -142,7 +142,8 @@ def instrumental_variables(start: LinearFit, orders: Orders, blocks_y: list[np.n
     start : LinearFit
         Initial estimate per group.
     orders : Orders
-    blocks_y, blocks_u : list of ndarray, shape (groups, experiments, samples)
+    blocks_y, blocks_u : list of ndarray, shape (samples, groups, experiments)
+        Sample-major blocks.
     options : IterativeOptions, optional
 
     Returns

@@ -11,7 +11,7 @@ The paper prints ``P = [−a1, −a2, b1, b2]``.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -405,16 +405,24 @@ class ModelBatch:
     """
 
     def __init__(self, theta: np.ndarray, na: int, nb: int, nk: int, dt: float, method: str,
-                 covariance: np.ndarray, noise_variance: np.ndarray, n_samples: np.ndarray,
-                 loss: np.ndarray, ok: np.ndarray, failures: dict[int, str]) -> None:
+                 covariance: np.ndarray | Callable[[], np.ndarray], noise_variance: np.ndarray,
+                 n_samples: np.ndarray, loss: np.ndarray, ok: np.ndarray,
+                 failures: dict[int, str]) -> None:
         self.theta = theta
         self.na, self.nb, self.nk, self.dt, self.method = na, nb, nk, float(dt), method
-        self.covariance = covariance
+        self._covariance = covariance
         self.noise_variance = noise_variance
         self.n_samples = n_samples
         self.loss = loss
         self.ok = ok
         self.failures = failures
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """Parameter covariance of each fit, shape (experiments, p, p) (computed on first use)."""
+        if callable(self._covariance):
+            self._covariance = self._covariance()
+        return self._covariance
 
     @property
     def n_experiments(self) -> int:

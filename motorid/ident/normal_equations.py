@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["RANK_TOLERANCE", "solve_spd", "solve_general", "inverse_spd"]
+__all__ = ["RANK_TOLERANCE", "solve_spd", "solve_spd_entry_major", "solve_general",
+           "inverse_spd", "IV_RANK_TOLERANCE"]
 
 RANK_TOLERANCE = 1e-10
 """Smallest relative Cholesky pivot (of the unit-diagonal scaled matrix) accepted as full rank.
@@ -20,101 +21,170 @@ collinear to about 1e-5 rad and the data does not determine the parameters.
 """
 
 
-def _scaled_cholesky(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Cholesky factor of ``D^{-1} A D^{-1}`` (unit diagonal), with ``D = sqrt(diag A)``."""
-    g, p, _ = a.shape
-    diag = np.einsum("gii->gi", a)
-    ok = np.all(diag > 0, axis=1) & np.all(np.isfinite(a), axis=(1, 2))
-    scale = np.sqrt(np.where(diag > 0, diag, 1.0))
-    s = a / (scale[:, :, None] * scale[:, None, :])
-    s[~ok] = np.eye(p)
-    lower = np.zeros_like(s)
+def _ldl(a: np.ndarray) -> tuple[list, list, np.ndarray, np.ndarray]:
+    """``A = L D Lᵀ`` of every group of an entry-major ``a`` (shape ``(p, p, groups)``).
+
+    ``lower[i][k]`` (``k < i``) and ``diag[j]`` are vectors over the groups. The pivot
+    ``d_j / A_jj`` equals the pivot of the unit-diagonal scaled matrix, which is compared
+    with :data:`RANK_TOLERANCE`.
+    """
+    p, _, g = a.shape
+    ok = np.ones(g, dtype=bool)
+    for i in range(p):
+        ok &= a[i, i] > 0
+    lower: list[list] = [[None] * p for _ in range(p)]
+    diag: list = [None] * p
     min_pivot = np.full(g, np.inf)
     for j in range(p):
-        d = s[:, j, j] - np.einsum("gk,gk->g", lower[:, j, :j], lower[:, j, :j])
-        min_pivot = np.minimum(min_pivot, d)
-        good = d > RANK_TOLERANCE
+        # w[k] = L_jk d_k, reused for row j and the column below
+        w = [lower[j][k] * diag[k] for k in range(j)]
+        d = a[j, j].copy()
+        for k in range(j):
+            d -= lower[j][k] * w[k]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rel = d / a[j, j]
+        rel = np.where(np.isfinite(rel), rel, 0.0)
+        min_pivot = np.minimum(min_pivot, rel)
+        good = rel > RANK_TOLERANCE
         ok &= good
         d = np.where(good, d, 1.0)
-        root = np.sqrt(d)
-        lower[:, j, j] = root
-        if j + 1 < p:
-            col = s[:, j + 1:, j] - np.einsum("gik,gk->gi", lower[:, j + 1:, :j], lower[:, j, :j])
-            lower[:, j + 1:, j] = col / root[:, None]
-    min_pivot[~ok & ~np.isfinite(min_pivot)] = 0.0
-    return lower, scale, ok, min_pivot
+        diag[j] = d
+        inv_d = 1.0 / d
+        for i in range(j + 1, p):
+            col = a[i, j].copy()
+            for k in range(j):
+                col -= lower[i][k] * w[k]
+            col *= inv_d
+            lower[i][j] = col
+    return lower, diag, ok, min_pivot
 
 
-def _cholesky_solve(lower: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    g, p, _ = lower.shape
-    z = np.empty_like(rhs)
+def _ldl_solve(lower: list, diag: list, rhs: list) -> list:
+    """Solve ``L D Lᵀ x = rhs`` for vectors ``rhs[i]`` over the groups."""
+    p = len(diag)
+    z: list = [None] * p
     for i in range(p):
-        z[:, i] = (rhs[:, i] - np.einsum("gk,gk...->g...", lower[:, i, :i], z[:, :i])) \
-            / (lower[:, i, i] if rhs.ndim == 2 else lower[:, i, i][:, None])
-    x = np.empty_like(rhs)
+        acc = rhs[i].copy()
+        for k in range(i):
+            acc -= lower[i][k] * z[k]
+        z[i] = acc
+    x: list = [None] * p
     for i in range(p - 1, -1, -1):
-        x[:, i] = (z[:, i] - np.einsum("gk,gk...->g...", lower[:, i + 1:, i], x[:, i + 1:])) \
-            / (lower[:, i, i] if rhs.ndim == 2 else lower[:, i, i][:, None])
+        acc = z[i] / diag[i]
+        for k in range(i + 1, p):
+            acc -= lower[k][i] * x[k]
+        x[i] = acc
     return x
 
 
-def solve_spd(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Solve ``A x = b`` for symmetric positive (semi)definite ``A``, batched.
-
-    Parameters
-    ----------
-    a : ndarray, shape (groups, p, p)
-    b : ndarray, shape (groups, p) or (groups, p, m)
+def solve_spd_entry_major(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                 np.ndarray]:
+    """Solve ``A x = b`` per group for entry-major ``a`` (p, p, groups) and ``b`` (p, groups).
 
     Returns
     -------
-    x : ndarray, shape of ``b`` (NaN where not ``ok``)
+    x : ndarray, shape (p, groups), NaN where not ``ok``
     ok : ndarray of bool, shape (groups,)
         Full numerical rank (every scaled pivot > :data:`RANK_TOLERANCE`).
     min_pivot : ndarray, shape (groups,)
         Smallest scaled pivot (≈ 1 / condition number).
     """
-    lower, scale, ok, min_pivot = _scaled_cholesky(a)
-    sb = b / (scale if b.ndim == 2 else scale[:, :, None])
-    x = _cholesky_solve(lower, sb)
-    x = x / (scale if b.ndim == 2 else scale[:, :, None])
-    x[~ok] = np.nan
+    finite = np.isfinite(a).all(axis=(0, 1)) & np.isfinite(b).all(axis=0)
+    if not finite.all():
+        a = np.where(finite, a, np.eye(a.shape[0])[:, :, None])
+        b = np.where(finite, b, 0.0)
+    lower, diag, ok, min_pivot = _ldl(a)
+    ok &= finite
+    x = np.array(_ldl_solve(lower, diag, list(b)))
+    x[:, ~ok] = np.nan
     return x, ok, min_pivot
+
+
+def solve_spd(a: np.ndarray, b: np.ndarray, inverse: bool = False):
+    """Solve ``A x = b`` for symmetric positive (semi)definite ``A``, batched.
+
+    Parameters
+    ----------
+    a : ndarray, shape (groups, p, p)
+    b : ndarray, shape (groups, p)
+    inverse : bool
+        Also return ``A⁻¹`` (from the same factorisation).
+
+    Returns
+    -------
+    x : ndarray, shape of ``b`` (NaN where not ``ok``)
+    ok : ndarray of bool, shape (groups,)
+    min_pivot : ndarray, shape (groups,)
+    inv : ndarray, shape (groups, p, p)
+        Only when ``inverse`` is true (NaN where not ``ok``).
+    """
+    g, p, _ = a.shape
+    at = np.ascontiguousarray(np.moveaxis(a, 0, -1))
+    bt = np.ascontiguousarray(b.T)
+    finite = np.isfinite(at).all(axis=(0, 1)) & np.isfinite(bt).all(axis=0)
+    if not finite.all():
+        at = np.where(finite, at, np.eye(p)[:, :, None])
+        bt = np.where(finite, bt, 0.0)
+    lower, diag, ok, min_pivot = _ldl(at)
+    ok &= finite
+    x = np.array(_ldl_solve(lower, diag, list(bt))).T.copy()
+    x[~ok] = np.nan
+    if not inverse:
+        return x, ok, min_pivot
+    inv = np.empty((p, p, g))
+    zero = np.zeros(g)
+    for j in range(p):
+        e = [zero] * p
+        e[j] = np.ones(g)
+        col = _ldl_solve(lower, diag, e)
+        for i in range(p):
+            inv[i, j] = col[i]
+    inv = np.moveaxis(inv, -1, 0)
+    inv = 0.5 * (inv + np.swapaxes(inv, 1, 2))
+    inv[~ok] = np.nan
+    return x, ok, min_pivot, inv
 
 
 def inverse_spd(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of each symmetric positive definite ``(p, p)`` matrix; NaN where singular."""
     g, p, _ = a.shape
-    eye = np.broadcast_to(np.eye(p), (g, p, p)).copy()
-    inv, ok, _ = solve_spd(a, eye)
-    inv = 0.5 * (inv + np.swapaxes(inv, 1, 2))
+    _, ok, _, inv = solve_spd(a, np.zeros((g, p)), inverse=True)
     return inv, ok
+
+
+IV_RANK_TOLERANCE = 1e-14
+"""Smallest scaled pivot of ``SᵀS`` (S the equilibrated IV matrix) accepted: cond(S) ≲ 1e7."""
 
 
 def solve_general(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Solve square ``A x = b`` per group (IV normal equations); flag ill-conditioned groups.
 
+    Parameters
+    ----------
+    a : ndarray, shape (groups, p, p)
+    b : ndarray, shape (groups, p)
+
     Returns
     -------
     x : ndarray, shape of ``b`` (NaN where not ``ok``)
     ok : ndarray of bool
-        Reciprocal condition number of the row/column-equilibrated matrix > ``RANK_TOLERANCE``.
+        The row/column-equilibrated matrix ``S`` is far from singular: the smallest scaled
+        pivot of ``SᵀS`` exceeds :data:`IV_RANK_TOLERANCE`.
     """
     g, p, _ = a.shape
-    ok = np.all(np.isfinite(a), axis=(1, 2)) & np.all(np.isfinite(b), axis=tuple(range(1, b.ndim)))
-    r = np.sqrt(np.max(np.abs(a), axis=2))
-    c = np.sqrt(np.max(np.abs(a), axis=1))
-    ok &= np.all(r > 0, axis=1) & np.all(c > 0, axis=1)
+    ok = np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=1)
+    absa = np.abs(np.where(ok[:, None, None], a, 1.0))
+    r = np.sqrt(absa.max(axis=2))
+    c = np.sqrt(absa.max(axis=1))
+    ok &= (r > 0).all(axis=1) & (c > 0).all(axis=1)
     r = np.where(r > 0, r, 1.0)
     c = np.where(c > 0, c, 1.0)
-    s = a / (r[:, :, None] * c[:, None, :])
-    s[~ok] = np.eye(p)
-    sv = np.linalg.svd(s, compute_uv=False)
-    ok &= sv[:, -1] > RANK_TOLERANCE * sv[:, 0]
-    s[~ok] = np.eye(p)
-    sb = b / (r if b.ndim == 2 else r[:, :, None])
-    sb = np.where(ok.reshape((-1,) + (1,) * (b.ndim - 1)), sb, 0.0)
-    x = np.linalg.solve(s, sb[..., None])[..., 0] if b.ndim == 2 else np.linalg.solve(s, sb)
-    x = x / (c if b.ndim == 2 else c[:, :, None])
+    scaled = np.where(ok[:, None, None], a, np.eye(p)) / (r[:, :, None] * c[:, None, :])
+    normal = np.swapaxes(scaled, 1, 2) @ scaled
+    _, _, min_pivot = solve_spd(normal, np.zeros((g, p)))
+    ok &= min_pivot > IV_RANK_TOLERANCE
+    scaled[~ok] = np.eye(p)
+    sb = np.where(ok[:, None], b / r, 0.0)
+    x = np.linalg.solve(scaled, sb[..., None])[..., 0] / c
     x[~ok] = np.nan
     return x, ok

@@ -31,8 +31,8 @@ def _cost(theta: np.ndarray, orders: Orders, blocks_y, blocks_u) -> tuple[np.nda
     sims = []
     for y, u in zip(blocks_y, blocks_u, strict=True):
         y_sim, w = simulate(theta, orders.na, orders.nk, u)
-        e = y[..., k0:] - y_sim[..., k0:]
-        cost += np.einsum("gen,gen->g", e, e)
+        e = y[k0:] - y_sim[k0:]
+        cost += np.einsum("kge,kge->g", e, e)
         sims.append((y_sim, w))
     return cost, sims
 
@@ -46,7 +46,7 @@ def _normal_equations(theta, orders, blocks_y, sims):
     for y, (y_sim, w) in zip(blocks_y, sims, strict=True):
         v = iir(a, y_sim)
         e = np.zeros_like(y)
-        e[..., k0:] = y[..., k0:] - y_sim[..., k0:]
+        e[k0:] = y[k0:] - y_sim[k0:]
         s = cross_sums(v, w, v, w, orders, target=e)
         jtj += s[:, :, :p]
         jte += s[:, :, p]
@@ -54,7 +54,7 @@ def _normal_equations(theta, orders, blocks_y, sims):
 
 
 def _take(blocks, idx):
-    return [b[idx] for b in blocks]
+    return [b[:, idx] for b in blocks]
 
 
 def _levenberg_marquardt(start: np.ndarray, ok: np.ndarray, orders: Orders, blocks_y, blocks_u,
@@ -91,7 +91,7 @@ def _levenberg_marquardt(start: np.ndarray, ok: np.ndarray, orders: Orders, bloc
         if accept.any():
             th = np.where(accept[:, None], trial, th)
             cost = np.where(accept, trial_cost, cost)
-            keep = accept[:, None, None]
+            keep = accept[:, None]
             sims = [(np.where(keep, ys, yo), np.where(keep, ws, wo))
                     for (ys, ws), (yo, wo) in zip(trial_sims, sims, strict=True)]
             new_jtj, new_jte = _normal_equations(th, orders, sub_y, sims)
@@ -108,15 +108,15 @@ def _scipy_least_squares(start: np.ndarray, ok: np.ndarray, orders: Orders, bloc
     theta = start.copy()
     k0 = orders.first_row
     for j in np.flatnonzero(ok):
-        ys = [y[j:j + 1] for y in blocks_y]
-        us = [u[j:j + 1] for u in blocks_u]
+        ys = [y[:, j:j + 1] for y in blocks_y]
+        us = [u[:, j:j + 1] for u in blocks_u]
 
         def residuals(th, ys=ys, us=us):
             th = th[None]
             out = []
             for y, u in zip(ys, us, strict=True):
                 y_sim, _ = simulate(th, orders.na, orders.nk, u)
-                out.append((y[..., k0:] - y_sim[..., k0:]).ravel())
+                out.append(np.moveaxis(y[k0:] - y_sim[k0:], 0, -1).ravel())
             return np.concatenate(out)
 
         def jacobian(th, ys=ys, us=us):
@@ -126,7 +126,7 @@ def _scipy_least_squares(start: np.ndarray, ok: np.ndarray, orders: Orders, bloc
             for u in us:
                 y_sim, w = simulate(th, orders.na, orders.nk, u)
                 v = iir(a, y_sim)
-                psi = lag_stack(v, w, orders)[0]  # (p, rows) = ∂ŷ/∂θ
+                psi = lag_stack(np.moveaxis(v, 0, -1), np.moveaxis(w, 0, -1), orders)[0]
                 out.append(-psi.T)
             return np.concatenate(out)
 
@@ -147,7 +147,8 @@ def output_error(start: LinearFit, orders: Orders, blocks_y: list[np.ndarray],
     ----------
     start : LinearFit
     orders : Orders
-    blocks_y, blocks_u : list of ndarray, shape (groups, experiments, samples)
+    blocks_y, blocks_u : list of ndarray, shape (samples, groups, experiments)
+        Sample-major blocks.
     options : IterativeOptions, optional
     solver : {"lm", "least_squares"}
 

@@ -11,7 +11,8 @@ import numpy as np
 
 from motorid.ident.experiment import Orders
 
-__all__ = ["lag_stack", "cross_sums", "regressor_matrix", "gram_chunk_size"]
+__all__ = ["lag_stack", "cross_sums", "regressor_matrix", "gram_chunk_size", "Column",
+           "arx_columns", "lagged_products"]
 
 _CHUNK_BYTES = 8 * 2**20
 
@@ -55,24 +56,102 @@ def gram_chunk_size(n_groups: int, columns: int, per_group: int) -> int:
     return max(1, min(n_groups, _CHUNK_BYTES // max(1, 8 * columns * per_group)))
 
 
+Column = tuple[int, int, float]
+"""A regressor column: (signal index, lag, sign) — the column is ``sign · signal[k − lag]``."""
+
+
+def arx_columns(orders: Orders, y: int, u: int, target: int | None = None) -> list[Column]:
+    """Columns ``[t_k], −y_{k−1} … −y_{k−na}, u_{k−nk} … u_{k−nk−nb+1}`` by signal index."""
+    cols: list[Column] = [] if target is None else [(target, 0, 1.0)]
+    cols += [(y, i, -1.0) for i in range(1, orders.na + 1)]
+    cols += [(u, lag, 1.0) for lag in range(orders.nk, orders.nk + orders.nb)]
+    return cols
+
+
+def lagged_products(signals: list[np.ndarray], rows: list[Column], cols: list[Column],
+                    first_row: int, out: np.ndarray | None = None,
+                    sample_major: bool = False) -> np.ndarray:
+    """``Σ_e Σ_{k=k0}^{n−1} r_k c_k`` for every pair of columns, per group.
+
+    Every entry is a lagged product sum of two signals; entries sharing the signals and the
+    lag difference share one full-length sum, from which only the samples outside the row
+    window (all within the first and last ``k0`` samples) are subtracted.
+
+    Parameters
+    ----------
+    signals : list of ndarray, each (groups, experiments, n)
+        Or (n, groups, experiments) when ``sample_major``.
+    rows, cols : list of Column
+    first_row : int
+        ``k0``; every lag must be ≤ ``k0``.
+    out : ndarray, shape (len(rows), len(cols), groups), optional
+        Accumulated into (``+=``) when given.
+
+    Returns
+    -------
+    ndarray, shape (len(rows), len(cols), groups), entry-major.
+    """
+    if sample_major:
+        n, g, e = signals[0].shape
+    else:
+        g, e, n = signals[0].shape
+    k0 = first_row
+    if out is None:
+        out = np.zeros((len(rows), len(cols), g))
+    symmetric = rows == cols
+    step = g if sample_major else max(1, min(g, 2**17 // max(1, e * n)))
+    for s in range(0, g, step):
+        if sample_major:
+            sig = signals
+            head = [x[:k0] for x in sig]
+            tail = [x[n - k0:] for x in sig]
+        else:
+            sig = [x[s:s + step] for x in signals]
+            head = [np.ascontiguousarray(np.moveaxis(x[..., :k0], -1, 0)) for x in sig]
+            tail = [np.ascontiguousarray(np.moveaxis(x[..., n - k0:], -1, 0)) for x in sig]
+        full: dict[tuple[int, int, int], np.ndarray] = {}
+        block = out[:, :, s:s + step]
+        for i, (ci, li, si) in enumerate(rows):
+            for j, (cj, lj, sj) in enumerate(cols):
+                if symmetric and j < i:
+                    block[i, j] = block[j, i]
+                    continue
+                (ca, la), (cb, lb) = ((ci, li), (cj, lj)) if lj >= li else ((cj, lj), (ci, li))
+                d = lb - la
+                key = (min(ca, cb), max(ca, cb), 0) if d == 0 else (ca, cb, d)
+                if key not in full:
+                    full[key] = (np.einsum("kge,kge->g", sig[ca][d:], sig[cb][: n - d])
+                                 if sample_major else
+                                 np.einsum("gek,gek->g", sig[ca][..., d:], sig[cb][..., : n - d]))
+                total = full[key]
+                lo = k0 - lb          # window m = lo … n−1−lb of m = 0 … n−1−d
+                if lo > 0:
+                    total = total - np.einsum("kge,kge->g", head[ca][d:d + lo], head[cb][:lo])
+                if la > 0:
+                    total = total - np.einsum("kge,kge->g", tail[ca][k0 - la:],
+                                              tail[cb][k0 - lb: k0 - d])
+                if si * sj > 0:
+                    block[i, j] += total
+                else:
+                    block[i, j] -= total
+    return out
+
+
 def cross_sums(z_y: np.ndarray, z_u: np.ndarray, y: np.ndarray, u: np.ndarray,
                orders: Orders, target: np.ndarray | None = None) -> np.ndarray:
     """``Σ ζ_k [φ_k, t_k]ᵀ`` per group over experiments and rows.
 
     ``ζ`` are the lag columns of ``(z_y, z_u)`` (instruments), ``φ`` those of ``(y, u)``,
-    ``t`` the target (default ``y`` at lag 0). Returns shape ``(groups, p, p + 1)``.
+    ``t`` the target (default ``y`` at lag 0). Signals are sample-major
+    ``(n, groups, experiments)``. Returns shape ``(groups, p, p + 1)``.
     """
-    g, e, n = y.shape
-    p = orders.n_params
     t = y if target is None else target
-    out = np.empty((g, p, p + 1))
-    step = gram_chunk_size(g, 2 * p + 1, e * (n - orders.first_row))
-    for s in range(0, g, step):
-        sl = slice(s, s + step)
-        zeta = lag_stack(z_y[sl], z_u[sl], orders)
-        phi = lag_stack(y[sl], u[sl], orders)
-        k0 = orders.first_row
-        tt = np.ascontiguousarray(t[sl][..., k0:]).reshape(phi.shape[0], 1, -1)
-        out[sl, :, :p] = zeta @ np.swapaxes(phi, 1, 2)
-        out[sl, :, p] = (zeta @ np.swapaxes(tt, 1, 2))[..., 0]
-    return out
+    signals = [z_y, z_u, y, u, t]
+    rows = arx_columns(orders, 0, 1)
+    cols = arx_columns(orders, 2, 3) + [(4, 0, 1.0)]
+    if z_y is y and z_u is u:
+        signals = [y, u, t]
+        rows = arx_columns(orders, 0, 1)
+        cols = rows + [(2, 0, 1.0)]
+    return np.moveaxis(lagged_products(signals, rows, cols, orders.first_row,
+                                       sample_major=True), -1, 0)

@@ -1,0 +1,301 @@
+"""How good a model is: prediction and simulation errors, residual tests, order criteria.
+
+Two errors are always named apart:
+
+- **one-step prediction** (``rmse_prediction``): ``ŷ_k`` uses the measured past outputs;
+  it is what ARX least squares minimises and it flatters a model.
+- **simulation** (``rmse_simulation``): ``ŷ = B/A u`` from the input alone, from rest; what
+  the model does when used in place of the motor.
+
+``fit_percent`` is the NRMSE fit ``100·(1 − ‖y − ŷ‖ / ‖y − ȳ‖)``. The residual tests follow
+Ljung (System Identification, 2nd ed., §16.6): the residual autocorrelation (whiteness)
+and its cross-correlation with past inputs, each against the 99 % band ``±2.58/√N``.
+AIC, BIC and FPE use the model's own loss ``V = RSS/N`` over ``N`` residuals and
+``p = na + nb`` parameters: ``N ln V + 2p``, ``N ln V + p ln N``, ``V (1 + p/N)/(1 − p/N)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import chi2, norm
+
+from motorid.ident.experiment import Experiment, as_experiments
+from motorid.ident.model import Model
+
+__all__ = [
+    "rmse", "fit_percent", "rmse_prediction", "rmse_simulation", "residuals",
+    "CorrelationTest", "whiteness_test", "cross_correlation_test",
+    "aic", "bic", "fpe", "OrderSelection", "select_order",
+]
+
+CONFIDENCE = 0.99
+"""Confidence level of the residual correlation bands."""
+
+
+def _pair(y: np.ndarray, y_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    y = np.asarray(y, dtype=float)
+    y_hat = np.asarray(y_hat, dtype=float)
+    if y.shape != y_hat.shape:
+        raise ValueError(f"y and y_hat must have the same shape, got {y.shape} and {y_hat.shape}")
+    if y.size == 0:
+        raise ValueError("y is empty")
+    return y, y_hat
+
+
+def rmse(y: np.ndarray, y_hat: np.ndarray) -> float:
+    """Root mean square of ``y − y_hat``."""
+    y, y_hat = _pair(y, y_hat)
+    return float(np.sqrt(np.mean((y - y_hat) ** 2)))
+
+
+def fit_percent(y: np.ndarray, y_hat: np.ndarray) -> float:
+    """NRMSE fit ``100·(1 − ‖y − ŷ‖ / ‖y − ȳ‖)`` in percent (100 is perfect, may be < 0)."""
+    y, y_hat = _pair(y, y_hat)
+    spread = np.linalg.norm(y - y.mean())
+    if spread == 0:
+        raise ValueError("y is constant; fit_percent is undefined (use rmse)")
+    return float(100.0 * (1.0 - np.linalg.norm(y - y_hat) / spread))
+
+
+def _rows(model: Model) -> int:
+    return max(model.na, model.nk + model.nb - 1)
+
+
+def residuals(model: Model, experiment: Experiment, kind: str = "simulation") -> np.ndarray:
+    """Residuals ``y − ŷ`` on the rows a fit uses (``k ≥ max(na, nk + nb − 1)``).
+
+    Parameters
+    ----------
+    model : Model
+    experiment : Experiment
+        1-D or 2-D (then one row of residuals per experiment).
+    kind : {"simulation", "prediction"}
+    """
+    if kind == "simulation":
+        y_hat = model.simulate(experiment.u)
+    elif kind == "prediction":
+        y_hat = model.predict(experiment.u, experiment.y)
+    else:
+        raise ValueError(f"kind must be 'simulation' or 'prediction', got {kind!r}")
+    k0 = _rows(model)
+    return (experiment.y - y_hat)[..., k0:]
+
+
+def _rmse_over(model: Model, experiments, kind: str) -> float:
+    items = as_experiments(experiments)
+    total, count = 0.0, 0
+    for e in items:
+        r = residuals(model, e, kind)
+        total += float(np.sum(r * r))
+        count += r.size
+    return math.sqrt(total / count)
+
+
+def rmse_prediction(model: Model, experiments: Experiment | Sequence[Experiment]) -> float:
+    """RMSE of the one-step-ahead prediction over every experiment (fitted rows)."""
+    return _rmse_over(model, experiments, "prediction")
+
+
+def rmse_simulation(model: Model, experiments: Experiment | Sequence[Experiment]) -> float:
+    """RMSE of the simulation from the input alone, from rest (fitted rows)."""
+    return _rmse_over(model, experiments, "simulation")
+
+
+@dataclass(frozen=True)
+class CorrelationTest:
+    """A residual correlation test.
+
+    Attributes
+    ----------
+    lags : ndarray of int
+    correlation : ndarray
+        Normalised correlation at each lag.
+    bound : float
+        Half-width of the confidence band, ``z / √N``.
+    statistic : float
+        ``N Σ r(τ)²`` over the lags (χ² with ``len(lags)`` degrees of freedom for white
+        residuals).
+    p_value : float
+    passed : bool
+        Every lag inside the band.
+    """
+
+    lags: np.ndarray
+    correlation: np.ndarray
+    bound: float
+    statistic: float
+    p_value: float
+    passed: bool = field(default=False)
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form."""
+        return {"lags": self.lags.tolist(), "correlation": self.correlation.tolist(),
+                "bound": self.bound, "statistic": self.statistic, "p_value": self.p_value,
+                "passed": self.passed}
+
+
+def _z() -> float:
+    return float(norm.ppf(0.5 + CONFIDENCE / 2))
+
+
+def _residual_series(residual: np.ndarray | Iterable[np.ndarray]) -> list[np.ndarray]:
+    if isinstance(residual, np.ndarray):
+        r = residual.astype(float)
+        return [r] if r.ndim == 1 else list(r)
+    return [np.asarray(x, dtype=float) for x in residual]
+
+
+def whiteness_test(residual: np.ndarray | Iterable[np.ndarray], lags: int = 20) -> CorrelationTest:
+    """Autocorrelation test of residuals: are they white?
+
+    Parameters
+    ----------
+    residual : ndarray (1-D or experiments × samples) or list of 1-D arrays
+        Lagged products never span two experiments.
+    lags : int
+        Test lags 1 … ``lags``.
+    """
+    series = _residual_series(residual)
+    if lags < 1:
+        raise ValueError(f"lags must be ≥ 1, got {lags}")
+    n = sum(len(s) for s in series)
+    if any(len(s) <= lags for s in series):
+        raise ValueError(f"every residual record needs more than lags={lags} samples")
+    r0 = sum(float(s @ s) for s in series) / n
+    if r0 == 0:
+        raise ValueError("residuals are all zero; the test is undefined")
+    rho = np.array([sum(float(s[tau:] @ s[:-tau]) for s in series) / n / r0
+                    for tau in range(1, lags + 1)])
+    bound = _z() / math.sqrt(n)
+    stat = float(n * np.sum(rho**2))
+    return CorrelationTest(np.arange(1, lags + 1), rho, bound, stat,
+                           float(chi2.sf(stat, lags)), bool(np.all(np.abs(rho) <= bound)))
+
+
+def cross_correlation_test(residual: np.ndarray | Iterable[np.ndarray],
+                           u: np.ndarray | Iterable[np.ndarray], lags: int = 20,
+                           min_lag: int = 0) -> CorrelationTest:
+    """Cross-correlation of residuals ``e_k`` with past inputs ``u_{k−τ}``, τ = min_lag … lags.
+
+    Correlation left there means dynamics from ``u`` the model has not captured. ``u``
+    must be aligned with ``residual`` sample by sample (same shapes).
+    """
+    es = _residual_series(residual)
+    us = _residual_series(u)
+    if len(es) != len(us) or any(len(a) != len(b) for a, b in zip(es, us, strict=True)):
+        raise ValueError("residual and u must have the same records and lengths")
+    if lags < min_lag:
+        raise ValueError(f"lags must be ≥ min_lag={min_lag}, got {lags}")
+    n = sum(len(s) for s in es)
+    if any(len(s) <= lags for s in es):
+        raise ValueError(f"every record needs more than lags={lags} samples")
+    ree = sum(float(s @ s) for s in es) / n
+    ruu = sum(float(s @ s) for s in us) / n
+    if ree == 0 or ruu == 0:
+        raise ValueError("residuals or input are all zero; the test is undefined")
+    taus = np.arange(min_lag, lags + 1)
+    rho = np.array([sum(float(e[t:] @ v[: len(v) - t]) for e, v in zip(es, us, strict=True))
+                    / n / math.sqrt(ree * ruu) for t in taus])
+    bound = _z() / math.sqrt(n)
+    stat = float(n * np.sum(rho**2))
+    return CorrelationTest(taus, rho, bound, stat, float(chi2.sf(stat, len(taus))),
+                           bool(np.all(np.abs(rho) <= bound)))
+
+
+def _loss(model: Model) -> tuple[float, int, int]:
+    if not (model.n_samples > model.n_params and np.isfinite(model.loss)):
+        raise ValueError("the model carries no fit loss (n_samples, loss); criteria need a "
+                         "model returned by fit()")
+    return model.loss, model.n_samples, model.n_params
+
+
+def aic(model: Model) -> float:
+    """Akaike's criterion ``N ln V + 2p`` (lower is better)."""
+    v, n, p = _loss(model)
+    return float(n * math.log(max(v, 1e-300)) + 2 * p)
+
+
+def bic(model: Model) -> float:
+    """Bayesian (Schwarz) criterion ``N ln V + p ln N``."""
+    v, n, p = _loss(model)
+    return float(n * math.log(max(v, 1e-300)) + p * math.log(n))
+
+
+def fpe(model: Model) -> float:
+    """Akaike's final prediction error ``V (1 + p/N) / (1 − p/N)``."""
+    v, n, p = _loss(model)
+    return float(v * (1 + p / n) / (1 - p / n))
+
+
+_CRITERIA = {"aic": aic, "bic": bic, "fpe": fpe}
+
+
+@dataclass(frozen=True)
+class OrderSelection:
+    """Result of :func:`select_order`: every candidate, best first.
+
+    Attributes
+    ----------
+    criterion : str
+    table : list of dict
+        ``{"na", "nb", "nk", "value", "loss"}`` per candidate, sorted by ``value``.
+    best : Model
+    failures : dict
+        ``(na, nb, nk)`` → reason, for candidates that could not be fitted.
+    """
+
+    criterion: str
+    table: list[dict]
+    best: Model
+    failures: dict
+
+    @property
+    def orders(self) -> tuple[int, int, int]:
+        """``(na, nb, nk)`` of the best model."""
+        return self.best.na, self.best.nb, self.best.nk
+
+
+def select_order(experiments: Experiment | Sequence[Experiment],
+                 na: Iterable[int] = range(1, 4), nb: Iterable[int] = range(1, 4),
+                 nk: Iterable[int] = (1,), method: str = "arx",
+                 criterion: str = "bic") -> OrderSelection:
+    """Fit every ``(na, nb, nk)`` of a grid and rank them by an information criterion.
+
+    Parameters
+    ----------
+    experiments : Experiment or list of Experiment
+    na, nb, nk : iterables of int
+        The grid.
+    method : str
+        Estimator for every candidate (see :func:`motorid.ident.fit`).
+    criterion : {"aic", "bic", "fpe"}
+
+    Notes
+    -----
+    Candidates are compared on their own fitted rows, which start later for larger
+    orders; with records much longer than the orders this does not matter.
+    """
+    from motorid.ident.estimate import fit
+
+    if criterion not in _CRITERIA:
+        raise ValueError(f"criterion must be one of {sorted(_CRITERIA)}, got {criterion!r}")
+    score = _CRITERIA[criterion]
+    rows, models, failures = [], [], {}
+    for a in na:
+        for b in nb:
+            for k in nk:
+                try:
+                    m = fit(experiments, method=method, na=a, nb=b, nk=k)
+                except (ValueError, RuntimeError) as exc:
+                    failures[(a, b, k)] = str(exc)
+                    continue
+                rows.append({"na": a, "nb": b, "nk": k, "value": score(m), "loss": m.loss})
+                models.append(m)
+    if not rows:
+        raise ValueError(f"no candidate order could be fitted: {failures}")
+    order = sorted(range(len(rows)), key=lambda i: rows[i]["value"])
+    return OrderSelection(criterion, [rows[i] for i in order], models[order[0]], failures)
