@@ -224,16 +224,17 @@ class BusNode:
     def _serve(self) -> None:
         node, bus = self.node, self.bus
         try:
+            wait = 0.0
             while not self._stop.is_set():
-                now = self.clock() - self._t0
-                self._send(node.poll(now))
-                wait = min(max(node.next_event_time() - (self.clock() - self._t0), 0.0), 0.05)
+                # host frames first: a node busy streaming must not miss a host heartbeat
                 msg = bus.recv(timeout=wait)
                 while msg is not None:
                     if not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id):
                         frame = CanFrame(msg.arbitration_id, bytes(msg.data))
                         self._send(node.handle(frame, self.clock() - self._t0))
                     msg = bus.recv(timeout=0.0)
+                self._send(node.poll(self.clock() - self._t0))
+                wait = min(max(node.next_event_time() - (self.clock() - self._t0), 0.0), 0.05)
         except can.CanError as exc:
             if not self._stop.is_set():
                 self.error = exc

@@ -33,16 +33,18 @@ import tty
 from collections.abc import Iterable
 
 from motorid.emulator.can_node import CanNode
-from motorid.emulator.device import DeviceFaults, EmulatedDevice
 from motorid.protocol.can import CanFrame
 
-__all__ = ["BITRATE_COMMANDS", "SlcanAdapter", "encode_frame", "serve", "main"]
+__all__ = ["BITRATE_COMMANDS", "SlcanAdapter", "encode_frame", "serve", "main", "add_can_arguments"]
 
 BITRATE_COMMANDS: dict[str, int] = {
     "S0": 10_000, "S1": 20_000, "S2": 50_000, "S3": 100_000, "S4": 125_000,
     "S5": 250_000, "S6": 500_000, "S7": 750_000, "S8": 1_000_000, "S9": 83_300,
 }
 """Lawicel bitrate commands (``S9`` is the 83.3 kbit/s extension python-can sends)."""
+
+TX_BUFFER = 16384
+"""Bytes an adapter holds for a host that does not read (about 750 frames)."""
 
 OK = b"\r"
 ERROR = b"\a"
@@ -195,67 +197,93 @@ class SlcanAdapter:
         return answer + self.to_host(replies, now)
 
 
-def _device_from_args(args: argparse.Namespace) -> EmulatedDevice:
-    faults = DeviceFaults(
-        drop_blocks=frozenset(getattr(args, "drop_blocks", None) or ()),
-        stall_at=getattr(args, "stall_at", None),
-        disconnect_after=getattr(args, "disconnect_after", None),
-    )
-    return EmulatedDevice(faults=faults)
-
-
 def serve(args: argparse.Namespace) -> int:
     """Serve an slcan adapter with an emulated node on a new pty until killed.
 
-    Reads ``node`` (0), ``bitrate`` (1,000,000) and the device faults ``drop_blocks``,
-    ``stall_at``, ``disconnect_after`` from ``args`` where present. Prints the pty path as
-    the first line of stdout.
+    ``args`` are the ``motorid emulate`` options (:mod:`motorid.emulator.cli`: the motor,
+    the rig, the device faults) plus, where present, ``node`` (default 0), ``bitrate``
+    (default 1,000,000) and ``lose_sample`` (sample indices whose SAMPLE frame is lost).
+    Prints the pty path as the first line of stdout.
     """
+    from motorid.emulator.cli import device_from_args
+
     node_id = getattr(args, "node", None) or 0
     bitrate = getattr(args, "bitrate", None) or 1_000_000
-    lose = frozenset(getattr(args, "lose_samples", None) or ())
-    node = CanNode(_device_from_args(args), node_id, lose_samples=lose)
+    lose = frozenset(getattr(args, "lose_sample", None) or ())
+    node = CanNode(device_from_args(args), node_id, lose_samples=lose)
     adapter = SlcanAdapter(node, bitrate)
     master, slave = os.openpty()
     tty.setraw(slave)
+    os.set_blocking(master, False)
     print(os.ttyname(slave), flush=True)
-    t0 = time.monotonic()
+    print(f"motorid emulator: slcan adapter on {os.ttyname(slave)}, node {node_id} at "
+          f"{bitrate} bit/s", file=sys.stderr, flush=True)
     try:
-        while True:
-            now = time.monotonic() - t0
-            _write_all(master, adapter.poll(now))
-            wait = min(max(node.next_event_time() - (time.monotonic() - t0), 0.0), 0.05)
-            ready, _, _ = select.select([master], [], [], wait)
-            if ready:
-                data = os.read(master, 4096)
-                _write_all(master, adapter.feed(data, time.monotonic() - t0))
+        _serve_pty(master, adapter)
     except KeyboardInterrupt:
         return 0
     finally:
         os.close(slave)
         os.close(master)
+    return 0
 
 
-def _write_all(fd: int, data: bytes) -> None:
-    view = memoryview(data)
-    while view:
-        view = view[os.write(fd, view):]
+def _serve_pty(fd: int, adapter: SlcanAdapter) -> None:
+    """Serve ``adapter`` on the pty master ``fd`` (non-blocking) until interrupted.
+
+    Host bytes are read before the node is polled, so a busy link never delays the host's
+    heartbeat. Frames for the host wait in a transmit buffer of :data:`TX_BUFFER` bytes, as
+    in a USB adapter; when the host does not read fast enough, frames that do not fit are
+    dropped (``adapter.counters["tx_overflow"]``), and the host sees the gap.
+    """
+    node, out = adapter.node, bytearray()
+    adapter.counters["tx_overflow"] = 0
+    t0 = time.monotonic()
+    while True:
+        wait = min(max(node.next_event_time() - (time.monotonic() - t0), 0.0), 0.05)
+        readable, writable, _ = select.select([fd], [fd] if out else [], [], wait)
+        if readable:
+            try:
+                data = os.read(fd, 4096)
+            except (BlockingIOError, InterruptedError):
+                data = b""
+            out += adapter.feed(data, time.monotonic() - t0)
+        for line in adapter.poll(time.monotonic() - t0).splitlines(keepends=True):
+            if len(out) + len(line) > TX_BUFFER:
+                adapter.counters["tx_overflow"] += 1
+            else:
+                out += line
+        if out and (writable or not readable):
+            try:
+                del out[:os.write(fd, out)]
+            except (BlockingIOError, InterruptedError):
+                pass
+
+
+def add_can_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--node``, ``--bitrate`` and ``--lose-sample`` where the parser lacks them."""
+    have = parser._option_string_actions  # argparse has no public lookup
+    if "--node" not in have:
+        parser.add_argument("--node", type=int, default=0, help="CAN node id, 0..63")
+    if "--bitrate" not in have:
+        parser.add_argument("--bitrate", type=int, default=1_000_000,
+                            help="bus bitrate of the node in bit/s (default 1000000)")
+    if "--lose-sample" not in have:
+        parser.add_argument("--lose-sample", type=int, action="append", default=[],
+                            metavar="K", help="lose the SAMPLE frame of sample K (repeatable)")
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m motorid.emulator.slcan [--node N] [--bitrate B] [faults]``."""
+    """``python -m motorid.emulator.slcan [--node N] [--bitrate B] [emulate options]``."""
+    from motorid.emulator.cli import add_arguments
+
     parser = argparse.ArgumentParser(
         prog="python -m motorid.emulator.slcan",
         description="slcan adapter on a pty with an emulated motorid CAN node behind it")
-    parser.add_argument("--node", type=int, default=0, help="node id, 0..63 (default 0)")
-    parser.add_argument("--bitrate", type=int, default=1_000_000,
-                        help="bus bitrate of the node in bit/s (default 1000000)")
-    parser.add_argument("--lose-samples", type=int, nargs="*", default=(),
-                        help="sample indices whose SAMPLE frame is lost")
-    parser.add_argument("--stall-at", type=int, help="sample at which streaming stops")
-    parser.add_argument("--disconnect-after", type=int,
-                        help="experiments completed before the node falls silent")
-    return serve(parser.parse_args(argv))
+    add_arguments(parser)
+    add_can_arguments(parser)
+    args = parser.parse_args([*(sys.argv[1:] if argv is None else argv), "--slcan"])
+    return serve(args)
 
 
 if __name__ == "__main__":

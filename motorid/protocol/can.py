@@ -410,15 +410,16 @@ class DeviceMessageAssembler:
     sent, so the assembler knows the period, the block size and the experiment.
 
     Frames of unknown command, of wrong length, sent by a host, or incomplete multi-frame
-    messages are ignored and counted in :attr:`counters`.
+    messages are ignored and counted in :attr:`counters`, beside ``frames`` (every frame of
+    the node) and ``sample_frames`` (its SAMPLES and SAMPLE frames).
     """
 
     def __init__(self, node: int) -> None:
         arbitration_id(node, 0)
         self.node = node
-        self.counters = {"bad_frames": 0, "unknown_command": 0, "bad_length": 0,
-                         "incomplete": 0, "foreign": 0, "host_frames": 0,
-                         "orphan_samples": 0}
+        self.counters = {"frames": 0, "sample_frames": 0, "bad_frames": 0,
+                         "unknown_command": 0, "bad_length": 0, "incomplete": 0,
+                         "foreign": 0, "host_frames": 0, "orphan_samples": 0}
         self._store = _PartStore()
         self._run: Run | None = None
         self._block: _OpenBlock | None = None
@@ -441,8 +442,10 @@ class DeviceMessageAssembler:
         if frame.arbitration_id >> COMMAND_BITS != self.node:
             self.counters["foreign"] += 1
             return []
+        self.counters["frames"] += 1
         command = frame.arbitration_id & 0x1F
         if command == CanCommand.SAMPLE:
+            self.counters["sample_frames"] += 1
             if len(frame.data) != 8:
                 return self._bad("bad_length")
             return self._sample(*_SAMPLE.unpack(frame.data))
@@ -460,6 +463,7 @@ class DeviceMessageAssembler:
             self._store.parts[command] = values
             return []
         if command == CanCommand.SAMPLES:
+            self.counters["sample_frames"] += 1
             out = self._close_block()
             self._block = _OpenBlock(values["seq"], values["k0"], values["t0_us"])
             self._ref = (values["k0"], values["t0_us"])
