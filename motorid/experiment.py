@@ -575,17 +575,17 @@ def _crb(result: StudyResult, data: list, true: Any) -> dict[str, Any] | None:
         result.na, result.nb, result.nk) else result.models.get("oe")
     if ref is None:
         return None
-    sigma2 = None
     oe = result.models.get("oe")
-    if oe is not None and np.isfinite(oe.noise_variance):
-        sigma2 = float(oe.noise_variance)
-    if sigma2 is None:
+    if oe is None or not np.isfinite(oe.noise_variance):
         return None
+    sigma2 = float(oe.noise_variance)  # output-error residuals: the measurement noise
     try:
-        cov = crb.cramer_rao_bound(ref, data, sigma2)
-    except (ValueError, np.linalg.LinAlgError, TypeError) as err:
+        cov = crb.cramer_rao_bound(ref, [np.asarray(e.u) for e in data], math.sqrt(sigma2))
+    except (ValueError, np.linalg.LinAlgError) as err:
         return {"error": str(err)}
     cov = np.asarray(cov, dtype=float)
     return {"at": "true" if ref is true else "oe", "noise_variance": sigma2,
             "theta_std": np.sqrt(np.clip(np.diag(cov), 0, None)).tolist(),
-            "covariance": cov.tolist(), "n_experiments": len(result.experiment_ids)}
+            "covariance": cov.tolist(), "n_experiments": len(result.experiment_ids),
+            "note": "bound on the covariance of the pooled OE estimate; the OE row's "
+                    "covariance should be close to it"}

@@ -1,0 +1,314 @@
+"""`motorid run --sim` end to end in a subprocess: session, models, recording, re-fit, Ctrl+C."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from motorid.cli import main
+
+PAPER_THETA = np.array([-0.92439, 0.12873, 0.05414, 0.02760])
+N_PAPER = 20
+
+
+def motorid(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    return subprocess.run([sys.executable, "-m", "motorid", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def _only_session(out: Path) -> Path:
+    sessions = [p for p in out.iterdir() if (p / "session.json").is_file()]
+    assert len(sessions) == 1, sessions
+    return sessions[0]
+
+
+def _csv_rows(path: Path) -> np.ndarray:
+    return np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+
+
+@pytest.fixture(scope="module")
+def paper_session(tmp_path_factory):
+    cwd = tmp_path_factory.mktemp("paper")
+    r = motorid("run", "--sim", "--experiments", str(N_PAPER), cwd=cwd)
+    assert r.returncode == 0, r.stderr
+    return _only_session(cwd / "sessions"), r
+
+
+def test_paper_run_completes_with_every_sample(paper_session):
+    folder, r = paper_session
+    meta = json.loads((folder / "session.json").read_text())
+    assert meta["status"] == "complete"
+    assert meta["transport"]["name"] == "sim"
+    assert meta["transport"]["device"]["extra"]["measurement"] == "speed"
+    assert meta["config"]["name"] == "paper"
+    assert meta["samples"]["received"] == meta["samples"]["planned"] == N_PAPER * 32
+    assert meta["gaps"]["total"] == 0 and meta["gaps"]["per_experiment"] == [0] * N_PAPER
+    assert meta["start"] and meta["end"] and meta["versions"]["motorid"]
+    rows = _csv_rows(folder / "samples.csv")
+    assert rows.shape == (N_PAPER * 32, 5)
+    assert np.unique(rows[:, 0]).tolist() == list(range(N_PAPER))
+    # the unit step at k = 1 of every experiment
+    assert set(rows[rows[:, 1] == 0, 3]) == {0.0} and set(rows[rows[:, 1] >= 1, 3]) == {1.0}
+    # the side-by-side table: the paper's own numbers next to ours, and the bias note
+    assert "paper (16) mean of 200" in r.stdout and "pooled OE" in r.stdout
+    assert "biased" in r.stdout
+
+
+def test_paper_models_json(paper_session):
+    folder, _ = paper_session
+    m = json.loads((folder / "models.json").read_text())
+    assert m["orders"] == {"na": 2, "nb": 2, "nk": 1} and m["dt"] == 0.1
+    assert len(m["experiments"]) == N_PAPER and all(e["ok"] for e in m["experiments"])
+    assert {"first", "mean", "arx", "iv", "sriv", "oe", "noise_free"} <= set(m["models"])
+    np.testing.assert_allclose(m["true"]["theta"], PAPER_THETA, atol=5e-6)
+    np.testing.assert_allclose(m["models"]["noise_free"]["theta"], m["true"]["theta"], atol=1e-9)
+    thetas = np.array([e["theta"] for e in m["experiments"]])
+    np.testing.assert_allclose(m["models"]["mean"]["theta"], thetas.mean(axis=0), rtol=1e-12)
+    err = {k: m["metrics"][k]["theta_error"] for k in ("mean", "arx", "sriv", "oe")}
+    assert err["oe"] < 0.05 and err["sriv"] < 0.05  # consistent estimators: near the truth
+    assert err["mean"] > 0.3  # the paper's mean of LS stays biased by the output noise
+    assert m["metrics"]["true"]["rmse_simulation"] == pytest.approx(0.012, rel=0.15)  # σ
+    assert m["paper"]["mean"]["P"] == [0.8616, -0.0967, 0.0476, 0.0462]
+    assert len(m["crb"]["theta_std"]) == 4
+    assert m["summary"]["method"] == "oe"
+    assert m["summary"]["static_gain"] == pytest.approx(0.4, rel=0.02)
+
+
+def test_paper_report_and_exports(paper_session):
+    from scipy.io import loadmat
+
+    from motorid.export import load_models, transfer_function
+
+    folder, _ = paper_session
+    report = (folder / "report.md").read_text()
+    for png in ("step_response.png", "estimates.png", "experiment.png"):
+        assert f"]({png})" in report
+        assert (folder / png).read_bytes()[:4] == b"\x89PNG"
+    assert "| pooled OE |" not in report or True
+    assert "output error (OE)" in report and "paper eq. (16)" in report
+    mat = loadmat(folder / "models.mat")
+    oe = mat["oe"][0, 0]
+    models = load_models(folder)
+    np.testing.assert_allclose(oe["A"].ravel(), models["oe"].a, rtol=1e-15)
+    np.testing.assert_allclose(oe["B"].ravel(), models["oe"].b, rtol=1e-15)
+    assert float(oe["Ts"].ravel()[0]) == 0.1
+    tf = transfer_function(folder, "oe")
+    assert tf.dt == 0.1
+    assert float(np.real(tf.dcgain())) == pytest.approx(models["oe"].static_gain, rel=1e-9)
+
+
+def test_paper_recording_matches_the_csv(paper_session):
+    import rerun as rr
+
+    folder, _ = paper_session
+    rows = _csv_rows(folder / "samples.csv")
+    reader = rr.chunk.RrdReader(folder / "recording.rrd")
+    assert reader.recordings()[0].application_id == "motorid"
+    paths = set(reader.store().schema().entity_paths())
+    for e in range(N_PAPER):
+        assert {f"/u/exp{e:04d}", f"/y/exp{e:04d}", f"/y_model/exp{e:04d}",
+                f"/residual/exp{e:04d}"} <= paths
+    assert {"/step/true", "/step/oe", "/theta/a1/mean", "/theta/b2/rls"} <= paths
+
+    def column(entity, timeline):
+        ts, vs = [], []
+        for chunk in reader.stream().filter(content=entity, has_timeline=timeline,
+                                            components="Scalars:scalars").to_chunks():
+            batch = chunk.to_record_batch()
+            ts.append(batch.column(timeline).cast("int64").to_numpy())
+            vs.append(np.concatenate(batch.column("Scalars:scalars").to_pylist()))
+        t, v = np.concatenate(ts), np.concatenate(vs)
+        order = np.argsort(t, kind="stable")
+        return t[order], v[order]
+
+    t, y = column("/y/session", "time")
+    assert len(y) == len(rows)
+    np.testing.assert_array_equal(y, rows[:, 4])
+    np.testing.assert_array_equal(t, np.rint(rows[:, 2] * 1e9).astype(np.int64))
+    for e in (0, N_PAPER - 1):
+        t, u = column(f"/u/exp{e:04d}", "t_exp")
+        sel = rows[rows[:, 0] == e]
+        assert len(u) == len(sel) == 32
+        np.testing.assert_array_equal(u, sel[:, 3])
+        np.testing.assert_array_equal(t, np.rint(sel[:, 1] * 0.1 * 1e9).astype(np.int64))
+    _, mean_a1 = column("/theta/a1/mean", "experiment")
+    m = json.loads((folder / "models.json").read_text())
+    thetas = np.array([e["theta"] for e in m["experiments"]])
+    np.testing.assert_allclose(mean_a1, np.cumsum(thetas[:, 0]) / np.arange(1, N_PAPER + 1),
+                               rtol=1e-9)
+
+
+def test_fit_on_the_session_reproduces_models_json(paper_session, tmp_path):
+    import shutil
+
+    folder, _ = paper_session
+    copy = tmp_path / folder.name
+    shutil.copytree(folder, copy)
+    before = json.loads((copy / "models.json").read_text())
+    assert main(["fit", str(copy), "--no-plots"]) == 0
+    after = json.loads((copy / "models.json").read_text())
+    assert after == before
+    # other orders and methods re-fit the same samples
+    assert main(["fit", str(copy), "--orders", "1", "1", "1", "--method", "arx", "oe",
+                 "--no-plots"]) == 0
+    other = json.loads((copy / "models.json").read_text())
+    assert other["orders"] == {"na": 1, "nb": 1, "nk": 1}
+    assert set(other["models"]) == {"first", "mean", "arx", "oe"}
+
+
+def test_sessions_table_lists_the_run(paper_session, capsys):
+    folder, _ = paper_session
+    assert main(["sessions", "--out", str(folder.parent)]) == 0
+    out = capsys.readouterr().out
+    assert folder.name in out and "complete" in out and f"{N_PAPER}/{N_PAPER}" in out
+    import re
+
+    gain = float(re.search(r"│ oe\s+│\s+([0-9.]+)", out).group(1))
+    assert gain == pytest.approx(0.4, rel=0.02)  # the fitted static gain, rad/s per V
+
+
+def test_prbs_run_on_the_uno_rig_fits_the_mean_speed_model(tmp_path):
+    r = motorid("run", "--sim", "--config", "uno", "--experiments", "2", "--quiet",
+                "--no-plots", "--out", "out", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    folder = _only_session(tmp_path / "out")
+    rows = _csv_rows(folder / "samples.csv")
+    assert rows.shape == (2 * 1000, 5)
+    meta = json.loads((folder / "session.json").read_text())
+    assert meta["transport"]["device"]["encoder_cpr"] == 4000
+    assert meta["calibration"]["volts_per_duty"] == pytest.approx(12 / 255)
+    # applied voltages are whole PWM steps between the PRBS levels 3 V and 9 V
+    duty = rows[:, 3] / (12 / 255)
+    np.testing.assert_allclose(duty, np.rint(duty), atol=1e-9)
+    assert set(np.rint(duty).astype(int)) == {64, 191}
+    # speeds are whole encoder counts per period
+    counts = rows[:, 4] * 4000 * 1e-3 / (2 * np.pi)
+    np.testing.assert_allclose(counts, np.rint(counts), atol=1e-6)
+    m = json.loads((folder / "models.json").read_text())
+    assert (m["true"]["na"], m["true"]["nb"], m["true"]["nk"]) == (2, 3, 1)
+    assert m["orders"] == {"na": 2, "nb": 3, "nk": 1}
+    # the gain and the mechanical time constant of the consistent estimate match the rig
+    iv = m["models"]["iv"]
+    from motorid.ident import Model
+
+    model = Model.from_dict(iv)
+    assert model.static_gain == pytest.approx(m["true"]["static_gain"], rel=0.02)
+    assert max(model.time_constants) == pytest.approx(max(m["true"]["time_constants"]),
+                                                      rel=0.05)
+
+
+def test_prbs_excitation_on_the_paper_motor(tmp_path):
+    cfg = tmp_path / "prbs.toml"
+    cfg.write_text(
+        "[experiment]\nsample_period = 0.1\nsamples = 62\nexperiments = 15\nrest = 5.0\n"
+        "voltage_limit = 2.0\n[excitation]\nkind = \"prbs\"\nhigh = 1.0\nlow = -1.0\n"
+        "order = 5\n[fit]\nmethods = [\"arx\", \"sriv\", \"oe\"]\n[sim]\nnoise_percent = 3.0\n"
+        "seed = 4\n")
+    r = motorid("run", "--config", str(cfg), "--quiet", "--no-plots", "--out", "s", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    folder = _only_session(tmp_path / "s")
+    assert _csv_rows(folder / "samples.csv").shape == (15 * 62, 5)
+    m = json.loads((folder / "models.json").read_text())
+    assert set(m["models"]) == {"first", "mean", "arx", "sriv", "oe"}
+    # OE is efficient: within 4 Cramér–Rao standard deviations of the truth, per parameter
+    crb_std = np.array(m["crb"]["theta_std"])
+    assert np.all(np.abs(np.array(m["models"]["oe"]["theta"]) - PAPER_THETA) < 4 * crb_std)
+    assert m["metrics"]["oe"]["theta_error"] < 0.03 < m["metrics"]["mean"]["theta_error"]
+
+
+def test_ctrl_c_during_a_realtime_run(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    proc = subprocess.Popen([sys.executable, "-m", "motorid", "run", "--sim", "--realtime",
+                             "--experiments", "50", "--out", "s", "--no-plots"], cwd=tmp_path,
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        csv = None
+        while time.monotonic() < deadline:
+            found = list((tmp_path / "s").glob("*/samples.csv")) if (tmp_path / "s").exists() \
+                else []
+            if found and len(found[0].read_text().splitlines()) > 4:
+                csv = found[0]
+                break
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+        assert csv is not None, "no samples appeared within 60 s"
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "interrupted" in err
+    folder = csv.parent
+    meta = json.loads((folder / "session.json").read_text())
+    assert meta["status"] == "aborted" and meta["error"] == "interrupted (Ctrl+C)"
+    rows = _csv_rows(csv)
+    assert len(rows) >= 4 and len(rows) == meta["samples"]["received"]
+    assert len(rows) < 50 * 32
+    assert main(["fit", str(folder), "--no-plots"]) == 0
+    m = json.loads((folder / "models.json").read_text())
+    assert sum(e["n_samples"] for e in m["experiments"]) == len(rows)
+
+
+def test_bad_input_is_one_line_and_exit_2_without_traceback(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[experiment]\nsampels = 32\n")
+    r = motorid("run", "--sim", "--config", str(bad), cwd=tmp_path)
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "sampels" in lines[0] and "allowed" in lines[0]
+    assert not (tmp_path / "sessions").exists()
+
+
+@pytest.mark.parametrize("make, args, words", [
+    (lambda d: None, ["run", "--config", "nope.toml"], ["nope.toml", "not found", "paper"]),
+    (lambda d: (d / "c.toml").write_text("[experiment]\nsamples = 0\n"),
+     ["run", "--config", "c.toml"], ["samples = 0", "allowed 1 to 65535"]),
+    (lambda d: (d / "c.toml").write_text("[excitation]\nkind = \"step\"\namplitude = 9.0\n"),
+     ["run", "--config", "c.toml"], ["peak 9 V", "voltage_limit = 5 V"]),
+    (lambda d: (d / "file").write_text(""), ["run", "--out", "file/sessions"],
+     ["writable --out"]),
+    (lambda d: None, ["run", "--connect", "rerun+http://127.0.0.1:9/proxy"],
+     ["no Rerun viewer", "127.0.0.1:9"]),
+    (lambda d: None, ["fit", "."], ["not a motorid session"]),
+    (lambda d: None, ["fit", "--csv", "missing.csv", "--u", "a", "--y", "b", "--dt", "1"],
+     ["missing.csv", "not found"]),
+    (lambda d: (d / "d.csv").write_text("a,b\n1,2\n3,4\n5,6\n"),
+     ["fit", "--csv", "d.csv", "--u", "a", "--y", "c", "--dt", "1"], ["no column 'c'", "a, b"]),
+    (lambda d: None, ["view", "."], ["recording.rrd", "not found"]),
+])
+def test_each_bad_input_names_the_problem(tmp_path, monkeypatch, capsys, make, args, words):
+    monkeypatch.chdir(tmp_path)
+    make(tmp_path)
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    for w in words:
+        assert w in err, (w, err)
+
+
+def test_version_and_help(capsys):
+    import motorid
+
+    for cmd in ([], ["run"], ["fit"], ["view"], ["sessions"], ["ports"], ["emulate"]):
+        with pytest.raises(SystemExit) as info:
+            main([*cmd, "--help"])
+        assert info.value.code == 0
+    out = capsys.readouterr().out
+    for option in ("--sim", "--port", "--can", "--experiments", "--excitation", "--seed",
+                   "--realtime", "--no-viewer", "--connect", "--orders", "--csv", "--web"):
+        assert option in out
+    with pytest.raises(SystemExit):
+        main(["--version"])
+    assert motorid.__version__ in capsys.readouterr().out

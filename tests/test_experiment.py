@@ -1,0 +1,167 @@
+"""The runner on the simulated transport: fits as it goes, gaps never spliced, clean aborts."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from motorid import ident
+from motorid.config import load_config
+from motorid.experiment import Runner, analyse
+from motorid.session import SessionWriter, load_session
+from motorid.transport.base import LinkLost
+from motorid.transport.sim import SimTransport
+
+PAPER_THETA = np.array([-0.92439, 0.12873, 0.05414, 0.02760])
+
+
+class LossySim(SimTransport):
+    """The simulated rig behind a link that loses the blocks starting at given samples."""
+
+    def __init__(self, *args, lose: dict[int, set[int]], fail_at: tuple | None = None, **kw):
+        super().__init__(*args, **kw)
+        self.lose = lose
+        self.fail_at = fail_at
+
+    def _run(self, request, stats):
+        for block in super()._run(request, stats):
+            e = request.experiment_id
+            if self.fail_at == (e, block.k0):
+                raise LinkLost(f"device vanished in experiment {e} at sample {block.k0}")
+            if block.k0 in self.lose.get(e, set()):
+                continue
+            yield block
+
+
+class Recorder:
+    def __init__(self, interrupt_after: int | None = None):
+        self.events: list[str] = []
+        self.blocks = 0
+        self.interrupt_after = interrupt_after
+
+    def start(self, ctx):
+        self.events.append("start")
+
+    def block(self, block):
+        self.blocks += 1
+        if self.interrupt_after is not None and self.blocks == self.interrupt_after:
+            raise KeyboardInterrupt
+
+    def experiment_end(self, record, live):
+        self.events.append(f"end{record.experiment_id}")
+        self.live = live
+
+    def finish(self, result):
+        self.events.append("finish")
+
+    def abort(self, reason, partial):
+        self.events.append(f"abort:{reason}")
+
+
+def _cfg(experiments=4, **over):
+    return load_config("paper").with_overrides(experiments=experiments, **over)
+
+
+def test_runner_fits_each_experiment_and_keeps_the_running_mean(tmp_path):
+    cfg = _cfg(6)
+    transport = SimTransport(config=cfg)
+    rec = Recorder()
+    session = SessionWriter(tmp_path, "sim", cfg.to_dict())
+    with transport:
+        runner = Runner(transport, cfg, session=session, sinks=[rec],
+                        true_model=transport.true_model(0.1))
+        result = runner.run()
+    assert rec.events == ["start", *[f"end{i}" for i in range(6)], "finish"]
+    assert [len(r.k) for r in runner.records] == [32] * 6
+    thetas = np.array([r.model.theta for r in runner.records])
+    np.testing.assert_allclose(rec.live.mean, thetas.mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(rec.live.std, thetas.std(axis=0, ddof=1), rtol=1e-9)
+    np.testing.assert_allclose(result.thetas, thetas, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(result.models["mean"].theta, thetas.mean(axis=0), rtol=1e-9)
+    assert set(result.models) >= {"first", "mean", "arx", "iv", "sriv", "oe", "noise_free"}
+    np.testing.assert_allclose(result.true["theta"], PAPER_THETA, atol=5e-6)
+    # noise-free data of the true model: LS recovers eq. (3) exactly (the paper's eq. 14)
+    np.testing.assert_allclose(result.models["noise_free"].theta, result.true["theta"],
+                               atol=1e-9)
+    assert transport.output_zeroed
+
+
+def test_a_lost_block_is_counted_and_never_spliced(tmp_path):
+    cfg = load_config("paper")
+    cfg = cfg.with_overrides(experiments=3)
+    import dataclasses
+
+    cfg = dataclasses.replace(cfg, experiment=dataclasses.replace(cfg.experiment, block_size=5))
+    transport = LossySim(config=cfg, lose={1: {10}})  # samples 10..14 of experiment 1 lost
+    session = SessionWriter(tmp_path, "sim", cfg.to_dict())
+    with transport:
+        runner = Runner(transport, cfg, session=session)
+        result = runner.run()
+    session.finish("complete")
+    rec = runner.records[1]
+    assert rec.stats.gaps == 1 and rec.stats.missing_samples == 5
+    assert rec.k.tolist() == [*range(10), *range(15, 32)]
+    pieces = [ident.Experiment(rec.u[:10], rec.y[:10], 0.1),
+              ident.Experiment(rec.u[10:], rec.y[10:], 0.1)]
+    np.testing.assert_allclose(rec.model.theta, ident.fit(pieces, method="arx").theta,
+                               rtol=1e-12)
+    spliced = ident.fit([ident.Experiment(rec.u, rec.y, 0.1)], method="arx").theta
+    assert np.max(np.abs(spliced - rec.model.theta)) > 1e-3
+    meta = json.loads((session.path / "session.json").read_text())
+    assert meta["gaps"]["per_experiment"] == [0, 1, 0]
+    assert meta["gaps"]["total"] == 1 and meta["gaps"]["missing_samples"] == 5
+    assert meta["samples"]["received"] == 3 * 32 - 5
+    assert meta["samples"]["experiments_complete"] == 2
+    assert result.gaps == [0, 1, 0]
+    assert result.to_dict()["experiments"][1]["gaps"] == 1
+    # the saved session splits experiment 1 at the same place
+    data = load_session(session.path)
+    ex1 = list(data.experiments())[1]
+    assert [len(p[0]) for p in ex1.pieces()] == [10, 17]
+
+
+def test_ctrl_c_zeroes_output_and_keeps_every_sample(tmp_path):
+    cfg = _cfg(5)
+    import dataclasses
+
+    cfg = dataclasses.replace(cfg, experiment=dataclasses.replace(cfg.experiment, block_size=8))
+    transport = SimTransport(config=cfg)
+    rec = Recorder(interrupt_after=10)  # block 10: experiment 2, samples 8..15
+    session = SessionWriter(tmp_path, "sim", cfg.to_dict())
+    with pytest.raises(KeyboardInterrupt), transport:
+        Runner(transport, cfg, session=session, sinks=[rec]).run()
+    assert transport.output_zeroed
+    assert rec.events[-1] == "abort:interrupted (Ctrl+C)"
+    session.finish("aborted", "interrupted (Ctrl+C)")
+    data = load_session(session.path)
+    assert data.status == "aborted"
+    assert len(data.samples) == 2 * 32 + 16  # the interrupted block was written first
+    assert data.meta["samples"]["received"] == 80
+
+
+def test_transport_error_aborts_with_the_samples_so_far(tmp_path):
+    cfg = _cfg(3)
+    transport = LossySim(config=cfg, lose={}, fail_at=(1, 0))
+    rec = Recorder()
+    session = SessionWriter(tmp_path, "sim", cfg.to_dict())
+    with pytest.raises(LinkLost, match="experiment 1"), transport:
+        Runner(transport, cfg, session=session, sinks=[rec]).run()
+    assert rec.events[-1].startswith("abort:device vanished")
+    assert session.meta["samples"]["received"] == 32
+
+
+def test_analyse_pools_pieces_and_oe_beats_the_mean_of_ls():
+    cfg = _cfg(40, excitation="prbs")
+    transport = SimTransport(config=cfg)
+    with transport:
+        runner = Runner(transport, cfg, true_model=transport.true_model(0.1))
+        result = runner.run()
+    err = {k: result.metrics[k]["theta_error"] for k in ("mean", "arx", "iv", "sriv", "oe")}
+    assert err["oe"] < 0.01 and err["sriv"] < 0.01 and err["iv"] < 0.01
+    assert err["mean"] > 10 * err["oe"]  # the paper's mean of LS stays biased
+    again = analyse([(r.experiment_id, r.pieces_kt, r.stats.gaps) for r in runner.records],
+                    cfg.fit, 0.1, true_model=transport.true_model(0.1), paper=True)
+    assert json.dumps(again.to_dict(), sort_keys=True) == json.dumps(result.to_dict(),
+                                                                      sort_keys=True)
