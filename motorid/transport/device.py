@@ -377,6 +377,8 @@ class DeviceProtocolTransport(Transport):
                     last_progress = time.monotonic()
                     next_k = max(next_k, msg.k0 + n)
                     yield SampleBlock(request.experiment_id, msg.seq, msg.k0, t, u, y)
+                    # time the consumer spends on a block is not the device's silence
+                    last_progress = time.monotonic()
                 elif isinstance(msg, Done):
                     if msg.experiment_id != exp:
                         continue
