@@ -9,6 +9,7 @@ import time
 import can
 import numpy as np
 import pytest
+from can.interfaces.virtual import channels as virtual_channels
 
 from motorid.config import config_from_dict
 from motorid.emulator.can_node import BusNode, CanNode
@@ -33,9 +34,11 @@ _channels = itertools.count()
 
 
 @pytest.fixture
-def channel() -> str:
-    """A virtual channel of its own for each test."""
-    return f"motorid-test-{next(_channels)}"
+def channel():
+    """A virtual channel of its own for each test; no bus on it may outlive the test."""
+    name = f"motorid-test-{next(_channels)}"
+    yield name
+    assert name not in virtual_channels, f"a bus on virtual channel {name} was not shut down"
 
 
 def _device(faults: DeviceFaults | None = None) -> EmulatedDevice:
@@ -195,6 +198,38 @@ def test_bus_off_is_one_clear_line(channel):
     assert tr.last_stats.n_received < 200
 
 
+def test_a_storm_of_error_frames_is_one_clear_line(channel):
+    with _node(channel, 8), CanTransport(f"virtual:{channel}", node=8) as tr, \
+            can.Bus(interface="virtual", channel=channel) as controller:
+        with pytest.raises(LinkLost, match=r"50 CAN error frames in a row \(bus error\)"):
+            for _ in tr.run(_request(0, 200)):
+                for _ in range(60):
+                    controller.send(can.Message(arbitration_id=0x080, is_error_frame=True,
+                                                data=bytes(8)))
+    assert tr.last_stats.link["error_frames"] >= 50
+
+
+def test_error_frames_during_the_handshake_name_the_likely_cause(channel):
+    tr = CanTransport(f"virtual:{channel}", node=3, handshake_timeout=0.3)
+    stop = threading.Event()
+
+    def unacknowledged(bus: can.BusABC) -> None:  # every frame the host sends draws an error
+        while not stop.is_set():
+            if bus.recv(timeout=0.02) is not None:
+                bus.send(can.Message(arbitration_id=0x020, is_error_frame=True, data=bytes(8)))
+
+    with can.Bus(interface="virtual", channel=channel) as controller:
+        errors = threading.Thread(target=unacknowledged, args=(controller,))
+        errors.start()
+        try:
+            with pytest.raises(HandshakeTimeout,
+                               match=r"error frames \(no ACK on transmission\).*same bitrate"):
+                tr.open()
+        finally:
+            stop.set()
+            errors.join()
+
+
 def test_python_can_configuration_is_honoured(channel, monkeypatch, tmp_path):
     monkeypatch.setenv("HOME", str(tmp_path))
     monkeypatch.setenv("CAN_INTERFACE", "virtual")
@@ -202,6 +237,8 @@ def test_python_can_configuration_is_honoured(channel, monkeypatch, tmp_path):
     with _node(channel, 9), create_transport("can", channel=None, node=9, bitrate=None) as tr:
         assert tr.info.name == f"CAN node 9 on virtual:{channel}"
         assert tr.info.encoder_cpr == 65535
+        assert tr.info.extra["can_node"] == 9
+        assert tr.info.extra["can_interface"] == "virtual"
 
 
 def test_no_interface_anywhere_is_one_clear_line(monkeypatch, tmp_path):

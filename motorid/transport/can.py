@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from dataclasses import replace
 from typing import Any
 
 import can
@@ -31,7 +32,7 @@ from motorid.protocol.can import (
     node_filter,
 )
 from motorid.protocol.messages import Hello, Message, Run
-from motorid.transport.base import DeviceNotFound, LinkLost
+from motorid.transport.base import DeviceInfo, DeviceNotFound, LinkLost
 from motorid.transport.device import DeviceProtocolTransport
 
 __all__ = ["CanTransport", "parse_channel", "SILENCE_TIMEOUT"]
@@ -151,6 +152,14 @@ class CanTransport(DeviceProtocolTransport):
                 "the bitrate (--bitrate)")
 
     # -- link hooks ----------------------------------------------------------------------
+    def _open(self) -> DeviceInfo:
+        info = super()._open()
+        cfg = self._bus_config
+        extra = {**info.extra, "can_node": self.node, "can_interface": cfg.get("interface"),
+                 "can_channel": None if cfg.get("channel") is None else str(cfg["channel"]),
+                 "can_bitrate": cfg.get("bitrate")}
+        return replace(info, extra=extra)
+
     def _connect(self) -> None:
         try:
             config = dict(can.util.load_config(config=dict(self._requested)))
