@@ -478,7 +478,7 @@ def fit_csv(args: argparse.Namespace) -> int:
     b = [0, *cuts.tolist(), len(k)]
     pieces = [(k[i:j], t[i:j], u[i:j], y[i:j]) for i, j in zip(b[:-1], b[1:], strict=True)]
     result = analyse([(0, pieces, len(cuts))], fit, dt)
-    print_results(result, title=f"{args.csv}: {len(u)} samples, dt = {dt:g} s")
+    print_results(result, title=f"{Path(args.csv).name}: {len(u)} samples, dt = {dt:g} s")
     if args.save:
         write_json_atomic(Path(args.save), result.to_dict())
         print(f"models written to {args.save}")

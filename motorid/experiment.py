@@ -502,7 +502,7 @@ def analyse(experiments: Sequence[tuple[int, list, int]], fit: FitConfig, dt: fl
                                                         nk=nk)
             except (ValueError, np.linalg.LinAlgError) as err:
                 failures["noise_free"] = str(err)
-    if ok.any():
+    if ok.any() and len(ids) > 1:  # one record: "first" and "mean" are just pooled LS
         first = int(np.flatnonzero(ok)[0])
         result.models["first"] = ident.Model(thetas[first], na, nb, nk, dt, method="arx")
         result.models["mean"] = ident.average([ident.Model(th, na, nb, nk, dt, method="arx")

@@ -93,7 +93,6 @@ def test_paper_report_and_exports(paper_session):
     for png in ("step_response.png", "estimates.png", "experiment.png"):
         assert f"]({png})" in report
         assert (folder / png).read_bytes()[:4] == b"\x89PNG"
-    assert "| pooled OE |" not in report or True
     assert "output error (OE)" in report and "paper eq. (16)" in report
     mat = loadmat(folder / "models.mat")
     oe = mat["oe"][0, 0]

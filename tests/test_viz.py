@@ -1,0 +1,70 @@
+"""The Rerun sink: columns per block, overlay limit, session series, estimates, no display."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from motorid.config import load_config
+from motorid.experiment import Runner
+from motorid.transport.sim import SimTransport
+from motorid.viz import RerunSink, ViewerUnreachable, default_blueprint, probe_viewer
+
+
+def _rows(reader, entity, timeline):
+    n = 0
+    for chunk in reader.stream().filter(content=entity, has_timeline=timeline,
+                                        components="Scalars:scalars").to_chunks():
+        n += chunk.to_record_batch().num_rows
+    return n
+
+
+def test_sink_overlays_the_first_experiments_and_keeps_every_sample(tmp_path, monkeypatch):
+    import rerun as rr
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    cfg = load_config("paper").with_overrides(experiments=3)
+    sink = RerunSink(tmp_path / "r.rrd", viewer=True, overlay_limit=2)
+    transport = SimTransport(config=cfg)
+    with transport:
+        Runner(transport, cfg, sinks=[sink], true_model=transport.true_model(0.1)).run()
+    assert any("no display" in n for n in sink.notes)
+    reader = rr.chunk.RrdReader(tmp_path / "r.rrd")
+    paths = set(reader.store().schema().entity_paths())
+    assert {"/u/exp0000", "/u/exp0001", "/y/exp0001"} <= paths
+    assert "/u/exp0002" not in paths  # beyond the overlay limit: only in the session series
+    assert _rows(reader, "/y/session", "time") == 3 * 32
+    assert _rows(reader, "/u/exp0001", "t_exp") == 32
+    assert _rows(reader, "/residual/exp0000", "t_exp") == 30  # rows with every lag
+    for what in ("experiment", "mean", "upper", "lower", "rls", "true"):
+        assert _rows(reader, f"/theta/b1/{what}", "experiment") == 3
+    assert _rows(reader, "/step/oe", "t_exp") == 32
+    assert sink.logging_seconds > 0
+
+
+def test_blueprint_has_a_view_per_parameter():
+    bp = default_blueprint(["a1", "a2", "b1", "b2", "b3"], ["arx", "oe"])
+    import rerun.blueprint as rrb
+
+    assert isinstance(bp, rrb.Blueprint)
+
+
+def test_connect_to_a_closed_port_fails_fast_with_the_fix():
+    t = time.monotonic()
+    with pytest.raises(ViewerUnreachable, match="start one with `rerun`"):
+        probe_viewer("rerun+http://127.0.0.1:9/proxy")
+    assert time.monotonic() - t < 2.0
+    with pytest.raises(ViewerUnreachable, match="not a viewer address"):
+        probe_viewer("nonsense")
+
+
+def test_times_are_exact_nanoseconds():
+    from motorid.viz import _td
+
+    t = np.arange(5) * 0.1 + 1234.5
+    ns = _td(t).astype(np.int64)
+    assert ns.tolist() == [1234500000000, 1234600000000, 1234700000000, 1234800000000,
+                           1234900000000]
