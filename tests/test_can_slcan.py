@@ -110,6 +110,8 @@ def test_python_can_slcan_end_to_end_with_a_lost_frame(emulator):
     with CanTransport(f"slcan:{pty}", node=5, bitrate=1_000_000,
                       bus_options=NO_SLEEP) as tr:
         assert tr.info.name == f"CAN node 5 on slcan:{pty}"
+        # the acceptance filter passes node 5's ids 0x0A0..0x0BF only
+        assert tr._bus.filters == [{"can_id": 0x0A0, "can_mask": 0x7E0, "extended": False}]
         blocks = list(tr.run(request))
     stats = tr.last_stats
     assert (stats.n_received, stats.gaps, stats.missing_samples) == (499, 1, 1)
