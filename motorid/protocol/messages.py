@@ -293,8 +293,12 @@ class Samples(_Message):
         exp, seq, t0, k0, n = _SAMPLES_HEADER.unpack_from(body)
         if not 0 < n <= MAX_SAMPLES_PER_BLOCK or len(body) != _SAMPLES_HEADER.size + 4 * n:
             raise ProtocolError(f"SAMPLES body is {len(body)} bytes for n = {n}")
-        rec = np.frombuffer(body, dtype=_SAMPLE_DTYPE, offset=_SAMPLES_HEADER.size)
-        return cls(exp, seq, t0, k0, rec["u"].astype(np.int16), rec["dcount"].astype(np.int16))
+        # read-only int16 views into the body: decoding copies nothing per sample
+        pairs = np.frombuffer(body, dtype="<i2", offset=_SAMPLES_HEADER.size)
+        msg = cls.__new__(cls)
+        msg.__dict__.update(experiment_id=exp, seq=seq, t0_us=t0, k0=k0, u=pairs[0::2],
+                            dcount=pairs[1::2])
+        return msg
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Samples):
