@@ -9,7 +9,8 @@ SAMPLES header per block, 8,250 frames/s, a saturated bus. Measured side by side
   process, at the saturated rate (ASCII lines of up to 22 bytes per frame).
 
 For each: frames the node sent (from its DONE) against frames received, frames/s offered
-against received, gaps and missing samples, and the receiving thread's CPU time per frame,
+against received, gaps and missing samples, and the host's CPU time per frame (the
+transport's receive thread and the thread that decodes blocks),
 whence the headroom: how many saturated buses one core could take at that cost.
 
     python benchmarks/bench_can.py [--seconds 2] [--no-write]
@@ -57,14 +58,18 @@ class Result:
 def _measure(variant: str, transport: CanTransport, seconds: float, period: float) -> Result:
     n = int(seconds / period)
     request = ExperimentRequest(0, period, n, PRBS(high=6.0, low=-6.0, order=9), 10.0, BLOCK)
-    cpu0, t0 = time.thread_time(), time.perf_counter()
+    time.sleep(0.15)  # let the receive thread publish its CPU time
+    cpu0, t0 = time.thread_time() + transport.receive_cpu_seconds, time.perf_counter()
     error = ""
     try:
         for _ in transport.run(request):
             pass
     except TransportError as exc:
         error = type(exc).__name__
-    wall, cpu = time.perf_counter() - t0, time.thread_time() - cpu0
+    wall = time.perf_counter() - t0
+    cpu_main = time.thread_time()
+    time.sleep(0.15)
+    cpu = cpu_main + transport.receive_cpu_seconds - cpu0
     stats = transport.last_stats
     sent = n + -(-n // BLOCK)  # SAMPLE frames and SAMPLES headers the node produced
     received = stats.link["sample_frames"]
@@ -128,7 +133,8 @@ def main() -> int:
             f"{args.seconds:g} device seconds per variant. Received frames/s is measured over "
             "the whole run, RUN to DONE "
             "(it includes the first period and the last block's wait). Host CPU is the "
-            "receiving thread's own time; headroom is how many saturated buses one core "
+            "time of the transport's two threads (the one that drains the bus and the one "
+            "that decodes frames into blocks); headroom is how many saturated buses one core "
             "would take at that cost.\n\n" + table + "\n\n" + ratios + "\n\n"
             "On the virtual bus the host keeps up with a saturated bus with no gap, at a "
             "fraction of a core. Through an slcan adapter, python-can's slcan interface reads "

@@ -17,6 +17,8 @@ stops (reported after :attr:`CanTransport.silence_timeout`, 0.5 s by default).
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from collections import deque
 from dataclasses import replace
@@ -84,6 +86,57 @@ def _describe_error_frame(msg: can.Message) -> str:
     return ", ".join(classes) or f"error class 0x{msg.arbitration_id:x}"
 
 
+class _BusReader(threading.Thread):
+    """Drains the bus into a queue, so the interface's own receive buffer (a SocketCAN
+    socket holds a few hundred frames) never overflows while the consumer is busy.
+
+    Only standard data frames of ``node`` (when filtering in software) and error frames are
+    queued; an exception that ends the thread is queued too, for the consumer to raise.
+    """
+
+    def __init__(self, bus: can.BusABC, node: int, software_filter: bool,
+                 counters: dict[str, int]) -> None:
+        super().__init__(name=f"motorid-can-rx-{node}", daemon=True)
+        self.bus, self.node, self.software_filter = bus, node, software_filter
+        self.counters = counters
+        self.queue: queue.SimpleQueue[can.Message | BaseException] = queue.SimpleQueue()
+        self.cpu_seconds = 0.0
+        """CPU time this thread has used (updated as it runs)."""
+        self.last_frame: float | None = None
+        """``time.monotonic()`` when the last data frame of the node arrived."""
+        self._stopping = threading.Event()
+
+    def run(self) -> None:
+        bus, put, node = self.bus, self.queue.put, self.node
+        n = 0
+        try:
+            while not self._stopping.is_set():
+                msg = bus.recv(timeout=0.05)
+                n += 1
+                if n % 256 == 0 or msg is None:
+                    self.cpu_seconds = time.thread_time()
+                if msg is None:
+                    continue
+                if not msg.is_error_frame and (
+                        msg.is_extended_id or msg.is_remote_frame or msg.is_fd
+                        or (self.software_filter and msg.arbitration_id >> 5 != node)):
+                    self.counters["foreign"] += 1
+                    continue
+                if not msg.is_error_frame:
+                    self.last_frame = time.monotonic()
+                put(msg)
+        except BaseException as exc:  # handed to the consumer, which raises LinkLost
+            if not self._stopping.is_set():
+                put(exc)
+        finally:
+            self.cpu_seconds = time.thread_time()
+
+    def stop(self) -> None:
+        self._stopping.set()
+        if self.is_alive() and threading.current_thread() is not self:
+            self.join(timeout=1.0)
+
+
 class CanTransport(DeviceProtocolTransport):
     """A motorid node on a CAN bus.
 
@@ -127,6 +180,8 @@ class CanTransport(DeviceProtocolTransport):
         config.update(bus_options or {})
         self._requested = config
         self._bus: can.BusABC | None = None
+        self._reader: _BusReader | None = None
+        self._link_error: LinkLost | None = None
         self._bus_config: dict[str, Any] = {}
         self._software_filter = False
         self._assembler = DeviceMessageAssembler(node)
@@ -134,8 +189,6 @@ class CanTransport(DeviceProtocolTransport):
         self._error_frames = 0
         self._error_run = 0
         self._last_error = ""
-        self._last_seen: float | None = None
-        self._last_call_end = 0.0
 
     # -- naming --------------------------------------------------------------------------
     def _link_name(self) -> str:
@@ -197,10 +250,15 @@ class CanTransport(DeviceProtocolTransport):
                         "(socketcan) that the interface is up: ip link set can0 up type can "
                         "bitrate 1000000")
             raise DeviceNotFound(f"cannot open CAN channel {where}: {text}; {hint}") from None
-        self._last_seen = None
-        self._last_call_end = time.monotonic()
+        self._link_error = None
+        self._reader = _BusReader(self._bus, self.node, self._software_filter,
+                                  self._assembler.counters)
+        self._reader.start()
 
     def _disconnect(self) -> None:
+        reader, self._reader = self._reader, None
+        if reader is not None:
+            reader.stop()
         bus, self._bus = self._bus, None
         if bus is not None:
             try:
@@ -216,7 +274,6 @@ class CanTransport(DeviceProtocolTransport):
             self._assembler.reset()
         elif isinstance(msg, Run):
             self._assembler.expect(msg)
-            self._pending.clear()
         for frame in encode_host_message(msg, self.node):
             message = can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
                                   is_extended_id=False)
@@ -230,27 +287,20 @@ class CanTransport(DeviceProtocolTransport):
                 ) from None
 
     def _recv_message(self, timeout: float) -> Message | None:
-        bus = self._bus
-        if bus is None:
+        if self._bus is None:
             raise LinkLost(f"{self._link_name()} is closed")
-        start = time.monotonic()
-        if start - self._last_call_end > self.silence_timeout / 2 and self._last_seen:
-            self._last_seen = start  # nobody was listening meanwhile
-        deadline = start + max(timeout, 0.0)
-        try:
-            while not self._pending:
-                now = time.monotonic()
-                self._check_silence(now)
-                left = deadline - now
-                msg = self._recv_frame(bus, min(max(left, 0.0), 0.05))
-                if msg is None:
-                    if left <= 0:
-                        return None
-                    continue
-                self._pending.extend(self._assembler.feed(msg))
-            return self._pending.popleft()
-        finally:
-            self._last_call_end = time.monotonic()
+        deadline = time.monotonic() + max(timeout, 0.0)
+        while not self._pending:
+            now = time.monotonic()
+            self._check_silence(now)
+            left = deadline - now
+            msg = self._recv_frame(min(max(left, 0.0), 0.05))
+            if msg is None:
+                if left <= 0:
+                    return None
+                continue
+            self._pending.extend(self._assembler.feed(msg))
+        return self._pending.popleft()
 
     def _link_counters(self) -> dict[str, int]:
         counters = dict(self._assembler.counters)
@@ -259,37 +309,44 @@ class CanTransport(DeviceProtocolTransport):
 
     # -- internals -----------------------------------------------------------------------
     def _check_silence(self, now: float) -> None:
-        if self._last_seen is not None and now - self._last_seen > self.silence_timeout:
+        last = self._reader.last_frame if self._reader is not None else None
+        if last is not None and now - last > self.silence_timeout:
             raise LinkLost(
-                f"{self._link_name()} went silent: no frame for {now - self._last_seen:.2f} s "
+                f"{self._link_name()} went silent: no frame for {now - last:.2f} s "
                 "although a node heartbeats every 100 ms; check its power, wiring and node id"
             )
 
-    def _recv_frame(self, bus: can.BusABC, timeout: float) -> CanFrame | None:
+    @property
+    def receive_cpu_seconds(self) -> float:
+        """CPU time used so far by the thread that drains the bus."""
+        return self._reader.cpu_seconds if self._reader is not None else 0.0
+
+    def _recv_frame(self, timeout: float) -> CanFrame | None:
+        if self._link_error is not None:
+            raise self._link_error
+        reader = self._reader
+        if reader is None:
+            raise LinkLost(f"{self._link_name()} is closed")
         try:
-            msg = bus.recv(timeout=timeout)
-        except can.CanError as exc:
-            raise LinkLost(f"{self._link_name()}: CAN bus error ({_one_line(exc)}); check "
-                           "the adapter, its cable and the bus wiring") from None
-        except (OSError, ValueError) as exc:  # a serial adapter unplugged mid-read
-            raise LinkLost(f"{self._link_name()}: the CAN adapter is gone "
-                           f"({_one_line(exc)}); check its cable") from None
-        if msg is None:
+            msg = reader.queue.get(timeout=timeout) if timeout > 0 else reader.queue.get_nowait()
+        except queue.Empty:
             return None
+        if isinstance(msg, BaseException):
+            self._link_error = self._lost(msg)
+            raise self._link_error
         if msg.is_error_frame:
             self._error_frame(msg)
             return None
-        if msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
-            self._assembler.counters["foreign"] += 1
-            return None
-        if self._software_filter and msg.arbitration_id >> 5 != self.node:
-            self._assembler.counters["foreign"] += 1
-            return None
         self._error_run = 0
-        frame = CanFrame(msg.arbitration_id, bytes(msg.data))
-        if msg.arbitration_id >> 5 == self.node:
-            self._last_seen = time.monotonic()
-        return frame
+        return CanFrame(msg.arbitration_id, bytes(msg.data))
+
+    def _lost(self, exc: BaseException) -> LinkLost:
+        if isinstance(exc, can.CanError):
+            return LinkLost(f"{self._link_name()}: CAN bus error ({_one_line(exc)}); check "
+                            "the adapter, its cable and the bus wiring")
+        # a serial adapter unplugged mid-read, or a backend failing in its own way
+        return LinkLost(f"{self._link_name()}: the CAN adapter is gone ({_one_line(exc)}); "
+                        "check its cable")
 
     def _error_frame(self, msg: can.Message) -> None:
         self._error_frames += 1
