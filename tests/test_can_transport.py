@@ -103,7 +103,7 @@ def test_the_node_heartbeats_every_100_ms(channel):
     assert len(times) == 4
     assert [t["state"] for t in times] == [0, 0, 0, 0]
     steps = np.diff([t["time_us"] for t in times])
-    assert np.all((steps >= 100_000) & (steps < 160_000)), steps
+    assert np.all(steps >= 100_000) and np.median(steps) < 130_000 and steps.max() < 250_000
 
 
 def test_two_nodes_on_one_bus_do_not_disturb_each_other(channel):

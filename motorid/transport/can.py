@@ -9,7 +9,9 @@ channel is ``INTERFACE:CHANNEL`` in python-can's terms (``socketcan:can0``,
 
 All protocol logic (handshake, RUN, SI conversion, DONE, host heartbeat, stall, FAULT,
 STOP) is :class:`~motorid.transport.device.DeviceProtocolTransport`'s; this module carries
-its messages as frames of one node id, with an acceptance filter for that node, and turns
+its messages as frames of one node id, with an acceptance filter for that node, drains the
+bus in a receive thread (so a busy consumer never overflows the interface's own buffer),
+rebuilds sample blocks with :class:`~motorid.protocol.can.DeviceMessageAssembler`, and turns
 the failures of a CAN link into one line each: a missing interface package or driver, a
 channel that does not open, bus errors, bus-off, error frames, and a node whose heartbeat
 stops (reported after :attr:`CanTransport.silence_timeout`, 0.5 s by default).
