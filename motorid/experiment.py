@@ -75,6 +75,10 @@ LABELS = {
 }
 
 PREFERENCE = ("oe", "sriv", "iv", "arx", "mean")
+
+FIT_BATCH_SECONDS = 0.2
+FIT_BATCH_MAX = 512
+"""Faster than real time, per-experiment fits are batched at most this often / this many."""
 """Which estimate a summary quotes first, when present."""
 
 
@@ -228,6 +232,8 @@ class Runner:
         rls = ident.RecursiveLeastSquares(fit.na, fit.nb, fit.nk, forgetting=self.rls_forgetting)
         virtual = bool(info.extra.get("virtual_time"))
         partial: ExperimentStats | None = None
+        pending: list[tuple[ExperimentRecord, np.ndarray | None]] = []
+        last_delivery = time.monotonic()
         try:
             for e in range(ex.experiments):
                 if e > 0 and ex.rest > 0 and not virtual:
@@ -256,17 +262,18 @@ class Runner:
                     blocks.append(block)
                 stats = self.transport.last_stats
                 partial = None
-                record = self._finish_experiment(e, blocks, stats)
-                if record.model is not None:
-                    welford.add(record.model.theta)
-                rls_theta = np.asarray(rls.theta, dtype=float)
-                live = LiveEstimate(welford.n, welford.mean.copy(), welford.std,
-                                    rls_theta if np.isfinite(rls_theta).all() else None)
+                record = self._record(e, blocks, stats)
                 self.records.append(record)
                 if self.session is not None:
                     self.session.experiment_end(stats)
-                for s in self.sinks:
-                    _call(s, "experiment_end", record, live)
+                rls_theta = np.array(rls.theta, dtype=float)
+                pending.append((record, rls_theta if np.isfinite(rls_theta).all() else None))
+                if (self.realtime or len(pending) >= FIT_BATCH_MAX
+                        or time.monotonic() - last_delivery >= FIT_BATCH_SECONDS):
+                    self._deliver(pending, welford)
+                    pending = []
+                    last_delivery = time.monotonic()
+            self._deliver(pending, welford)
             self.transport.zero_output()
         except BaseException as exc:
             self._abort(exc, partial)
@@ -301,8 +308,8 @@ class Runner:
                 pass
         self.abort_reason = reason
 
-    def _finish_experiment(self, e: int, blocks: list[SampleBlock],
-                           stats: ExperimentStats) -> ExperimentRecord:
+    def _record(self, e: int, blocks: list[SampleBlock],
+                stats: ExperimentStats) -> ExperimentRecord:
         if blocks:
             k = np.concatenate([np.arange(b.k0, b.k0 + len(b)) for b in blocks])
             t = np.concatenate([b.t for b in blocks])
@@ -311,20 +318,48 @@ class Runner:
         else:
             k = np.zeros(0, dtype=np.int64)
             t = u = y = np.zeros(0)
-        record = ExperimentRecord(e, stats, k, t, u, y)
+        return ExperimentRecord(e, stats, k, t, u, y)
+
+    def _deliver(self, pending: list[tuple[ExperimentRecord, np.ndarray | None]],
+                 welford: _Welford) -> None:
+        """Fit the experiments that ended since the last delivery, then tell the sinks.
+
+        In real time that is every experiment as it ends; when the transport runs faster
+        than the wall clock, experiments are fitted together (one batched call) every
+        :data:`FIT_BATCH_SECONDS`, which is what a person watching can see anyway.
+        """
+        if not pending:
+            return
         fit = self.config.fit
+        dt = self.config.experiment.sample_period
         tfit = time.perf_counter()
-        pieces = pieces_to_experiments(record.pieces_kt, self.config.experiment.sample_period,
-                                       max(fit.na, fit.nb + fit.nk - 1) + fit.na + fit.nb)
-        if pieces:
-            try:
-                record.model = ident.fit(pieces, method="arx", na=fit.na, nb=fit.nb, nk=fit.nk)
-            except (ValueError, RuntimeError, np.linalg.LinAlgError) as err:
-                record.error = str(err)
-        else:
-            record.error = "too few contiguous samples to fit"
+        min_len = max(fit.na, fit.nb + fit.nk - 1) + fit.na + fit.nb
+        pieces = [pieces_to_experiments(r.pieces_kt, dt, min_len) for r, _ in pending]
+        single = [i for i, ps in enumerate(pieces) if len(ps) == 1]
+        if single:
+            batch = ident.fit_each([pieces[i][0] for i in single], method="arx", na=fit.na,
+                                   nb=fit.nb, nk=fit.nk)
+            for j, i in enumerate(single):
+                if batch.ok[j]:
+                    pending[i][0].model = batch[j]
+                else:
+                    pending[i][0].error = batch.failures.get(j, "fit failed")
+        for i, ps in enumerate(pieces):
+            record = pending[i][0]
+            if not ps:
+                record.error = "too few contiguous samples to fit"
+            elif len(ps) > 1:
+                try:
+                    record.model = ident.fit(ps, method="arx", na=fit.na, nb=fit.nb, nk=fit.nk)
+                except (ValueError, RuntimeError, np.linalg.LinAlgError) as err:
+                    record.error = str(err)
         self.fit_seconds += time.perf_counter() - tfit
-        return record
+        for record, rls_theta in pending:
+            if record.model is not None:
+                welford.add(record.model.theta)
+            live = LiveEstimate(welford.n, welford.mean.copy(), welford.std, rls_theta)
+            for s in self.sinks:
+                _call(s, "experiment_end", record, live)
 
 
 # -- analysis ----------------------------------------------------------------------------
@@ -520,21 +555,36 @@ def analyse(experiments: Sequence[tuple[int, list, int]], fit: FitConfig, dt: fl
     return result
 
 
-def _rmse_prediction(m: Any, data: list, first_row: int) -> float:
-    r = [np.asarray(e.y)[first_row:] - m.predict(e.u, e.y)[first_row:] for e in data]
-    r = np.concatenate(r)
-    return float(np.sqrt(np.mean(r**2)))
+def _by_length(data: list) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Pieces grouped by length as 2-D (pieces × samples) ``u`` and ``y``, for batched filters."""
+    groups: dict[int, list] = {}
+    for e in data:
+        groups.setdefault(len(e.u), []).append(e)
+    return [(np.array([e.u for e in g]), np.array([e.y for e in g])) for g in groups.values()]
 
 
-def _rmse_simulation(m: Any, data: list) -> float:
-    r = np.concatenate([np.asarray(e.y) - m.simulate(e.u) for e in data])
-    return float(np.sqrt(np.mean(r**2)))
+def _rmse_prediction(m: Any, groups: list, first_row: int) -> float:
+    sq, n = 0.0, 0
+    for u, y in groups:
+        r = (y - m.predict(u, y))[:, first_row:]
+        sq += float(np.sum(r**2))
+        n += r.size
+    return math.sqrt(sq / n) if n else math.nan
 
 
-def _fit_percent(m: Any, data: list) -> float:
-    y = np.concatenate([np.asarray(e.y) for e in data])
-    r = np.concatenate([np.asarray(e.y) - m.simulate(e.u) for e in data])
-    return float(100.0 * (1.0 - np.linalg.norm(r) / np.linalg.norm(y - y.mean())))
+def _rmse_simulation(m: Any, groups: list) -> float:
+    sq, n = 0.0, 0
+    for u, y in groups:
+        r = y - m.simulate(u)
+        sq += float(np.sum(r**2))
+        n += r.size
+    return math.sqrt(sq / n) if n else math.nan
+
+
+def _fit_percent(m: Any, groups: list) -> float:
+    y_all = np.concatenate([y.ravel() for _, y in groups])
+    r_all = np.concatenate([(y - m.simulate(u)).ravel() for u, y in groups])
+    return float(100.0 * (1.0 - np.linalg.norm(r_all) / np.linalg.norm(y_all - y_all.mean())))
 
 
 def _metrics(result: StudyResult, data: list, true: Any) -> dict[str, dict[str, float]]:
@@ -542,6 +592,7 @@ def _metrics(result: StudyResult, data: list, true: Any) -> dict[str, dict[str, 
     models = dict(result.models)
     if true is not None:
         models = {"true": true, **models}
+    groups = _by_length(data)
     n_step = result.step_samples
     y_true_step = true.step_response(n_step) if true is not None else None
     for name, m in models.items():
@@ -550,9 +601,9 @@ def _metrics(result: StudyResult, data: list, true: Any) -> dict[str, dict[str, 
         row: dict[str, Any] = {}
         try:
             first_row = max(m.na, m.nb + m.nk - 1)
-            row["rmse_prediction"] = _num(_rmse_prediction(m, data, first_row))
-            row["rmse_simulation"] = _num(_rmse_simulation(m, data))
-            row["fit_percent"] = _num(_fit_percent(m, data))
+            row["rmse_prediction"] = _num(_rmse_prediction(m, groups, first_row))
+            row["rmse_simulation"] = _num(_rmse_simulation(m, groups))
+            row["fit_percent"] = _num(_fit_percent(m, groups))
         except (ValueError, np.linalg.LinAlgError) as err:
             row["error"] = str(err)
         row["static_gain"] = _num(m.static_gain)

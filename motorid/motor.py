@@ -340,6 +340,7 @@ class MotorRig:
         self._tau_random = 0.0
         self._count_prev = 0
         self.noise_sigma = 0.0
+        self._rest_cache: dict[tuple[float, float], np.ndarray] = {}
         sub = self.options.substeps
         fine = motor.discretize(self.dt / sub)
         self._fine = (fine.Ad, fine.Bd)
@@ -427,11 +428,14 @@ class MotorRig:
         tau = load.torque if load.kind == "constant" else 0.0
         if self.options.friction == 0.0:
             # exact: x(t + T) = e^{AT} x + ∫ e^{As} ds B τ, in one matrix exponential
-            A, B = self.motor.state_space()
-            M = np.zeros((4, 4))
-            M[:3, :3] = A
-            M[:3, 3] = B[:, 1] * tau
-            E = expm(M * duration)
+            key = (float(duration), float(tau))
+            E = self._rest_cache.get(key)
+            if E is None:
+                A, B = self.motor.state_space()
+                M = np.zeros((4, 4))
+                M[:3, :3] = A
+                M[:3, 3] = B[:, 1] * tau
+                E = self._rest_cache[key] = expm(M * duration)
             self.x = E[:3, :3] @ self.x + E[:3, 3]
         else:
             steps = max(1, min(int(round(duration / self.dt)), 400))
