@@ -165,6 +165,15 @@ def test_a_lost_header_places_the_samples_by_their_time_low_bits():
                                                          (32, 1, 1_032_003)]
 
 
+def test_without_a_run_blocks_still_hold_at_most_32_samples():
+    asm = DeviceMessageAssembler(1)
+    frames = encode_device_message(_samples(0, 32), 1, 1000)
+    frames += encode_device_message(_samples(32, 8), 1, 1000)[1:]  # no header for 32..39
+    blocks = _feed_all(asm, frames) + asm.flush()
+    assert [(b.k0, len(b.u)) for b in blocks] == [(0, 32)]
+    assert asm.counters["orphan_samples"] == 8  # no RUN: no period to place them in time
+
+
 def test_samples_before_any_header_are_counted_not_guessed():
     asm = DeviceMessageAssembler(1)
     asm.expect(RUN)
@@ -185,6 +194,22 @@ def test_bad_frames_are_ignored_and_counted():
     c = asm.counters
     assert (c["bad_length"], c["unknown_command"], c["bad_frames"], c["foreign"],
             c["host_frames"]) == (2, 1, 3, 1, 1)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 0x7FF), st.binary(max_size=8)), max_size=40))
+@pytest.mark.parametrize("after_run", [True, False])
+def test_random_frames_never_break_the_host_and_bad_ones_are_counted(after_run, frames):
+    asm = DeviceMessageAssembler(3)
+    if after_run:
+        asm.expect(RUN)
+    for can_id, data in frames:
+        for msg in asm.feed(CanFrame(can_id, data)):
+            assert msg.pack()  # whatever comes out is a well-formed message
+    c = asm.counters
+    assert c["frames"] == sum(1 for can_id, _ in frames if can_id >> 5 == 3)
+    assert c["foreign"] == len(frames) - c["frames"]
+    assert c["bad_frames"] == c["bad_length"] + c["unknown_command"] + c["incomplete"]
 
 
 def test_incomplete_multi_frame_messages_are_refused():

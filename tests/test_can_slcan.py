@@ -47,6 +47,7 @@ def test_adapter_answers_the_commands_python_can_sends():
                                      b"t00D8" b"0040" b"FF00" b"E02E" b"20" b"00",
                                      b"t0028" b"01" b"00" b"01" b"00" b"0024F400"]
     assert a.feed(b"t00120100\r", 0.0) == b"z\rt00720103\r"  # 2-byte HELLO → NACK
+    assert a.feed(b"t01F0\r", 0.0) == b"z\rt00721F02\r"  # unknown command → NACK
     assert a.feed(b"T000000010\rr0010\r", 0.0) == b"Z\rz\r"  # not motorid frames
     assert a.feed(b"t0012zz\r", 0.0) == b"\a"     # bad hex
     assert a.feed(b"C\rt0010\r", 0.0) == b"\r\a"  # closed: cannot transmit

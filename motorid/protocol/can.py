@@ -25,6 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from motorid.protocol.messages import (
+    MAX_SAMPLES_PER_BLOCK,
     Ack,
     DeviceHeartbeat,
     DeviceState,
@@ -521,11 +522,12 @@ class DeviceMessageAssembler:
         block.u.append(u)
         block.dcount.append(dcount)
         run = self._run
+        size = (run.block_size or 1) if run is not None else MAX_SAMPLES_PER_BLOCK
+        end = (block.k0 // size + 1) * size
         if run is not None:
-            size = run.block_size or 1
-            end = min((block.k0 // size + 1) * size, run.n_samples)
-            if k + 1 >= end:
-                out += self._close_block()
+            end = min(end, run.n_samples)
+        if k + 1 >= end:
+            out += self._close_block()
         return out
 
 
