@@ -124,7 +124,7 @@ static void pace(void)
 static void on_sleep(avr_t *avr, avr_cycle_count_t how_long)
 {
     (void)avr;
-    sim.sleep_cycles += how_long;
+    sim.sleep_cycles += how_long + 1; /* simavr adds one cycle to every sleep */
     pace();
 }
 
@@ -206,11 +206,14 @@ static void on_uart_tx(avr_irq_t *irq, uint32_t value, void *param)
     sim.tx_bytes++;
 }
 
-/* quadrature phase of a count: A leads B for positive rotation */
+/* Quadrature phase of a count: A leads B for positive rotation. Count 0 has both pins high:
+ * simavr 1.6 starts polling a low INT pin every cycle while EICRA still holds its reset
+ * value (low-level mode) and never stops while the pin stays low, which would slow the
+ * simulation to half speed with the shaft at rest. */
 static void drive_encoder(long long count)
 {
-    static const int a_of_phase[4] = {0, 1, 1, 0};
-    static const int b_of_phase[4] = {0, 0, 1, 1};
+    static const int a_of_phase[4] = {1, 0, 0, 1};
+    static const int b_of_phase[4] = {1, 1, 0, 0};
     int phase = (int)(count & 3);
     /* simavr 1.6 re-drives a pulled-up input pin to 1 on every PORTD write unless the pin's
      * "external" level is set: keep that level equal to the encoder's output */
