@@ -116,7 +116,7 @@ def main() -> int:
     for r in results:
         rows.append(f"| {r.variant} | {r.offered_fps:,.0f} | {r.received_fps:,.0f} | "
                     f"{r.received_fps / r.offered_fps:.3f} | {r.sent:,} | {r.received:,} | "
-                    f"{r.gaps} | {r.missing} | {r.cpu_us_per_frame:.1f} | "
+                    f"{r.gaps} | {r.missing:,} | {r.cpu_us_per_frame:.1f} | "
                     f"{1e6 / r.cpu_us_per_frame / 8250:.1f} | {r.error or 'DONE'} |")
     table = "\n".join(rows)
     print(table)
@@ -138,7 +138,8 @@ def main() -> int:
             "would take at that cost.\n\n" + table + "\n\n" + ratios + "\n\n"
             "On the virtual bus the host keeps up with a saturated bus with no gap, at a "
             "fraction of a core. Through an slcan adapter, python-can's slcan interface reads "
-            "the serial port one byte at a time (about 200 µs of CPU per frame here), so the "
+            f"the serial port one byte at a time (about {results[1].cpu_us_per_frame:.0f} µs "
+            "of CPU per frame here), so the "
             "host keeps up with a few thousand frames/s only: sample at 2 kHz or less there, "
             "or on Linux attach the adapter with `slcand -o -s8 /dev/ttyACM0 can0` and use "
             "`--can socketcan:can0`, where the kernel parses the frames. A frame the adapter "
