@@ -230,10 +230,16 @@ def test_error_frames_during_the_handshake_name_the_likely_cause(channel):
             errors.join()
 
 
-def test_python_can_configuration_is_honoured(channel, monkeypatch, tmp_path):
+@pytest.mark.parametrize("source", ["environment", "~/.canrc"])
+def test_python_can_configuration_is_honoured(source, channel, monkeypatch, tmp_path):
     monkeypatch.setenv("HOME", str(tmp_path))
-    monkeypatch.setenv("CAN_INTERFACE", "virtual")
-    monkeypatch.setenv("CAN_CHANNEL", channel)
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+    if source == "environment":
+        monkeypatch.setenv("CAN_INTERFACE", "virtual")
+        monkeypatch.setenv("CAN_CHANNEL", channel)
+    else:
+        (tmp_path / ".canrc").write_text(f"[default]\ninterface = virtual\nchannel = {channel}\n")
     with _node(channel, 9), create_transport("can", channel=None, node=9, bitrate=None) as tr:
         assert tr.info.name == f"CAN node 9 on virtual:{channel}"
         assert tr.info.encoder_cpr == 65535
