@@ -7,7 +7,8 @@ per block while an experiment runs, and the parameter estimates in batches.
 
 Entities (signal first, then experiment, so one view overlays all experiments)::
 
-    u/exp0003, y/exp0003            input (V) and speed (rad/s) of experiment 3
+    u/exp0003, y/exp0003            input (V) and speed (rad/s) of experiment 3 (the first
+                                    OVERLAY_LIMIT experiments)
     y_model/exp0003                 that experiment's fitted model simulated on its input
     residual/exp0003                one-step prediction error of that model
     u/session, y/session            every sample, one experiment after another
@@ -35,8 +36,11 @@ import numpy as np
 __all__ = ["RerunSink", "default_blueprint", "OVERLAY_LIMIT", "ViewerUnreachable",
            "has_display", "probe_viewer"]
 
-OVERLAY_LIMIT = 200
-"""Experiments logged as their own ``u/expNNNN`` series; all samples go to ``*/session``."""
+OVERLAY_LIMIT = 50
+"""Experiments logged as their own ``u/expNNNN`` series; all samples go to ``*/session``.
+
+More than a few dozen overlaid curves are unreadable, and each series costs one
+``send_columns`` call (about 0.15 ms) per block: ``docs/performance.md`` has the numbers."""
 
 _SESSION_BUFFER = 20000
 _FLUSH_SECONDS = 0.25
@@ -66,6 +70,21 @@ def probe_viewer(url: str, timeout: float = 1.0) -> None:
     except OSError as e:
         raise ViewerUnreachable(f"no Rerun viewer answers at {url} ({e.strerror or e}); start "
                                 "one with `rerun` or drop --connect") from None
+
+
+_SCALARS_DESCRIPTOR: Any = None
+
+
+def _scalars(values: np.ndarray) -> Any:
+    """``Scalars`` column of one value per row (``rr.Scalars.columns`` without its overhead)."""
+    import rerun as rr
+
+    global _SCALARS_DESCRIPTOR
+    if _SCALARS_DESCRIPTOR is None:
+        _SCALARS_DESCRIPTOR = next(iter(rr.Scalars.columns(scalars=np.zeros(1)))).descriptor
+    values = np.ascontiguousarray(values, dtype=np.float64)
+    return [rr.ComponentColumn(_SCALARS_DESCRIPTOR, rr.components.ScalarBatch(values),
+                               lengths=np.ones(len(values), dtype=np.int32))]
 
 
 def _td(seconds: np.ndarray) -> np.ndarray:
@@ -190,9 +209,9 @@ class RerunSink:
             idx = [rr.TimeColumn("t_exp", duration=_td(block.t - self._t0[e])),
                    rr.TimeColumn("time", duration=_td(block.t))]
             self.rec.send_columns(f"u/exp{e:04d}", indexes=idx,
-                                  columns=rr.Scalars.columns(scalars=block.u))
+                                  columns=_scalars(block.u))
             self.rec.send_columns(f"y/exp{e:04d}", indexes=idx,
-                                  columns=rr.Scalars.columns(scalars=block.y))
+                                  columns=_scalars(block.y))
         self._session_t.append(block.t)
         self._session_u.append(block.u)
         self._session_y.append(block.y)
@@ -218,20 +237,24 @@ class RerunSink:
                 idx = [rr.TimeColumn("t_exp", duration=_td(tt - t0)),
                        rr.TimeColumn("time", duration=_td(tt))]
                 self.rec.send_columns(f"y_model/exp{e:04d}", indexes=idx,
-                                      columns=rr.Scalars.columns(scalars=ysim))
+                                      columns=_scalars(ysim))
                 r = self.ctx.first_row
                 idx_r = [rr.TimeColumn("t_exp", duration=_td(tt[r:] - t0)),
                          rr.TimeColumn("time", duration=_td(tt[r:]))]
                 self.rec.send_columns(f"residual/exp{e:04d}", indexes=idx_r,
-                                      columns=rr.Scalars.columns(scalars=(y - ypred)[r:]))
+                                      columns=_scalars((y - ypred)[r:]))
         theta = record.model.theta if record.model is not None else np.full(
             len(self.param_names), np.nan)
         self._est_rows.append((e, theta, live.mean.copy(), live.std.copy(),
                                None if live.rls is None else live.rls.copy()))
-        if self.ctx.realtime or time.monotonic() - self._last_flush >= _FLUSH_SECONDS:
+        if self.ctx.realtime:
+            # a live viewer and a reader of the file see each experiment as it ends
             self._send_estimates()
             self._send_session()
             self.rec.flush()
+        elif time.monotonic() - self._last_flush >= _FLUSH_SECONDS:
+            self._send_estimates()
+            self._send_session()
             self._last_flush = time.monotonic()
         self.logging_seconds += time.perf_counter() - t
 
@@ -256,7 +279,7 @@ class RerunSink:
                                                          widths=[2.0 if name == "true" else 1.5]),
                          static=True)
             self.rec.send_columns(f"step/{name}", indexes=[rr.TimeColumn("t_exp", duration=tt)],
-                                  columns=rr.Scalars.columns(scalars=y))
+                                  columns=_scalars(y))
         self._close()
         self.logging_seconds += time.perf_counter() - t
 
@@ -285,9 +308,9 @@ class RerunSink:
         t = np.concatenate(self._session_t)
         idx = [rr.TimeColumn("time", duration=_td(t))]
         self.rec.send_columns("u/session", indexes=idx,
-                              columns=rr.Scalars.columns(scalars=np.concatenate(self._session_u)))
+                              columns=_scalars(np.concatenate(self._session_u)))
         self.rec.send_columns("y/session", indexes=idx,
-                              columns=rr.Scalars.columns(scalars=np.concatenate(self._session_y)))
+                              columns=_scalars(np.concatenate(self._session_y)))
         self._session_t.clear()
         self._session_u.clear()
         self._session_y.clear()
@@ -322,5 +345,5 @@ class RerunSink:
                     f"theta/{p}/{what}",
                     indexes=[rr.TimeColumn("experiment", sequence=seq[ok])] if not ok.all()
                     else idx,
-                    columns=rr.Scalars.columns(scalars=values[ok]))
+                    columns=_scalars(values[ok]))
         self._est_rows.clear()
