@@ -21,6 +21,7 @@ typedef struct {
     /* shared with the sample interrupt */
     volatile uint32_t time_us;  /* device clock at the last tick */
     volatile uint8_t phase;
+    volatile uint8_t ticked;    /* a tick since the main loop last looked */
     volatile uint8_t s_head;    /* sample ring: written by the tick */
     uint8_t s_tail;             /* sample ring: read by the main loop */
     volatile uint16_t overruns;
@@ -39,6 +40,7 @@ typedef struct {
     uint16_t n_packed;
     uint16_t tx_dropped;
     uint8_t block_size;
+    bool block_deferred;        /* a whole block waits for transmit room */
     uint8_t end_reason;
     uint8_t end_fault;
     uint16_t host_timeout_ms;
@@ -207,6 +209,7 @@ static void send_block(uint8_t n)
  * counted. With drain set (sampling over) every block waits for room. */
 static void pack_blocks(bool drain)
 {
+    dev.block_deferred = false;
     for (;;) {
         uint8_t ready = samples_ready();
         uint8_t n = dev.block_size;
@@ -234,7 +237,8 @@ static void pack_blocks(bool drain)
                 continue;
             }
             if (ready < SAMPLE_RING_SIZE - 1u - MAX_BLOCK) {
-                return; /* the UART is still busy with earlier blocks: try again later */
+                dev.block_deferred = true; /* the UART is busy with earlier blocks: later */
+                return;
             }
         }
         send_block(n);
@@ -422,7 +426,13 @@ void dev_rx_byte(uint8_t byte)
 
 void dev_poll(void)
 {
+    /* Only a tick (time, samples) or a block waiting for transmit room makes work here;
+     * encoder interrupts wake the loop far more often and must cost next to nothing. */
     uint8_t phase = dev.phase;
+    if (!dev.ticked && !dev.block_deferred && phase != PHASE_ENDED) {
+        return;
+    }
+    dev.ticked = 0;
     if (phase == PHASE_IDLE) {
         return;
     }
@@ -441,29 +451,15 @@ void dev_poll(void)
 
 bool dev_idle(void)
 {
-    uint8_t phase = dev.phase;
-    if (phase == PHASE_IDLE) {
-        return true;
-    }
-    if (phase == PHASE_ENDED) {
-        return false;
-    }
-    uint8_t n = dev.block_size;
-    if ((uint16_t)(dev.n_samples - dev.n_packed) < n) {
-        n = (uint8_t)(dev.n_samples - dev.n_packed);
-    }
-    if (n == 0) {
-        return true; /* everything packed: the last tick ends the experiment */
-    }
-    /* sleep while no whole block waits; a block waiting for transmit room also sleeps
-     * (the UART interrupt wakes the loop) */
-    return samples_ready() < n || tx_ring_free(&dev_tx) < FRAME_ENCODED_MAX(12u + 4u * n);
+    /* a block waiting for transmit room sleeps too: the UART interrupt wakes the loop */
+    return !dev.ticked && dev.phase != PHASE_ENDED;
 }
 
 void dev_tick(int16_t encoder_count)
 {
     uint32_t t = dev.time_us + dev.period_us;
     dev.time_us = t;
+    dev.ticked = 1;
     uint8_t phase = dev.phase;
     if (phase == PHASE_SAMPLING) {
         int16_t u = dev.next_duty;
