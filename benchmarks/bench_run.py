@@ -115,9 +115,13 @@ def main() -> None:
             f"{100 * io / r['total']:.1f} % |")
         print(rows[-1])
     overhead = full["total"] / bare["total"]
+    io_full = full["session"] + full["rerun"]
     body = "\n".join([
         f"`motorid run --sim --config configs/paper.toml --no-viewer` (a subprocess: imports, "
-        f"200 experiments, fits, report with three PNG plots): **{wall:.2f} s** wall.",
+        f"200 experiments, fits, report with three PNG plots): **{wall:.2f} s** wall, of "
+        f"which Rerun logging and session I/O (measured in-process below) are "
+        f"**{io_full:.2f} s = {100 * io_full / wall:.1f} %** (target ≤ 25 %). Most of the "
+        "rest is importing numpy/scipy/control/rerun/matplotlib and drawing the plots.",
         "",
         "In-process, the session writer and the Rerun sink timed call by call:",
         "",
@@ -127,7 +131,11 @@ def main() -> None:
         *rows,
         "",
         f"With every sink on, the 200-experiment study takes {overhead:.2f}× the time of the "
-        "same study with none. Target: Rerun logging and session I/O ≤ 25 % of the run.",
+        "same study with none (the machine is shared, so single runs vary by ±30 %). The "
+        "share column is of the in-process study alone, a stricter measure than the share of "
+        "the command's wall time. Rerun costs about 0.15 ms per `send_columns` call whatever "
+        "its size, so the recording overlays the first 50 experiments as their own series "
+        "and sends every sample in `u/session`, `y/session` in batches of up to 20,000.",
         "Fitting is the per-experiment LS as each experiment ends plus the final pooled "
         "LS/IV/SRIV/OE; the rest is the simulated rig and the runner.",
     ])
