@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from motorid.config import load_config
 from motorid.emulator.can_node import CanNode
 from motorid.emulator.device import EmulatedDevice
 from motorid.emulator.slcan import SlcanAdapter, encode_frame
@@ -160,5 +161,10 @@ def test_motorid_run_over_slcan_from_the_readme(emulator, tmp_path):
     assert data.status == "complete"
     assert data.meta["samples"]["received"] == 1200 and data.meta["gaps"]["total"] == 0
     assert data.meta["transport"]["device"]["encoder_cpr"] == 16384
-    models = json.loads((folder / "models.json").read_text())
-    assert models  # the fits were written
+    models = json.loads((folder / "models.json").read_text())["models"]
+    motor = load_config("can").sim.motor
+    theta_true, *_ = motor.discretize(0.001).arx_theta("mean_speed")
+    theta = np.array(models["oe"]["theta"])
+    np.testing.assert_allclose(theta, theta_true, atol=0.005)
+    gain = theta[2:].sum() / (1 + theta[:2].sum())
+    assert gain == pytest.approx(theta_true[2:].sum() / (1 + theta_true[:2].sum()), rel=1e-3)

@@ -245,6 +245,11 @@ class CanTransport(DeviceProtocolTransport):
             ) from None
         except Exception as exc:  # python-can backends raise many kinds; name it in one line
             text = _one_line(exc)
+            if channel is None and "channel" in text:
+                raise DeviceNotFound(
+                    f"CAN interface {interface} needs a channel: pass --can "
+                    f"{interface}:CHANNEL or set channel in python-can's configuration"
+                ) from None
             if "librar" in text.lower() or isinstance(exc, (NameError, ImportError)):
                 hint = "install the adapter's driver library, or choose another --can interface"
             else:
