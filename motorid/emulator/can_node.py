@@ -76,7 +76,7 @@ class CanNode:
         self.node = node
         self.lose_samples = frozenset(lose_samples)
         self.heartbeat_interval = float(heartbeat_interval)
-        self.counters = {"frames_in": 0, "frames_out": 0, "nacked": 0, "lost_on_purpose": 0}
+        self.counters = {"messages_in": 0, "frames_out": 0, "nacked": 0, "lost_on_purpose": 0}
         self._assembler = HostMessageAssembler(node)
         self._period_us = 0
         self._next_heartbeat = 0.0
@@ -101,14 +101,9 @@ class CanNode:
                               ErrorCode.BAD_LENGTH if known else ErrorCode.UNKNOWN_TYPE)
         if msg is None:
             return []
-        self.counters["frames_in"] += 1
-        if isinstance(msg, Run):
-            period = msg.sample_period_us
+        self.counters["messages_in"] += 1
         replies = self.device.receive(msg, now)
-        if isinstance(msg, Run) and any(isinstance(r, Ack) and r.acked == MessageType.RUN
-                                        for r in replies):
-            self._period_us = period
-        return self._frames(replies, now)
+        return self._frames(replies, now, msg.sample_period_us if isinstance(msg, Run) else None)
 
     def poll(self, now: float) -> list[CanFrame]:
         """Frames due by device time ``now``: samples, DONE, FAULT, the heartbeat."""
@@ -136,9 +131,14 @@ class CanNode:
         self.counters["nacked"] += 1
         return self._frames([*self.device.poll(now), Nack(command, error)], now)
 
-    def _frames(self, messages: list[Message], now: float) -> list[CanFrame]:
+    def _frames(self, messages: list[Message], now: float,
+                run_period_us: int | None = None) -> list[CanFrame]:
+        """Encode ``messages`` in order; an accepted RUN's period applies from its ACK on."""
         frames: list[CanFrame] = []
         for msg in messages:
+            if (run_period_us is not None and isinstance(msg, Ack)
+                    and msg.acked == MessageType.RUN):
+                self._period_us = run_period_us
             if isinstance(msg, DeviceHeartbeat):
                 self._next_heartbeat = now + self.heartbeat_interval
             encoded = encode_device_message(msg, self.node, self._period_us)
