@@ -106,6 +106,22 @@ def test_the_node_heartbeats_every_100_ms(channel):
     assert np.all(steps >= 100_000) and np.median(steps) < 130_000 and steps.max() < 250_000
 
 
+def test_node_heartbeat_schedule_on_the_device_clock():
+    node = CanNode(_device(), 4)
+    hb_id = 4 << 5 | CanCommand.HEARTBEAT
+
+    def beats(frames):
+        return [unpack_frame(f)[1]["time_us"] for f in frames if f.arbitration_id == hb_id]
+
+    assert beats(node.poll(0.0)) == [0]
+    assert node.poll(0.099) == [] and node.next_event_time() == pytest.approx(0.1)
+    assert beats(node.poll(0.1)) == [100_000]
+    # a host heartbeat is answered at once and restarts the 100 ms schedule
+    assert beats(node.handle(Frame(4 << 5 | CanCommand.HOST_HEARTBEAT, b""), 0.15)) == [150_000]
+    assert node.poll(0.2) == []
+    assert beats(node.poll(0.25)) == [250_000]
+
+
 def test_two_nodes_on_one_bus_do_not_disturb_each_other(channel):
     results: dict[int, list] = {}
     errors: list[BaseException] = []
