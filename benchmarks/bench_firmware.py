@@ -109,14 +109,18 @@ def main() -> None:
                   f"{r['isr_encoder_mean']:.0f}, CPU awake {100 * r['cpu_busy']:.1f} %, "
                   f"dropped {d.tx_dropped}/{d.n_blocks} blocks, received {r['received']}/{r['n']}")
 
-    lines = ["| baud | rate | block | sample ISR cycles mean (max) | encoder ISR cycles | "
-             "CPU awake | blocks dropped | samples received |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| baud | rate | block | sample ISR cycles mean (max) | encoder ISR | UART ISR | "
+             "CPU awake: all (ISRs + main loop) | blocks dropped | samples received |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         d = r["done"]
+        isr = sum(r[f"isr_{k}_count"] * r[f"isr_{k}_mean"] for k in ("sample", "encoder", "uart"))
+        isr_share = isr / (r["sim_s"] * F_CPU)
         lines.append(f"| {r['baud']:,} | {r['rate']:,} Hz | {r['block']} | "
                      f"{r['isr_sample_mean']:.0f} ({r['isr_sample_max']}) | "
-                     f"{r['isr_encoder_mean']:.0f} | {100 * r['cpu_busy']:.1f} % | "
+                     f"{r['isr_encoder_mean']:.0f} | {r['isr_uart_mean']:.0f} | "
+                     f"{100 * r['cpu_busy']:.1f} % ({100 * isr_share:.1f} + "
+                     f"{100 * (r['cpu_busy'] - isr_share):.1f}) | "
                      f"{d.tx_dropped} / {d.n_blocks} | {r['received']:,} / {r['n']:,} |")
     by = {(r["baud"], r["rate"], r["block"]): r for r in rows}
     busy_5k = by[(1_000_000, 5000, 32)]["cpu_busy"]
@@ -133,8 +137,11 @@ def main() -> None:
         "`python benchmarks/bench_firmware.py`: the firmware ELF (flash "
         f"{size['flash']:,} B of 32,768, RAM {size['ram']:,} B of 2,048) on a simulated "
         "ATmega328P at 16 MHz in simavr 1.6, driving the harness's motor (a step of "
-        "duty 96/256 = 4.5 V, about 90 rad/s, 17,000 encoder counts/s), one 1-second experiment per "
-        "variant. Interrupt costs are simavr's cycle counts from vector to reti.",
+        "duty 96/256 = 4.5 V, about 90 rad/s, 17,000 encoder counts/s), one 1-second "
+        "experiment per variant (the harness runs about 0.3 s more, idle, around it: CPU "
+        "awake is over the whole run). Interrupt costs are simavr's cycle counts from vector "
+        "to reti; the main loop packs sample blocks (CRC and COBS byte by byte) and sleeps "
+        "otherwise.",
         "",
         *lines,
         "",

@@ -19,6 +19,7 @@
  * --duration):
  *   isr sample <count> <min_cycles> <max_cycles> <mean_cycles>  (Timer1 compare A, entry to reti)
  *   isr encoder <count> <min_cycles> <max_cycles> <mean_cycles> (INT0 and INT1)
+ *   isr uart <count> <min_cycles> <max_cycles> <mean_cycles>    (USART RX and UDRE)
  *   cpu <busy_fraction>
  *   time <sim_s> <wall_s> <lag_dropped_s>
  *   uart <rx_bytes> <tx_bytes>
@@ -47,6 +48,8 @@
 #define TIMER1_COMPA_VECTOR 11 /* ATmega328P */
 #define INT0_VECTOR 1
 #define INT1_VECTOR 2
+#define USART_RX_VECTOR 18
+#define USART_UDRE_VECTOR 19
 #define DUTY_WINDOW_CYCLES 16384u
 
 typedef struct {
@@ -82,7 +85,7 @@ typedef struct {
     unsigned steps;
 
     /* measurements */
-    isr_stats_t isr_sample, isr_encoder;
+    isr_stats_t isr_sample, isr_encoder, isr_uart;
     avr_cycle_count_t sleep_cycles, last_rx_cycle, last_step_cycle;
     unsigned long rx_bytes, tx_bytes;
     long long wall_start_ns;  /* wall time of cycle 0, moved on by dropped lag */
@@ -291,6 +294,7 @@ static void finish(void)
     double wall_s = (double)(monotonic_ns() - sim.wall_origin_ns) / 1e9;
     print_isr("sample", &sim.isr_sample);
     print_isr("encoder", &sim.isr_encoder);
+    print_isr("uart", &sim.isr_uart);
     fprintf(sim.log, "cpu %.4f\n",
             sim.avr->cycle ? 1.0 - (double)sim.sleep_cycles / (double)sim.avr->cycle : 0.0);
     fprintf(sim.log, "time %.6f %.6f %.6f\n", sim_s, wall_s, (double)sim.lag_dropped_ns / 1e9);
@@ -398,6 +402,10 @@ int main(int argc, char **argv)
                             &sim.isr_encoder);
     avr_irq_register_notify(avr_get_interrupt_irq(avr, INT1_VECTOR) + AVR_INT_IRQ_RUNNING, on_isr,
                             &sim.isr_encoder);
+    avr_irq_register_notify(avr_get_interrupt_irq(avr, USART_RX_VECTOR) + AVR_INT_IRQ_RUNNING,
+                            on_isr, &sim.isr_uart);
+    avr_irq_register_notify(avr_get_interrupt_irq(avr, USART_UDRE_VECTOR) + AVR_INT_IRQ_RUNNING,
+                            on_isr, &sim.isr_uart);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT),
                             on_uart_rx, NULL);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT),
