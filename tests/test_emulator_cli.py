@@ -63,3 +63,20 @@ def test_emulate_serial_prints_the_pty_path_first_and_serves_until_killed():
     assert proc.returncode == 0
     assert out == ""
     assert f"serving on {path}" in err
+
+
+def test_emulate_slcan_is_dispatched_to_the_can_adapter():
+    proc = subprocess.Popen([sys.executable, "-m", "motorid.emulator.cli", "--slcan",
+                             "--node", "3"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip().startswith("/dev/pts/")
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=5)
+    assert "node 3" in err
+
+
+def test_node_out_of_range_is_refused():
+    with pytest.raises(ValueError, match="--node 64 is outside 0..63"):
+        device_from_args(parse("--slcan", "--node", "64"))

@@ -73,6 +73,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="longest sample period the device accepts (default 1 s)")
     dev.add_argument("--time-scale", type=float, default=1.0, metavar="FACTOR",
                      help="device seconds per wall second (default 1: real time)")
+    can = parser.add_argument_group("slcan")
+    can.add_argument("--node", type=_count, default=0,
+                     help="--slcan: CAN node id, 0..63 (default 0)")
+    can.add_argument("--bitrate", type=_positive_int, default=1_000_000,
+                     help="--slcan: CAN bit rate in bit/s (default 1000000)")
+    can.add_argument("--lose-sample", type=_count, action="append", default=[], metavar="K",
+                     help="--slcan: lose the CAN frame of sample K (repeatable)")
     faults = parser.add_argument_group("faults (for tests)")
     faults.add_argument("--drop-block", type=_count, action="append", default=[], metavar="SEQ",
                         help="lose the SAMPLES block with this sequence number in every "
@@ -117,6 +124,9 @@ def device_from_args(args: argparse.Namespace) -> EmulatedDevice:
     if not 0 < supply <= 65.535:
         raise ValueError(f"--supply {supply:g} V is outside 0..65.535 V (INFO carries mV in "
                          "16 bits)")
+    node = getattr(args, "node", 0)
+    if not 0 <= node <= 63:
+        raise ValueError(f"--node {node} is outside 0..63")
     if not args.time_scale > 0:
         raise ValueError(f"--time-scale must be > 0, got {args.time_scale:g}")
     faults = DeviceFaults(
