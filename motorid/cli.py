@@ -320,9 +320,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     for note in rerun.notes:
         print(f"note: {note}", file=sys.stderr)
+    session.finish("complete", summary=result.summary())
     _write_results(session.path, result, session.meta, first=_first(runner.records),
                    plots=not args.no_plots)
-    session.finish("complete", summary=result.summary())
     if show:
         from motorid.report import print_results
 

@@ -90,6 +90,7 @@ def test_paper_report_and_exports(paper_session):
 
     folder, _ = paper_session
     report = (folder / "report.md").read_text()
+    assert "- status: **complete**" in report and "ended None" not in report
     for png in ("step_response.png", "estimates.png", "experiment.png"):
         assert f"]({png})" in report
         assert (folder / png).read_bytes()[:4] == b"\x89PNG"
