@@ -7,6 +7,7 @@ import math
 import os
 import threading
 import time
+import tty
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -17,6 +18,7 @@ import serial
 from motorid.emulator.device import DeviceFaults, EmulatedDevice
 from motorid.emulator.serial_pty import LinkFaults, PtyDeviceServer
 from motorid.motor import DCMotor
+from motorid.protocol.frames import StreamDecoder, encode_frame
 from motorid.protocol.messages import FaultCode
 from motorid.signals import PRBS, Multisine, Step
 from motorid.transport import (
@@ -195,6 +197,29 @@ def test_wrong_protocol_version_is_refused_naming_both():
         SerialTransport(server.path).open()
     assert "protocol version 2" in str(err.value) and "version 1" in str(err.value)
     assert "make -C firmware flash" in str(err.value)
+
+
+def test_device_of_a_later_protocol_with_another_info_layout_is_refused():
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+
+    def future_device() -> None:  # answers anything with a 40-byte INFO of version 3
+        decoder = StreamDecoder()
+        while not decoder.feed(os.read(master, 256)):
+            pass
+        os.write(master, encode_frame(bytes([0x02, 3]) + bytes(range(1, 39))))
+
+    thread = threading.Thread(target=future_device, daemon=True)
+    thread.start()
+    try:
+        with pytest.raises(ProtocolMismatch, match="protocol version 3, this motorid speaks "
+                                                   "version 1"):
+            SerialTransport(path, handshake_timeout=2.0).open()
+    finally:
+        thread.join(timeout=2)
+        os.close(master)
+        os.close(slave)
 
 
 def test_no_answer_names_port_baud_and_what_to_check():

@@ -31,6 +31,7 @@ import time
 import warnings
 from abc import abstractmethod
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -68,7 +69,8 @@ from motorid.transport.base import (
     UnsupportedRequest,
 )
 
-__all__ = ["DeviceProtocolTransport", "build_run", "fault_name", "HEARTBEAT_INTERVAL"]
+__all__ = ["DeviceProtocolTransport", "ForeignInfo", "build_run", "fault_name",
+           "HEARTBEAT_INTERVAL"]
 
 HEARTBEAT_INTERVAL = 0.1
 """Seconds between host HEARTBEATs while an experiment runs (the protocol asks for 100 ms)."""
@@ -81,6 +83,25 @@ DONE_GRACE = 0.5
 
 _U16 = 0xFFFF
 _U32 = 1 << 32
+
+
+@dataclass(frozen=True)
+class ForeignInfo:
+    """An INFO that does not decode as protocol v1 but names its ``protocol_version``.
+
+    Every version keeps that byte first in INFO, so a link that cannot decode an INFO
+    hands this to the handshake, which refuses the device naming both versions.
+    """
+
+    protocol_version: int
+
+    @classmethod
+    def from_payload(cls, payload: bytes) -> ForeignInfo | None:
+        """The foreign INFO in ``payload``, or ``None`` if it is not one."""
+        if len(payload) >= 2 and payload[0] == MessageType.INFO \
+                and payload[1] != PROTOCOL_VERSION:
+            return cls(payload[1])
+        return None
 
 
 def fault_name(code: int) -> str:
@@ -231,8 +252,12 @@ class DeviceProtocolTransport(Transport):
         """Send one host message; raise :class:`LinkLost` when the link is gone."""
 
     @abstractmethod
-    def _recv_message(self, timeout: float) -> Message | None:
-        """Next device message within ``timeout`` s, ``None`` if none; :class:`LinkLost`."""
+    def _recv_message(self, timeout: float) -> Message | ForeignInfo | None:
+        """Next device message within ``timeout`` s, ``None`` if none; :class:`LinkLost`.
+
+        A payload that fails to decode is counted and skipped, except an INFO of another
+        protocol version, returned as :class:`ForeignInfo`.
+        """
 
     def _link_counters(self) -> dict[str, int]:
         """Counters of the link layer (bad frames and the like), cumulative."""
@@ -285,7 +310,7 @@ class DeviceProtocolTransport(Transport):
         start = time.monotonic()
         deadline = start + self.handshake_timeout
         next_hello = start
-        info: Info | None = None
+        info: Info | ForeignInfo | None = None
         while info is None:
             now = time.monotonic()
             if now >= deadline:
@@ -297,9 +322,9 @@ class DeviceProtocolTransport(Transport):
                 self._send(Hello(PROTOCOL_VERSION))
                 next_hello = now + self.hello_interval
             msg = self._recv_message(max(min(next_hello, deadline) - now, 0.0))
-            if isinstance(msg, Info):
+            if isinstance(msg, (Info, ForeignInfo)):
                 info = msg
-        if info.protocol_version != PROTOCOL_VERSION:
+        if info.protocol_version != PROTOCOL_VERSION or isinstance(info, ForeignInfo):
             raise ProtocolMismatch(
                 f"{name} speaks protocol version {info.protocol_version}, this motorid speaks "
                 f"version {PROTOCOL_VERSION}; update the firmware (make -C firmware flash) "

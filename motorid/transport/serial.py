@@ -19,7 +19,7 @@ import serial
 from motorid.protocol.frames import StreamDecoder, encode_message
 from motorid.protocol.messages import Message, ProtocolError, decode_device_message
 from motorid.transport.base import DeviceNotFound, ExperimentRequest, LinkLost, UnsupportedRequest
-from motorid.transport.device import DeviceProtocolTransport, build_run
+from motorid.transport.device import DeviceProtocolTransport, ForeignInfo, build_run
 
 __all__ = ["SerialTransport", "DEFAULT_BAUD", "open_error_line"]
 
@@ -79,7 +79,7 @@ class SerialTransport(DeviceProtocolTransport):
         self.decoder = StreamDecoder()
         self.bad_messages = 0
         self._serial: serial.SerialBase | None = None
-        self._queue: queue.Queue[Message | BaseException] = queue.Queue()
+        self._queue: queue.Queue[Message | ForeignInfo | BaseException] = queue.Queue()
         self._reader: threading.Thread | None = None
         self._stopping = threading.Event()
         self._lost: LinkLost | None = None
@@ -139,7 +139,7 @@ class SerialTransport(DeviceProtocolTransport):
         except (serial.SerialException, OSError) as err:
             raise self._link_lost(err) from None
 
-    def _recv_message(self, timeout: float) -> Message | None:
+    def _recv_message(self, timeout: float) -> Message | ForeignInfo | None:
         if self._lost is not None and self._queue.empty():
             raise self._lost
         try:
@@ -173,7 +173,11 @@ class SerialTransport(DeviceProtocolTransport):
                     try:
                         put(decode_device_message(payload))
                     except ProtocolError:
-                        self.bad_messages += 1
+                        foreign = ForeignInfo.from_payload(payload)
+                        if foreign is None:
+                            self.bad_messages += 1
+                        else:
+                            put(foreign)
         except (serial.SerialException, OSError, TypeError) as err:
             # TypeError: pyserial reading a descriptor closed under it
             if not self._stopping.is_set():
