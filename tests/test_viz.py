@@ -68,3 +68,42 @@ def test_times_are_exact_nanoseconds():
     ns = _td(t).astype(np.int64)
     assert ns.tolist() == [1234500000000, 1234600000000, 1234700000000, 1234800000000,
                            1234900000000]
+
+
+def test_run_streams_to_a_running_grpc_server_and_still_writes_the_file(tmp_path):
+    import shutil
+    import socket
+    import subprocess
+
+    import rerun as rr
+
+    from motorid.cli import main
+
+    exe = shutil.which("rerun")
+    if exe is None:
+        pytest.skip("the rerun executable (rerun-sdk) is not on PATH")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = subprocess.Popen([exe, "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port),
+                               "--server-memory-limit", "64MiB"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                probe_viewer(f"rerun+http://127.0.0.1:{port}/proxy", timeout=0.2)
+                break
+            except ViewerUnreachable:
+                assert server.poll() is None and time.monotonic() < deadline
+                time.sleep(0.1)
+        code = main(["run", "--sim", "--experiments", "3", "--quiet", "--no-plots",
+                     "--out", str(tmp_path), "--connect",
+                     f"rerun+http://127.0.0.1:{port}/proxy"])
+        assert code == 0
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+    rrd = next(tmp_path.glob("*/recording.rrd"))
+    reader = rr.chunk.RrdReader(rrd)
+    assert _rows(reader, "/y/session", "time") == 3 * 32
