@@ -1,0 +1,113 @@
+"""Messages round trip, and RUN built from an ExperimentRequest and the device's INFO."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from motorid.protocol.messages import (
+    Done,
+    ExcitationKind,
+    Fault,
+    Info,
+    ProtocolError,
+    Run,
+    Samples,
+    decode_device_message,
+    decode_host_message,
+)
+from motorid.signals import PRBS, Chirp, Step
+from motorid.transport.base import DeviceInfo, ExperimentRequest, UnsupportedRequest
+from motorid.transport.device import build_run, default_block_size, device_info_from
+
+UNO = DeviceInfo("serial", "/dev/ttyACM0 at 1000000 baud", 2e-4, 1e-2, max_block=32,
+                 encoder_cpr=4000, pwm_max=255, supply_voltage=12.0)
+
+u8, u16, u32 = st.integers(0, 255), st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF)
+i16 = st.integers(-32768, 32767)
+
+
+@settings(derandomize=True, max_examples=100, deadline=None)
+@given(st.tuples(u16, u32, u16, u8, u16, u16, u8, u16, i16, u8, u16, u16, u16, i16, i16))
+def test_run_round_trips(values):
+    run = Run(*values)
+    assert len(run.pack()) == 30
+    assert decode_host_message(run.pack()) == run
+
+
+@settings(derandomize=True, max_examples=100, deadline=None)
+@given(u16, u16, u32, u16, st.lists(st.tuples(i16, i16), min_size=1, max_size=32))
+def test_samples_round_trip(exp, seq, t0, k0, pairs):
+    u, d = (np.array(x, dtype=np.int16) for x in zip(*pairs, strict=True))
+    msg = Samples(exp, seq, t0, k0, u, d)
+    back = decode_device_message(msg.pack())
+    assert back == msg and back.u.dtype == np.int16 and len(msg.pack()) == 12 + 4 * len(u)
+
+
+@pytest.mark.parametrize("msg", [
+    Info(1, 0, 1, 0, 16_000_000, 200, 10_000, 4000, 255, 12_000, 32, 0),
+    Done(3, 500, 63, 1, 2, 0), Fault(1, 500_000),
+])
+def test_device_messages_round_trip_and_refuse_a_wrong_length(msg):
+    payload = msg.pack()
+    assert decode_device_message(payload) == msg
+    with pytest.raises(ProtocolError, match=f"{msg.TYPE.name} body is"):
+        decode_device_message(payload + b"\x00")
+    with pytest.raises(ProtocolError, match="body is"):
+        decode_device_message(payload[:-1])
+
+
+def test_unknown_types_are_refused_by_direction():
+    with pytest.raises(ProtocolError, match="unknown host message type 0x10"):
+        decode_host_message(bytes([0x10]))
+    with pytest.raises(ProtocolError, match="unknown device message type 0x01"):
+        decode_device_message(bytes([0x01, 0x01]))
+    with pytest.raises(ProtocolError, match="empty payload"):
+        decode_device_message(b"")
+
+
+def test_step_becomes_duty_counts_and_limit_rounded_alike():
+    run = build_run(ExperimentRequest(70_000, 0.001, 500, Step(6.0, delay=10), 10.0), UNO)
+    assert run == Run(experiment_id=70_000 & 0xFFFF, sample_period_us=1000, n_samples=500,
+                      block_size=20, limit_duty=212, host_timeout_ms=500,
+                      kind=ExcitationKind.STEP, delay=10, level=128)
+
+
+def test_prbs_carries_the_lfsr_definition():
+    exc = PRBS(high=9.0, low=3.0, order=9, clock_period=10, seed=5, delay=2)
+    run = build_run(ExperimentRequest(1, 0.0005, 1000, exc, 9.0, block_size=32), UNO)
+    assert (run.kind, run.order, run.taps, run.seed, run.clock_period, run.delay) == (
+        ExcitationKind.PRBS, 9, 0x110, 5, 10, 2)
+    assert (run.low, run.high, run.limit_duty, run.block_size) == (64, 191, 191, 32)
+
+
+def test_a_signal_at_the_limit_is_never_clamped():
+    for volts in np.linspace(0.01, 12.0, 300):
+        run = build_run(ExperimentRequest(1, 0.001, 10, Step(volts), volts), UNO)
+        assert abs(run.level) <= run.limit_duty
+
+
+@pytest.mark.parametrize(("period", "blocks"), [(1e-4, 32), (1e-3, 20), (0.01, 2), (0.1, 1)])
+def test_default_block_spans_about_20_ms(period, blocks):
+    assert default_block_size(period, 32) == blocks
+
+
+@pytest.mark.parametrize(("request_", "match"), [
+    (ExperimentRequest(1, 0.001, 100, Chirp(), 5.0), "knows step and prbs; chirp"),
+    (ExperimentRequest(1, 0.0010005, 100, Step(), 5.0), "not a whole number of microseconds"),
+    (ExperimentRequest(1, 0.001, 70_000, Step(), 5.0), "above the protocol's 65535"),
+    (ExperimentRequest(1, 0.001, 100, Step(), 5.0, block_size=33), r"accepts \(1..32\)"),
+    (ExperimentRequest(1, 0.001, 100, Step(delay=70_000), 5.0), "delay 70000 is outside"),
+])
+def test_requests_the_protocol_cannot_carry_are_refused(request_, match):
+    with pytest.raises(UnsupportedRequest, match=match):
+        build_run(request_, UNO)
+
+
+def test_info_becomes_si_device_info():
+    info = Info(1, 0, 2, 7, 16_000_000, 200, 10_000, 4000, 255, 12_000, 32, 1)
+    d = device_info_from(info, "serial", "x")
+    assert (d.min_sample_period, d.max_sample_period, d.supply_voltage) == (2e-4, 0.01, 12.0)
+    assert d.firmware_version == "0.2.7" and d.extra["last_fault"] == "HOST_TIMEOUT"
