@@ -12,6 +12,7 @@ import csv
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -157,6 +158,8 @@ def build_parser(emulator: bool = True) -> argparse.ArgumentParser:
                    help="serve the web viewer on 127.0.0.1 instead of opening a window")
     v.add_argument("--port", type=_positive_int, default=9090,
                    help="--web: HTTP port of the web viewer (default 9090)")
+    v.add_argument("--grpc-port", type=_positive_int, default=9876,
+                   help="--web: port of the gRPC server the web viewer reads (default 9876)")
     v.set_defaults(func=cmd_view)
 
     s = sub.add_parser("sessions", help="list sessions",
@@ -523,17 +526,16 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 def cmd_view(args: argparse.Namespace) -> int:
     """``motorid view``."""
-    from motorid.viz import has_display
+    from motorid.viz import has_display, rerun_executable
 
     rrd = Path(args.session) / "recording.rrd"
     if not rrd.is_file():
         _err(f"{rrd} not found; give a session folder made by `motorid run`")
         return EXIT_USAGE
-    exe = shutil.which("rerun")
-    cmd = [exe] if exe else [sys.executable, "-m", "rerun"]
+    cmd = rerun_executable()
     if args.web:
-        cmd += ["--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(args.port),
-                str(rrd)]
+        cmd += ["--serve-web", "--bind", "127.0.0.1", "--port", str(args.grpc_port),
+                "--web-viewer-port", str(args.port), str(rrd)]
         print(f"serving the web viewer on http://127.0.0.1:{args.port} (Ctrl+C to stop)")
     else:
         if not has_display():
@@ -541,9 +543,16 @@ def cmd_view(args: argparse.Namespace) -> int:
                  "open the printed address in a browser")
             return EXIT_USAGE
         cmd.append(str(rrd))
+    proc = subprocess.Popen(cmd)
     try:
-        return subprocess.call(cmd)
+        return proc.wait()
     except KeyboardInterrupt:
+        proc.send_signal(signal.SIGINT)  # the viewer may not share our terminal
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
         return EXIT_INTERRUPTED
 
 

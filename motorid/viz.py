@@ -34,7 +34,7 @@ from urllib.parse import urlparse
 import numpy as np
 
 __all__ = ["RerunSink", "default_blueprint", "OVERLAY_LIMIT", "ViewerUnreachable",
-           "has_display", "probe_viewer"]
+           "has_display", "probe_viewer", "rerun_executable"]
 
 OVERLAY_LIMIT = 50
 """Experiments logged as their own ``u/expNNNN`` series; all samples go to ``*/session``.
@@ -48,6 +48,22 @@ _FLUSH_SECONDS = 0.25
 
 class ViewerUnreachable(RuntimeError):
     """``--connect`` names a viewer that does not answer."""
+
+
+def rerun_executable() -> list[str]:
+    """The command that starts the Rerun viewer/server binary shipped with rerun-sdk."""
+    import shutil
+
+    try:
+        import rerun_cli
+
+        binary = Path(rerun_cli.__file__).with_name("rerun")
+        if binary.is_file() and os.access(binary, os.X_OK):
+            return [str(binary)]
+    except ImportError:
+        pass
+    exe = shutil.which("rerun")
+    return [exe] if exe else [sys.executable, "-m", "rerun"]
 
 
 def has_display() -> bool:

@@ -312,3 +312,37 @@ def test_version_and_help(capsys):
     with pytest.raises(SystemExit):
         main(["--version"])
     assert motorid.__version__ in capsys.readouterr().out
+
+
+def test_view_web_serves_the_recording_on_localhost(paper_session):
+    import socket
+    import urllib.request
+
+    folder, _ = paper_session
+    ports = []
+    for _ in range(2):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    proc = subprocess.Popen([sys.executable, "-m", "motorid", "view", "--web", "--port",
+                             str(ports[0]), "--grpc-port", str(ports[1]), str(folder)],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{ports[0]}/", timeout=1) as r:
+                    assert r.status == 200
+                    break
+            except OSError:
+                assert proc.poll() is None and time.monotonic() < deadline
+                time.sleep(0.2)
+    finally:
+        os.killpg(proc.pid, signal.SIGINT)  # Ctrl+C reaches the whole process group
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode in (0, 130, -signal.SIGINT)

@@ -71,23 +71,23 @@ def test_times_are_exact_nanoseconds():
 
 
 def test_run_streams_to_a_running_grpc_server_and_still_writes_the_file(tmp_path):
-    import shutil
+    import os
+    import signal
     import socket
     import subprocess
 
     import rerun as rr
 
     from motorid.cli import main
+    from motorid.viz import rerun_executable
 
-    exe = shutil.which("rerun")
-    if exe is None:
-        pytest.skip("the rerun executable (rerun-sdk) is not on PATH")
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    server = subprocess.Popen([exe, "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port),
-                               "--server-memory-limit", "64MiB"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server = subprocess.Popen([*rerun_executable(), "--serve-grpc", "--bind", "127.0.0.1",
+                               "--port", str(port), "--server-memory-limit", "64MiB"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
     try:
         deadline = time.monotonic() + 20
         while True:
@@ -102,7 +102,7 @@ def test_run_streams_to_a_running_grpc_server_and_still_writes_the_file(tmp_path
                      f"rerun+http://127.0.0.1:{port}/proxy"])
         assert code == 0
     finally:
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
     rrd = next(tmp_path.glob("*/recording.rrd"))
     reader = rr.chunk.RrdReader(rrd)
