@@ -5,8 +5,14 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#if defined(__GNUC__)
+#define CRC16_INLINE static inline __attribute__((always_inline))
+#else
+#define CRC16_INLINE static inline
+#endif
+
 /* Add one byte to a running CRC-16/XMODEM (same result as avr-libc _crc_xmodem_update). */
-static inline uint16_t crc16_update(uint16_t crc, uint8_t byte)
+CRC16_INLINE uint16_t crc16_update(uint16_t crc, uint8_t byte)
 {
     /* Byte-wise form of the MSB-first 0x1021 register, written in 8-bit operations so that
      * an 8-bit CPU needs no multi-bit 16-bit shifts: x = top byte ^ input, folded once;

@@ -2,7 +2,15 @@
 
 #include "crc16.h"
 
-static void emit(frame_writer_t *w, uint8_t byte)
+/* The per-byte path (frame_put -> stuff -> emit) runs for every byte on the wire: keep it
+ * free of calls on an 8-bit CPU. */
+#if defined(__GNUC__)
+#define FRAME_INLINE static inline __attribute__((always_inline))
+#else
+#define FRAME_INLINE static inline
+#endif
+
+FRAME_INLINE void emit(frame_writer_t *w, uint8_t byte)
 {
     if (w->written >= w->room) {
         w->overflow = true;
@@ -12,21 +20,21 @@ static void emit(frame_writer_t *w, uint8_t byte)
     w->written++;
 }
 
-static void close_block(frame_writer_t *w)
+FRAME_INLINE void close_block(frame_writer_t *w)
 {
     if (!w->overflow) {
         w->ring->data[w->code_pos] = w->code;
     }
 }
 
-static void open_block(frame_writer_t *w)
+FRAME_INLINE void open_block(frame_writer_t *w)
 {
     w->code_pos = w->pos;
     w->code = 1;
     emit(w, 0xFF); /* placeholder, patched by close_block() */
 }
 
-static void stuff(frame_writer_t *w, uint8_t byte)
+FRAME_INLINE void stuff(frame_writer_t *w, uint8_t byte)
 {
     if (w->code == 0xFF) { /* 254 data bytes: the block ends without an implied zero */
         close_block(w);
