@@ -103,6 +103,8 @@ class SerialTransport(DeviceProtocolTransport):
             raise DeviceNotFound(f"cannot open serial port {self.port}: {err}") from None
         try:
             ser.reset_input_buffer()
+            # a lone delimiter ends any partial frame the device holds from an earlier host
+            ser.write(b"\x00")
         except (serial.SerialException, OSError):
             pass
         self._serial = ser
