@@ -222,14 +222,13 @@ class _Progress:
             MofNCompleteColumn,
             Progress,
             TextColumn,
-            TimeElapsedColumn,
             TimeRemainingColumn,
         )
 
         self.names = param_names
         self.progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(),
-                                 MofNCompleteColumn(), TimeElapsedColumn(),
-                                 TimeRemainingColumn(), TextColumn("{task.fields[est]}"),
+                                 MofNCompleteColumn(), TimeRemainingColumn(),
+                                 TextColumn("{task.fields[est]}"),
                                  console=Console(stderr=True), transient=False)
         self.task = self.progress.add_task("experiments", total=total, est="")
 
@@ -237,8 +236,8 @@ class _Progress:
         self.progress.start()
 
     def experiment_end(self, record: Any, live: Any) -> None:
-        est = " ".join(f"{n}={v:+.4f}" for n, v in zip(self.names, live.mean, strict=False))
-        self.progress.update(self.task, advance=1, est=f"mean {est}" if live.n else "")
+        est = ", ".join(f"{v:.3g}" for v in live.mean)
+        self.progress.update(self.task, advance=1, est=f"mean θ [{est}]" if live.n else "")
 
     def finish(self, result: Any) -> None:
         self.progress.stop()

@@ -165,3 +165,27 @@ def test_analyse_pools_pieces_and_oe_beats_the_mean_of_ls():
                     cfg.fit, 0.1, true_model=transport.true_model(0.1), paper=True)
     assert json.dumps(again.to_dict(), sort_keys=True) == json.dumps(result.to_dict(),
                                                                       sort_keys=True)
+
+
+class OverdrivingSim(SimTransport):
+    """A device that applies more than it was asked (a broken clamp)."""
+
+    def _run(self, request, stats):
+        for block in super()._run(request, stats):
+            yield type(block)(block.experiment_id, block.seq, block.k0, block.t,
+                              block.u * 2.0, block.y)
+
+
+def test_a_device_above_the_voltage_limit_stops_the_study(tmp_path):
+    from motorid.experiment import VoltageLimitExceeded
+
+    cfg = load_config("paper").with_overrides(experiments=3)
+    import dataclasses
+
+    cfg = dataclasses.replace(cfg, experiment=dataclasses.replace(cfg.experiment,
+                                                                 voltage_limit=1.5))
+    transport = OverdrivingSim(config=cfg)
+    with pytest.raises(VoltageLimitExceeded, match="applied 2 V, above the voltage limit 1.5 V"):
+        with transport:
+            Runner(transport, cfg).run()
+    assert transport.output_zeroed
