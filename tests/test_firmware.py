@@ -33,6 +33,7 @@ from motorid.protocol.messages import (
     Nack,
     Run,
     Samples,
+    Stop,
 )
 
 pytestmark = pytest.mark.firmware
@@ -165,9 +166,9 @@ def test_host_silence_zeroes_the_output_within_600_ms_and_faults_on_reconnect(ri
     assert done.reason == DoneReason.FAULT and 450 <= done.n_samples <= 520
     assert sum(len(s.u) for s in samples) == done.n_samples  # what was measured is delivered
 
+    on = rig.wait_duty(lambda c: c.duty == 128)
+    off = rig.wait_duty(lambda c: c.sim_us > on.sim_us and c.duty == 0)
     changes = rig.duty_changes()
-    on = next(c for c in changes if c.duty == 128)
-    off = next(c for c in changes if c.sim_us > on.sim_us and c.duty == 0)
     # the harness measures the duty over 1.024 ms windows: off.sim_us is the window's end
     silence_us = off.sim_us - off.last_rx_us
     assert 500_000 <= silence_us <= 600_000, f"output zeroed {silence_us} us after the host"
@@ -199,3 +200,44 @@ def test_transmit_overflow_is_counted_in_done_never_silent(build_115k, tmp_path)
     assert all(s.k0 == 32 * s.seq for s in samples)
     assert all(np.array_equal(s.u, np.full(len(s.u), -64)) for s in samples)
     assert len({s.seq for s in samples}) == len(samples)
+
+
+def test_device_clamps_the_duty_to_the_hosts_limit_on_the_pins(rig):
+    with harness.DeviceLink(rig.port) as link:
+        link.send(Hello())
+        link.expect(Info)
+        run = Run(experiment_id=2, sample_period_us=1000, n_samples=200, block_size=25,
+                  limit_duty=100, host_timeout_ms=0, kind=ExcitationKind.STEP, delay=20,
+                  level=-200)
+        link.send(run)
+        link.expect(Ack)
+        samples, done, _ = collect_experiment(link, timeout=3.0)
+    assert done.reason == DoneReason.COMPLETE and done.n_samples == 200
+    u = np.concatenate([s.u for s in samples])
+    assert np.array_equal(u, np.r_[np.zeros(20), np.full(180, -100)])
+    # what the bridge got, measured on the pins by the harness over 1.024 ms windows; the
+    # first and last windows straddle the switching instants
+    last_on = rig.wait_duty(lambda c: c.duty == 0 and c.sim_us > 30_000)  # after the step
+    driven = [c.duty for c in rig.duty_changes() if c.duty != 0 and c.sim_us < last_on.sim_us]
+    assert len(driven) >= 3 and all(-101 <= d <= -99 for d in driven[1:-1])
+
+
+def test_stop_zeroes_the_output_at_once_and_ends_with_done_stopped(rig):
+    with harness.DeviceLink(rig.port) as link:
+        link.send(Hello())
+        link.expect(Info)
+        link.send(step_run(4, n=5000, period_us=1000, block=10, level=200))
+        link.expect(Ack)
+        early = []
+        first = link.expect(Samples, keep=early)
+        while first.k0 < 100:  # let it run 0.1 s
+            first = link.expect(Samples, keep=early)
+        link.send(Stop())
+        others: list = []
+        done = link.expect(Done, keep=others)
+        ack = link.expect(Ack)
+    assert done.reason == DoneReason.STOPPED and 100 <= done.n_samples < 5000
+    assert ack == Ack(acked=0x04)
+    on = rig.wait_duty(lambda c: c.duty == 200)
+    off = rig.wait_duty(lambda c: c.duty == 0 and c.sim_us > on.sim_us)
+    assert off.sim_us - off.last_rx_us <= 2100  # within two 1.024 ms windows of the STOP

@@ -144,6 +144,21 @@ class UnoSim:
                 out.append(DutyChange(*(int(v) for v in line.split()[1:5])))
         return out
 
+    def wait_duty(self, predicate, timeout: float = 2.0) -> DutyChange:
+        """The first logged duty change for which ``predicate(change)`` holds.
+
+        The harness logs a change at the end of its 1.024 ms window, so a test that has just
+        heard from the device waits here for the log to catch up.
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            for change in self.duty_changes():
+                if predicate(change):
+                    return change
+            if time.monotonic() > deadline:
+                raise AssertionError(f"the harness logged no such duty change within {timeout} s")
+            time.sleep(0.005)
+
     def stop(self) -> dict[str, float]:
         """Stop the harness (SIGTERM) and return its closing statistics."""
         if self._proc is not None and self._proc.poll() is None:
