@@ -5,7 +5,7 @@
  *           --J 2e-5 --b 1e-5 --R 2 --L 2e-3 --K1 0.05 --K2 0.05 --supply 12 --cpr 1200
  *
  * The pty path is printed on stdout ("pty /dev/pts/N") and written to --pty-file once the
- * device is ready; hand it to the host (`motorid run --port ...`). Physics: the bridge
+ * firmware has switched its UART receiver on; hand it to the host (`motorid run --port ...`). Physics: the bridge
  * output is supply x direction x (PWM pin high) cycle by cycle, averaged over each sub-step
  * (--step-us, default 4 us), and the motor of motorid.motor is advanced with its exact
  * zero-order hold over that sub-step; the encoder pins follow floor(theta * cpr / 2 pi).
@@ -51,6 +51,8 @@
 #define USART_RX_VECTOR 18
 #define USART_UDRE_VECTOR 19
 #define DUTY_WINDOW_CYCLES 16384u
+#define UCSR0B_ADDR 0xC1 /* data-space address */
+#define RXEN0_BIT (1u << 4)
 
 typedef struct {
     avr_cycle_count_t start, min, max, total, count;
@@ -83,6 +85,8 @@ typedef struct {
     /* host -> device bytes */
     avr_irq_t *uart_xon;
     unsigned steps;
+    const char *pty_file;
+    int announced; /* the pty path was published: the firmware's receiver is on */
 
     /* measurements */
     isr_stats_t isr_sample, isr_encoder, isr_uart;
@@ -241,6 +245,26 @@ static void log_duty(avr_cycle_count_t now)
     sim.window_cycles = 0;
 }
 
+/* Publish the pty once the firmware has switched its UART receiver on: a host that writes
+ * before that would lose its bytes (as on a real board). */
+static void announce_pty(void)
+{
+    sim.announced = 1;
+    printf("pty %s\n", sim.uart.pty.slavename);
+    fflush(stdout);
+    if (!sim.pty_file) {
+        return;
+    }
+    char tmp[4096];
+    snprintf(tmp, sizeof tmp, "%s.tmp", sim.pty_file);
+    FILE *f = fopen(tmp, "w");
+    if (!f || fprintf(f, "%s\n", sim.uart.pty.slavename) < 0 || fclose(f) != 0
+        || rename(tmp, sim.pty_file) != 0) {
+        perror(sim.pty_file);
+        _exit(2);
+    }
+}
+
 static avr_cycle_count_t on_step(avr_t *avr, avr_cycle_count_t when, void *param)
 {
     (void)param;
@@ -269,7 +293,10 @@ static avr_cycle_count_t on_step(avr_t *avr, avr_cycle_count_t when, void *param
      * with nothing received; an interrupt-driven firmware never does, and reception stalls
      * after the UART's input FIFO filled once. Say so here, from the simulation thread, and
      * close the gate again so the pty thread does not feed the UART concurrently. */
-    if ((++sim.steps & 15u) == 0) {
+    if ((++sim.steps & 15u) == 0 && (avr->data[UCSR0B_ADDR] & RXEN0_BIT)) {
+        if (!sim.announced) {
+            announce_pty();
+        }
         avr_raise_irq(sim.uart_xon, 1);
         sim.uart.xon = 0;
     }
@@ -422,18 +449,7 @@ int main(int argc, char **argv)
     sim.wall_start_ns = sim.wall_origin_ns = monotonic_ns();
     avr_cycle_timer_register(avr, sim.step_cycles, on_step, NULL);
 
-    printf("pty %s\n", sim.uart.pty.slavename);
-    fflush(stdout);
-    if (pty_file) {
-        char tmp[4096];
-        snprintf(tmp, sizeof tmp, "%s.tmp", pty_file);
-        FILE *f = fopen(tmp, "w");
-        if (!f || fprintf(f, "%s\n", sim.uart.pty.slavename) < 0 || fclose(f) != 0
-            || rename(tmp, pty_file) != 0) {
-            perror(pty_file);
-            return 2;
-        }
-    }
+    sim.pty_file = pty_file;
 
     avr_cycle_count_t end = duration > 0 ? (avr_cycle_count_t)(duration * FREQUENCY) : 0;
     unsigned long iterations = 0;
