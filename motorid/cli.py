@@ -301,7 +301,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if show:
         sinks.append(_Progress(cfg.experiment.experiments, param_names(cfg.fit.na, cfg.fit.nb)))
     runner = Runner(transport, cfg, session=session, sinks=sinks, true_model=true_model,
-                    realtime=args.realtime or scheme != "sim")
+                    realtime=args.realtime or scheme != "sim",
+                    motor=cfg.sim.motor if scheme == "sim" else None)
     print(f"session {session.path}", file=sys.stderr)
     try:
         with transport:
@@ -389,9 +390,10 @@ def refit_session(folder: str | Path, fit: Any = None, plots: bool = True) -> An
     cfg = config_from_dict(snap, name=data.meta["config"].get("name", "session"))
     fit = fit or cfg.fit
     dt = data.sample_period
-    true_model = None
+    true_model = motor = None
     if (data.meta.get("transport") or {}).get("name") == "sim":
         true_model = SimTransport(config=cfg).true_model(dt)
+        motor = cfg.sim.motor
     gaps_meta = (data.meta.get("gaps") or {}).get("per_experiment") or []
     exps = []
     first = None
@@ -402,7 +404,7 @@ def refit_session(folder: str | Path, fit: Any = None, plots: bool = True) -> An
             first = (ex.t, ex.u, ex.y)
     if not exps:
         raise ValueError(f"session {folder} has no samples to fit")
-    result = analyse(exps, fit, dt, true_model=true_model, paper=cfg.report.paper)
+    result = analyse(exps, fit, dt, true_model=true_model, paper=cfg.report.paper, motor=motor)
     result.transport = (data.meta.get("transport") or {}).get("name")
     _write_results(Path(folder), result, data.meta, first=first, plots=plots)
     data.meta["summary"] = result.summary()

@@ -189,12 +189,16 @@ class Runner:
         Tell sinks that samples arrive at wall-clock pace (they log every block).
     rls_forgetting : float
         Forgetting factor of the live recursive estimate.
+    motor : DCMotor, optional
+        The continuous motor (simulated rigs): its step response joins the comparison.
     """
 
     def __init__(self, transport: Transport, config: Config, session: Any = None,
                  sinks: Sequence[Any] = (), true_model: tuple | None = None,
-                 realtime: bool = False, rls_forgetting: float = 1.0) -> None:
+                 realtime: bool = False, rls_forgetting: float = 1.0,
+                 motor: Any = None) -> None:
         self.transport = transport
+        self.motor = motor
         self.config = config
         self.session = session
         self.sinks = list(sinks)
@@ -282,6 +286,7 @@ class Runner:
         result = analyse(
             [(r.experiment_id, r.pieces_kt, r.stats.gaps) for r in self.records],
             fit, ex.sample_period, true_model=self.true_model, paper=cfg.report.paper,
+            motor=self.motor,
         )
         self.fit_seconds += time.perf_counter() - t
         result.transport = info.transport
@@ -386,6 +391,8 @@ class StudyResult:
     paper: bool = False
     transport: str | None = None
     step_samples: int = 32
+    continuous_step: tuple[np.ndarray, np.ndarray] | None = None
+    """Step response of the continuous motor (eq. 1) when the motor is known: (t, ω)."""
 
     @property
     def param_names(self) -> list[str]:
@@ -463,7 +470,8 @@ def _num(x: float) -> float | None:
 
 
 def analyse(experiments: Sequence[tuple[int, list, int]], fit: FitConfig, dt: float,
-            true_model: tuple | None = None, paper: bool = False) -> StudyResult:
+            true_model: tuple | None = None, paper: bool = False,
+            motor: Any = None) -> StudyResult:
     """Fit a study from its recorded experiments.
 
     Parameters
@@ -478,6 +486,8 @@ def analyse(experiments: Sequence[tuple[int, list, int]], fit: FitConfig, dt: fl
         The true model (simulated rigs): adds ``true`` and errors against it.
     paper : bool
         Also fit noise-free data of the true model (the paper's eq. 14).
+    motor : DCMotor, optional
+        The continuous motor, for its step response (the paper's Figure 4).
 
     Returns
     -------
@@ -549,6 +559,9 @@ def analyse(experiments: Sequence[tuple[int, list, int]], fit: FitConfig, dt: fl
             result.models[method] = ident.fit(all_pieces, method=method, na=na, nb=nb, nk=nk)
         except (ValueError, np.linalg.LinAlgError, RuntimeError) as err:
             failures[method] = str(err)
+    if motor is not None:
+        n = result.step_samples
+        result.continuous_step = motor.step_response((n - 1) * dt, points=20 * (n - 1) + 1)
     if all_pieces:
         result.metrics = _metrics(result, all_pieces, true)
         result.crb = _crb(result, all_pieces, true)

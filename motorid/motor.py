@@ -111,6 +111,18 @@ class DCMotor:
         """Torque at zero speed per volt of armature voltage, N·m/V."""
         return self.K2 / self.R
 
+    def step_response(self, duration: float, points: int = 400) -> tuple[np.ndarray, np.ndarray]:
+        """Speed ω(t) after a 1 V step at t = 0 from rest, at ``points`` instants (exact).
+
+        Returns
+        -------
+        t, omega : ndarray
+        """
+        h = duration / (points - 1)
+        fine = self.discretize(h)
+        _, omega = fine.simulate(np.ones(points))
+        return np.arange(points) * h, omega
+
     def to_dict(self) -> dict[str, float]:
         """The six parameters as a JSON-ready dict."""
         return {k: float(v) for k, v in asdict(self).items()}

@@ -167,6 +167,9 @@ def plot_step(result: StudyResult, path: Path) -> Path:
     for name in [n for n in _ORDER if n in steps] + [n for n in steps if n not in _ORDER]:
         ax.step(t, steps[name], where="post", label=LABELS.get(name, name),
                 **_STYLE.get(name, {}))
+    if result.continuous_step is not None:
+        tc, yc = result.continuous_step
+        ax.plot(tc, yc, color="tab:gray", lw=1, label=LABELS["continuous"])
     ax.set_xlabel("time since the unit step (s)")
     ax.set_ylabel("speed (rad/s per V)")
     ax.set_title("unit-step response: true vs estimated models")

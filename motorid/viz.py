@@ -296,6 +296,14 @@ class RerunSink:
                          static=True)
             self.rec.send_columns(f"step/{name}", indexes=[rr.TimeColumn("t_exp", duration=tt)],
                                   columns=_scalars(y))
+        if result.continuous_step is not None:
+            tc, yc = result.continuous_step
+            self.rec.log("step/continuous", rr.SeriesLines(names=[result.label("continuous")],
+                                                            colors=[colors["continuous"]],
+                                                            widths=[1.0]), static=True)
+            self.rec.send_columns("step/continuous",
+                                  indexes=[rr.TimeColumn("t_exp", duration=_td(tc))],
+                                  columns=_scalars(yc))
         self._close()
         self.logging_seconds += time.perf_counter() - t
 

@@ -117,7 +117,8 @@ def test_paper_recording_matches_the_csv(paper_session):
     for e in range(N_PAPER):
         assert {f"/u/exp{e:04d}", f"/y/exp{e:04d}", f"/y_model/exp{e:04d}",
                 f"/residual/exp{e:04d}"} <= paths
-    assert {"/step/true", "/step/oe", "/theta/a1/mean", "/theta/b2/rls"} <= paths
+    assert {"/step/true", "/step/oe", "/step/continuous", "/theta/a1/mean",
+            "/theta/b2/rls"} <= paths
 
     def column(entity, timeline):
         ts, vs = [], []
