@@ -169,3 +169,14 @@ def test_bad_rig_options_name_the_option(bad, message):
 def test_bad_load_kind_lists_the_kinds():
     with pytest.raises(ValueError, match="constant"):
         LoadTorque("sinusoidal", 1.0)
+
+
+def test_continuous_step_response_is_eq2_and_meets_the_discrete_model_at_samples():
+    t, w = PAPER_MOTOR.step_response(3.0, points=301)
+    # Gc = 20 / ((s + p1)(s + p2)): ω(t) = 0.4 (1 − (p2 e^{−p1 t} − p1 e^{−p2 t}) / (p2 − p1))
+    p1, p2 = sorted(-np.roots([1.0, 20.5, 50.0]).real)
+    exact = 0.4 * (1 - (p2 * np.exp(-p1 * t) - p1 * np.exp(-p2 * t)) / (p2 - p1))
+    np.testing.assert_allclose(w, exact, atol=1e-12)
+    theta, na, _, nk = PAPER_MOTOR.discretize(0.1).arx_theta("speed")
+    discrete = _arx_simulate(theta, na, nk, np.ones(31))
+    np.testing.assert_allclose(w[::10], discrete, atol=1e-12)  # ZOH is step-invariant
