@@ -1,9 +1,10 @@
 """End to end: ``motorid run --port <pty>`` against ``motorid emulate --serial``, as processes.
 
 The emulated device measures mean speed with an encoder, so its exact discrete model has
-na = 2, nb = 3, nk = 1 (``DiscreteMotor.arx_theta("mean_speed")``); the checks on the fitted
-model are the physical ones that hold for every estimator: static gain within 1 % and the
-dominant time constant within 3 % of the emulator's motor.
+na = 2, nb = 3, nk = 1 (``DiscreteMotor.arx_theta("mean_speed")``). Encoder quantisation is
+the measurement noise; the check on the fitted models is one that holds for every
+estimator and for the paper's nb = 2 too: each model's response to the experiment's input
+within 3 % of the exact motor's, and the static gain within 1 %.
 """
 
 from __future__ import annotations
@@ -81,15 +82,26 @@ def csv_rows(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def continuous_time_constants(motor) -> list[float]:
-    _, den = motor.tf_coefficients()
-    return sorted((-1.0 / np.roots(den).real).tolist(), reverse=True)
+def assert_models_match(path: Path, session: dict, motor, dt: float, n: int) -> None:
+    """Every fitted model reproduces the emulator motor's response to experiment 0's input.
 
-
-def assert_model_matches(summary: dict, motor) -> None:
-    assert summary["static_gain"] == pytest.approx(motor.static_gain, rel=0.01)
-    assert max(summary["time_constants"]) == pytest.approx(
-        continuous_time_constants(motor)[0], rel=0.03)
+    The reference is the exact ZOH motor's mean speed over each period (noise-free, no
+    encoder quantisation); each model in models.json is simulated on the same input and
+    must stay within 3 % of the response's range; the summary's static gain within 1 %.
+    """
+    rows = csv_rows(path)[:n]
+    u = np.array([float(r["u"]) for r in rows])
+    x, _ = motor.discretize(dt).simulate(u)
+    true = np.diff(x[:, 2], prepend=0.0)[:n] / dt
+    models = json.loads((path / "models.json").read_text())["models"]
+    assert {"arx", "mean"} <= set(models)
+    for name, model in models.items():
+        na, nb, nk = model["na"], model["nb"], model["nk"]
+        a, b = model["theta"][:na], model["theta"][na:na + nb]
+        fitted = lfilter(np.r_[np.zeros(nk), b], np.r_[1.0, a], u)
+        error = np.abs(fitted - true).max() / np.ptp(true)
+        assert error < 0.03, f"{name}: step response off by {100 * error:.1f} %"
+    assert session["summary"]["static_gain"] == pytest.approx(motor.static_gain, rel=0.01)
 
 
 @pytest.fixture(scope="module")
@@ -129,15 +141,8 @@ def test_paper_study_over_the_emulator_matches_a_sim_session(tmp_path, emulator,
     np.testing.assert_array_equal(u, [0.0] + [21 * 12.0 / 255] * 31)  # 1 V as duty 21 of 255
     t = np.array([float(r["t"]) for r in rows[:32]])
     np.testing.assert_allclose(np.diff(t), 0.1, atol=1e-9)
-    # the paper's structure (nb = 2) is one input lag short of the mean speed's exact model:
-    # check its step response against the emulator motor's, and its static gain
-    motor = load_config("paper").sim.motor
-    x, _ = motor.discretize(0.1).simulate(u)
-    true = np.diff(x[:, 2], prepend=0.0)[:32] / 0.1
-    a1, a2, b1, b2 = session["summary"]["theta"]
-    fitted = lfilter([0.0, b1, b2], [1.0, a1, a2], u)
-    assert np.abs(fitted - true).max() < 0.02 * true[-1]
-    assert session["summary"]["static_gain"] == pytest.approx(motor.static_gain, rel=0.01)
+    # the paper's structure (nb = 2) is one input lag short of the mean speed's exact model
+    assert_models_match(path, session, load_config("paper").sim.motor, 0.1, 32)
 
     # the same study on --sim leaves a session of the same structure
     sim = motorid_run("--sim", "--config", str(paper_toml), "--experiments", "1",
@@ -163,7 +168,7 @@ def test_prbs_at_1khz_has_no_gaps_and_finds_the_motor(tmp_path, emulator, uno_to
     assert [int(r["k"]) for r in rows[:1000]] == list(range(1000))
     duty = load_config("uno").excitation.duty(1000, 12.0, 255)
     np.testing.assert_allclose([float(r["u"]) for r in rows[1000:]], duty * 12.0 / 255)
-    assert_model_matches(session["summary"], load_config("uno").sim.motor)
+    assert_models_match(path, session, load_config("uno").sim.motor, 0.001, 1000)
 
 
 def test_lost_corrupted_and_garbage_frames_are_counted_and_the_run_goes_on(
