@@ -4,7 +4,6 @@
 #include <avr/interrupt.h>
 #include <avr/io.h>
 #include <avr/sleep.h>
-#include <avr/wdt.h>
 
 #include "../core/device.h"
 #include "../core/hal.h"
@@ -146,7 +145,9 @@ void hal_tx_kick(void)
 
 void hal_tx_wait(void)
 {
-    wdt_reset(); /* the UART interrupt is draining the ring: bounded wait */
+    /* The UART interrupt drains the ring: a full ring empties in 24 ms even at 115,200 baud.
+     * The watchdog is deliberately not fed here, so a UART that stopped sending resets the
+     * device (FAULT WATCHDOG_RESET at the next HELLO) instead of hanging it. */
 }
 
 uint8_t hal_irq_save(void)
