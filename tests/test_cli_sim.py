@@ -197,14 +197,15 @@ def test_prbs_run_on_the_uno_rig_fits_the_mean_speed_model(tmp_path):
     m = json.loads((folder / "models.json").read_text())
     assert (m["true"]["na"], m["true"]["nb"], m["true"]["nk"]) == (2, 3, 1)
     assert m["orders"] == {"na": 2, "nb": 3, "nk": 1}
-    # the gain and the mechanical time constant of the consistent estimate match the rig
-    iv = m["models"]["iv"]
+    # the consistent estimates find the rig's gain (Coulomb friction costs it about 0.8 %)
+    # and its mechanical time constant
     from motorid.ident import Model
 
-    model = Model.from_dict(iv)
-    assert model.static_gain == pytest.approx(m["true"]["static_gain"], rel=0.02)
-    assert max(model.time_constants) == pytest.approx(max(m["true"]["time_constants"]),
-                                                      rel=0.05)
+    tau_true = max(m["true"]["time_constants"])
+    for name, tau_tol in (("iv", 0.05), ("oe", 0.02)):
+        model = Model.from_dict(m["models"][name])
+        assert model.static_gain == pytest.approx(m["true"]["static_gain"], rel=0.02), name
+        assert max(model.time_constants) == pytest.approx(tau_true, rel=tau_tol), name
 
 
 def test_prbs_excitation_on_the_paper_motor(tmp_path):
@@ -297,6 +298,11 @@ def test_each_bad_input_names_the_problem(tmp_path, monkeypatch, capsys, make, a
     assert len(err.splitlines()) == 1, err
     for w in words:
         assert w in err, (w, err)
+
+
+def test_ports_prints_the_table(capsys):
+    assert main(["ports"]) == 0
+    assert "PORT" in capsys.readouterr().out
 
 
 def test_version_and_help(capsys):
