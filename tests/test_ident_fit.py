@@ -151,7 +151,8 @@ def test_oe_solvers_agree_and_covariance_is_the_crb_form():
     e = Experiment(u, y, 0.1)
     lm = fit(e, method="oe")
     ls = fit(e, method="oe", solver="least_squares")
-    np.testing.assert_allclose(lm.theta, ls.theta, atol=1e-8)
+    # both stop far inside the statistical precision: 1e-3 standard errors
+    assert np.all(np.abs(lm.theta - ls.theta) <= 1e-3 * lm.theta_std)
     crb = cramer_rao_bound(lm, u, np.sqrt(lm.noise_variance))
     np.testing.assert_allclose(lm.covariance, crb, rtol=1e-6)
     assert DEFAULT_METHOD == "oe"

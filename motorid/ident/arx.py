@@ -16,7 +16,7 @@ import numpy as np
 from motorid.ident.errors import POOR_EXCITATION_HINT, PoorExcitation
 from motorid.ident.experiment import Blocks, Orders
 from motorid.ident.normal_equations import RANK_TOLERANCE, inverse_spd, solve_spd_entry_major
-from motorid.ident.regressors import arx_columns, lag_stack, lagged_products
+from motorid.ident.regressors import arx_columns, lagged_products
 
 __all__ = ["LinearFit", "augmented_gram", "least_squares_batch", "least_squares_pooled"]
 
@@ -90,41 +90,52 @@ def least_squares_batch(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray],
     return LinearFit(theta, ok, rss, n_rows, cov, reason)
 
 
-def stacked_regressors(blocks: Blocks, orders: Orders) -> tuple[np.ndarray, np.ndarray]:
-    """``Φ`` (rows × p) and target of the single group of ``blocks`` (all rows stacked)."""
-    phis, ts = [], []
-    for y, u in zip(blocks.y, blocks.u, strict=True):
-        x = lag_stack(y, u, orders, target=True)[0]
-        phis.append(x[1:].T)
-        ts.append(x[0])
-    return np.concatenate(phis), np.concatenate(ts)
+def _residual(y: np.ndarray, u: np.ndarray, theta: np.ndarray, orders: Orders) -> np.ndarray:
+    """``y_k − φ_kᵀ θ`` on rows ``k ≥ k0`` (zero before), for one group (1, E, n)."""
+    k0 = orders.first_row
+    n = y.shape[-1]
+    r = np.zeros_like(y)
+    rr = r[..., k0:]
+    rr += y[..., k0:]
+    for i in range(1, orders.na + 1):
+        rr += theta[i - 1] * y[..., k0 - i: n - i]
+    for j, lag in enumerate(range(orders.nk, orders.nk + orders.nb)):
+        rr -= theta[orders.na + j] * u[..., k0 - lag: n - lag]
+    return r
 
 
 def least_squares_pooled(blocks: Blocks, orders: Orders) -> LinearFit:
-    """Least squares over every row of the single group of ``blocks`` (QR/SVD, ``lstsq``).
+    """Least squares over every row of the single group of ``blocks``.
+
+    The normal equations are formed by lagged product sums (no regressor matrix is built),
+    solved by LDLᵀ and refined once with the residual computed from the data, which gives
+    the accuracy of a QR solution for any reasonably conditioned problem.
 
     Raises
     ------
     PoorExcitation
-        When the stacked regressor matrix is numerically rank deficient.
+        When the regressors are numerically collinear.
     """
-    phi, t = stacked_regressors(blocks, orders)
-    scale = np.sqrt(np.einsum("ij,ij->j", phi, phi))
-    if np.any(scale == 0):
-        col = int(np.flatnonzero(scale == 0)[0])
-        raise PoorExcitation(f"regressor column {col} is all zero; {POOR_EXCITATION_HINT}")
-    scaled = phi / scale
-    sol, _res, rank, sv = np.linalg.lstsq(scaled, t, rcond=None)
+    cols = arx_columns(orders, 0, 1)
+    gram, n_rows = augmented_gram(blocks.y, blocks.u, orders)
+    a = gram[1:, 1:]
+    theta, ok, min_pivot = solve_spd_entry_major(a, gram[1:, 0])
+    if not ok[0]:
+        raise PoorExcitation(f"regressor columns are collinear (smallest scaled pivot "
+                             f"{min_pivot[0]:.1e} ≤ {RANK_TOLERANCE:.0e}); {POOR_EXCITATION_HINT}")
+    theta = theta[:, 0]
+    # one step of iterative refinement from the true residual
+    res = [_residual(y, u, theta, orders) for y, u in zip(blocks.y, blocks.u, strict=True)]
+    rhs = np.zeros((orders.n_params, 1, 1))
+    for y, u, r in zip(blocks.y, blocks.u, res, strict=True):
+        lagged_products([y, u, r], cols, [(2, 0, 1.0)], orders.first_row, out=rhs)
+    delta = solve_spd_entry_major(a, rhs[:, 0])[0][:, 0]
+    rss = sum(float(np.einsum("gek,gek->", r, r)) for r in res) - float(delta @ rhs[:, 0, 0])
+    theta = theta + delta
+    rss = max(rss, 0.0)
+    n = int(n_rows[0])
     p = orders.n_params
-    if rank < p or sv[-1] ** 2 <= RANK_TOLERANCE * sv[0] ** 2:
-        raise PoorExcitation(f"regressor matrix has numerical rank {rank} of {p} (reciprocal "
-                             f"condition {sv[-1] / sv[0]:.1e}); {POOR_EXCITATION_HINT}")
-    theta = sol / scale
-    e = t - phi @ theta
-    rss = float(e @ e)
-    n = len(t)
-    vt_inv = np.linalg.inv(scaled.T @ scaled)
-    inv = vt_inv / np.outer(scale, scale)
+    inv = inverse_spd(np.moveaxis(a, -1, 0))[0][0]
     cov = inv * (rss / max(n - p, 1))
     return LinearFit(theta[None], np.ones(1, bool), np.array([rss]), np.array([n]),
                      cov[None], np.array([""], dtype=object))

@@ -27,7 +27,7 @@ from motorid.ident.oe import output_error
 
 __all__ = ["METHODS", "DEFAULT_METHOD", "fit", "fit_each", "fit_groups"]
 
-SRIV_START_ITERATIONS = 6
+SRIV_START_ITERATIONS = 3
 """SRIV iterations that start the output-error search (it converges from there)."""
 
 METHODS = ("arx", "iv", "sriv", "oe")
@@ -51,8 +51,8 @@ def _run(method, start_fn, orders, blocks_y, blocks_u, options, solver) -> Linea
     blocks_u = [np.ascontiguousarray(np.moveaxis(u, -1, 0)) for u in blocks_u]
     if method == "oe":
         start_options = IterativeOptions(min(options.max_iterations, SRIV_START_ITERATIONS),
-                                         options.tolerance)
-        fit1 = sriv(fit0, orders, blocks_y, blocks_u, start_options)
+                                         max(options.tolerance, 1e-6))
+        fit1 = sriv(fit0, orders, blocks_y, blocks_u, start_options, statistics=False)
         return output_error(fit1, orders, blocks_y, blocks_u, options, solver)
     if method == "iv":
         return instrumental_variables(fit0, orders, blocks_y, blocks_u, options)

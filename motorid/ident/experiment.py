@@ -57,7 +57,8 @@ def _finite_array(name: str, value: object) -> np.ndarray:
     if arr.ndim not in (1, 2):
         raise ValueError(f"{name} must be 1-D (samples) or 2-D (experiments × samples), "
                          f"got shape {arr.shape}")
-    if not np.isfinite(arr).all():
+    # one summation finds NaN/inf (an overflowing sum of finite values is checked in full)
+    if not np.isfinite(np.add.reduce(arr, axis=None)) and not np.isfinite(arr).all():
         bad = np.flatnonzero(~np.isfinite(arr.ravel()))[0]
         raise ValueError(f"{name} contains NaN or inf (first at flat index {bad}); drop or "
                          "interpolate those samples before fitting")

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.signal import lfilter
 
 __all__ = ["iir", "fir", "is_stable", "stabilize", "companion_roots", "denominators",
-           "numerators", "simulate"]
+           "numerators", "simulate", "simulate_output", "transfer"]
 
 
 def _as_groups(coef: np.ndarray, n_groups: int) -> np.ndarray:
@@ -39,14 +39,14 @@ def iir(a: np.ndarray, x: np.ndarray) -> np.ndarray:
     -------
     ndarray, shape of ``x``
     """
-    x = np.asarray(x, dtype=float)
+    x = np.ascontiguousarray(x, dtype=float)
     n, g, e = x.shape
     a = _as_groups(a, g)
     na = a.shape[1] - 1
     if na == 0:
         return x.copy()
-    if a.shape[0] == 1 or bool(np.all(a == a[0])):
-        return lfilter([1.0], a[0], x, axis=0)
+    if _shared(a):
+        return _lfilter(np.ones(1), a[0], x)
     # cost model: a vectorised recursion step per sample vs an lfilter call per group
     if n * na * (1.0 + 1e-3 * g * e) <= g * (5.0 + 2e-3 * e * n):
         w = np.empty_like(x)
@@ -61,7 +61,7 @@ def iir(a: np.ndarray, x: np.ndarray) -> np.ndarray:
         return w
     out = np.empty_like(x)
     for j in range(g):
-        out[:, j] = lfilter([1.0], a[j], x[:, j], axis=0)
+        out[:, j] = _lfilter(np.ones(1), a[j], x[:, j:j + 1])[:, 0]
     return out
 
 
@@ -77,13 +77,42 @@ def fir(b: np.ndarray, x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     n, g, _e = x.shape
     b = _as_groups(b, g)
-    out = np.zeros_like(x)
-    for d in range(min(b.shape[1], n)):
-        col = b[:, d]
-        if not np.any(col):
-            continue
-        out[d:] += col[:, None] * x[: n - d]
+    out = np.empty_like(x)
+    taps = [d for d in range(min(b.shape[1], n)) if np.any(b[:, d])]
+    if not taps:
+        out.fill(0.0)
+        return out
+    first = taps[0]
+    out[:first] = 0.0
+    np.multiply(b[:, first][:, None], x[: n - first], out=out[first:])
+    tmp = np.empty_like(x) if len(taps) > 1 else None
+    for d in taps[1:]:
+        np.multiply(b[:, d][:, None], x[: n - d], out=tmp[: n - d])
+        out[d:] += tmp[: n - d]
     return out
+
+
+def _lfilter(b: np.ndarray, a: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``lfilter`` along the sample axis (a single record runs as the faster 1-D case)."""
+    n = x.shape[0]
+    if x.size == n:
+        return lfilter(b, a, x.reshape(n)).reshape(x.shape)
+    return lfilter(b, a, x.reshape(n, -1), axis=0).reshape(x.shape)
+
+
+def _shared(coef: np.ndarray) -> bool:
+    return coef.shape[0] == 1 or bool(np.all(coef == coef[0]))
+
+
+def transfer(b: np.ndarray, a: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``B(q)/A(q) x`` from rest (one ``lfilter`` call when the groups share ``A`` and ``B``)."""
+    x = np.asarray(x, dtype=float)
+    g = x.shape[1]
+    a = _as_groups(a, g)
+    b = _as_groups(b, g)
+    if _shared(a) and _shared(b):
+        return _lfilter(b[0], a[0], x)
+    return iir(a, fir(b, x))
 
 
 def is_stable(a: np.ndarray) -> np.ndarray:
@@ -167,3 +196,8 @@ def simulate(theta: np.ndarray, na: int, nk: int, u: np.ndarray) -> tuple[np.nda
     """
     w = iir(denominators(theta, na), u)
     return fir(numerators(theta, na, nk), w), w
+
+
+def simulate_output(theta: np.ndarray, na: int, nk: int, u: np.ndarray) -> np.ndarray:
+    """Noise-free output ``B/A u`` from rest of each group (sample-major)."""
+    return transfer(numerators(theta, na, nk), denominators(theta, na), u)

@@ -19,7 +19,15 @@ import numpy as np
 from motorid.ident.arx import LinearFit
 from motorid.ident.errors import POOR_EXCITATION_HINT
 from motorid.ident.experiment import Orders
-from motorid.ident.filtering import denominators, fir, iir, numerators, simulate, stabilize
+from motorid.ident.filtering import (
+    denominators,
+    iir,
+    numerators,
+    simulate,
+    simulate_output,
+    stabilize,
+    transfer,
+)
 from motorid.ident.normal_equations import inverse_spd, solve_general
 from motorid.ident.regressors import cross_sums
 
@@ -40,14 +48,6 @@ class IterativeOptions:
 
     max_iterations: int = 30
     tolerance: float = 1e-9
-
-
-def _sum_blocks(fn, blocks_y, blocks_u, active):
-    total = None
-    for y, u in zip(blocks_y, blocks_u, strict=True):
-        part = fn(y[:, active], u[:, active])
-        total = part if total is None else total + part
-    return total
 
 
 def output_error_statistics(theta: np.ndarray, orders: Orders, blocks_y: list[np.ndarray],
@@ -83,49 +83,56 @@ def output_error_statistics(theta: np.ndarray, orders: Orders, blocks_y: list[np
 
 
 def _iterate(kind: str, start: LinearFit, orders: Orders, blocks_y: list[np.ndarray],
-             blocks_u: list[np.ndarray], options: IterativeOptions) -> LinearFit:
+             blocks_u: list[np.ndarray], options: IterativeOptions,
+             statistics: bool = True) -> LinearFit:
     g, p = start.theta.shape
     theta = start.theta.copy()
     ok = start.ok.copy()
     reason = start.reason.copy()
-    active = ok.copy()
-    iterations = np.zeros(g, dtype=int)
+    pos = np.flatnonzero(ok)          # groups still iterating, and their working data
+    sub_y, sub_u = blocks_y, blocks_u
+    if pos.size < g:
+        sub_y = [np.ascontiguousarray(y[:, pos]) for y in blocks_y]
+        sub_u = [np.ascontiguousarray(u[:, pos]) for u in blocks_u]
     for _ in range(options.max_iterations):
-        idx = np.flatnonzero(active)
-        if idx.size == 0:
+        if pos.size == 0:
             break
-        th = theta[idx]
+        th = theta[pos]
+        a = stabilize(denominators(th, orders.na))
         if kind == "sriv":
-            a = stabilize(denominators(th, orders.na))
             b = numerators(th, orders.na, orders.nk)
 
             def sums(y, u, a=a, b=b):
                 uf = iir(a, u)
                 yf = iir(a, y)
-                xf = iir(a, fir(b, uf))
+                xf = transfer(b, a, uf)
                 return cross_sums(xf, uf, yf, uf, orders)
         else:
-            a = stabilize(denominators(th, orders.na))
             th_stable = np.concatenate([a[:, 1:], th[:, orders.na:]], axis=1)
 
             def sums(y, u, th_stable=th_stable):
-                x, _ = simulate(th_stable, orders.na, orders.nk, u)
+                x = simulate_output(th_stable, orders.na, orders.nk, u)
                 return cross_sums(x, u, y, u, orders)
 
-        s = _sum_blocks(sums, blocks_y, blocks_u, slice(None) if idx.size == g else idx)
+        s = sum(sums(y, u) for y, u in zip(sub_y, sub_u, strict=True))
         new, solved = solve_general(s[:, :, :p], s[:, :, p])
-        failed = idx[~solved]
-        ok[failed] = False
-        active[failed] = False
-        for i in failed:
+        for i in pos[~solved]:
+            ok[i] = False
             reason[i] = f"{kind}: instrument matrix is singular; {POOR_EXCITATION_HINT}"
-        good = idx[solved]
-        step = np.max(np.abs(new[solved] - theta[good]), axis=1)
-        theta[good] = new[solved]
-        iterations[good] += 1
-        done = step <= options.tolerance * (1.0 + np.max(np.abs(new[solved]), axis=1))
-        active[good[done]] = False
+        step = np.max(np.abs(np.where(solved[:, None], new - th, 0.0)), axis=1)
+        theta[pos[solved]] = new[solved]
+        done = ~solved | (step <= options.tolerance * (1.0 + np.max(np.abs(th), axis=1)))
+        if done.all():
+            break
+        if done.any():
+            keep = np.flatnonzero(~done)
+            pos = pos[keep]
+            sub_y = [np.ascontiguousarray(y[:, keep]) for y in sub_y]
+            sub_u = [np.ascontiguousarray(u[:, keep]) for u in sub_u]
     theta[~ok] = np.nan
+    if not statistics:
+        nan = np.full(g, np.nan)
+        return LinearFit(theta, ok, nan, start.n_rows, np.full((g, p, p), np.nan), reason)
     safe = np.where(ok[:, None], theta, 0.0)
     rss, n_rows, _info, cov = output_error_statistics(safe, orders, blocks_y, blocks_u)
     rss = np.where(ok, rss, np.nan)
@@ -155,10 +162,13 @@ def instrumental_variables(start: LinearFit, orders: Orders, blocks_y: list[np.n
 
 
 def sriv(start: LinearFit, orders: Orders, blocks_y: list[np.ndarray],
-         blocks_u: list[np.ndarray], options: IterativeOptions | None = None) -> LinearFit:
+         blocks_u: list[np.ndarray], options: IterativeOptions | None = None,
+         statistics: bool = True) -> LinearFit:
     """Simplified refined IV from ``start``: IV on data prefiltered by ``1/Â``, iterated.
 
     Parameters and result as :func:`instrumental_variables`; the covariance
-    ``σ̂² (Σ ψψᵀ)⁻¹`` is the output-error (Cramér–Rao) form.
+    ``σ̂² (Σ ψψᵀ)⁻¹`` is the output-error (Cramér–Rao) form. With ``statistics=False``
+    only ``theta``/``ok`` are computed (a start for :func:`motorid.ident.oe.output_error`).
     """
-    return _iterate("sriv", start, orders, blocks_y, blocks_u, options or IterativeOptions())
+    return _iterate("sriv", start, orders, blocks_y, blocks_u, options or IterativeOptions(),
+                    statistics)

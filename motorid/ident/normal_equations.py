@@ -152,12 +152,16 @@ def inverse_spd(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return inv, ok
 
 
-IV_RANK_TOLERANCE = 1e-14
-"""Smallest scaled pivot of ``SᵀS`` (S the equilibrated IV matrix) accepted: cond(S) ≲ 1e7."""
+IV_RANK_TOLERANCE = 1e-10
+"""Smallest ``|u_jj| / max |u_ii|`` of the LU factor of the equilibrated IV matrix accepted."""
 
 
 def solve_general(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Solve square ``A x = b`` per group (IV normal equations); flag ill-conditioned groups.
+
+    Gaussian elimination with partial pivoting on the row/column-equilibrated matrix,
+    vectorised over the groups; a group whose smallest pivot is below
+    :data:`IV_RANK_TOLERANCE` times its largest is flagged.
 
     Parameters
     ----------
@@ -168,8 +172,6 @@ def solve_general(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     -------
     x : ndarray, shape of ``b`` (NaN where not ``ok``)
     ok : ndarray of bool
-        The row/column-equilibrated matrix ``S`` is far from singular: the smallest scaled
-        pivot of ``SᵀS`` exceeds :data:`IV_RANK_TOLERANCE`.
     """
     g, p, _ = a.shape
     ok = np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=1)
@@ -180,11 +182,33 @@ def solve_general(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     r = np.where(r > 0, r, 1.0)
     c = np.where(c > 0, c, 1.0)
     scaled = np.where(ok[:, None, None], a, np.eye(p)) / (r[:, :, None] * c[:, None, :])
-    normal = np.swapaxes(scaled, 1, 2) @ scaled
-    _, _, min_pivot = solve_spd(normal, np.zeros((g, p)))
-    ok &= min_pivot > IV_RANK_TOLERANCE
-    scaled[~ok] = np.eye(p)
-    sb = np.where(ok[:, None], b / r, 0.0)
-    x = np.linalg.solve(scaled, sb[..., None])[..., 0] / c
+    sb = np.where(ok[:, None], b, 0.0) / r
+    # augmented, entry-major: m[i, j, g]
+    m = np.ascontiguousarray(np.moveaxis(np.concatenate([scaled, sb[:, :, None]], axis=2),
+                                         0, -1))
+    groups = np.arange(g)
+    pivots = np.empty((p, g))
+    for j in range(p):
+        piv = j + np.argmax(np.abs(m[j:, j]), axis=0)
+        swap = piv != j
+        if swap.any():
+            gs = groups[swap]
+            row_j = m[j][:, gs].copy()
+            m[j][:, gs] = m[piv[swap], :, gs].T
+            m[piv[swap], :, gs] = row_j.T
+        d = m[j, j]
+        pivots[j] = np.abs(d)
+        d = np.where(d != 0, d, 1.0)
+        for i in range(j + 1, p):
+            f = m[i, j] / d
+            m[i, j:] -= f * m[j, j:]
+    ok &= pivots.min(axis=0) > IV_RANK_TOLERANCE * pivots.max(axis=0)
+    x = np.empty((p, g))
+    for i in range(p - 1, -1, -1):
+        acc = m[i, p].copy()
+        for k in range(i + 1, p):
+            acc -= m[i, k] * x[k]
+        x[i] = acc / np.where(m[i, i] != 0, m[i, i], 1.0)
+    x = x.T / c
     x[~ok] = np.nan
     return x, ok

@@ -15,9 +15,16 @@ from scipy.optimize import least_squares
 
 from motorid.ident.arx import LinearFit
 from motorid.ident.experiment import Orders
-from motorid.ident.filtering import denominators, iir, is_stable, simulate, stabilize
+from motorid.ident.filtering import (
+    denominators,
+    iir,
+    is_stable,
+    simulate,
+    simulate_output,
+    stabilize,
+)
 from motorid.ident.iv import IterativeOptions, output_error_statistics
-from motorid.ident.normal_equations import solve_spd
+from motorid.ident.normal_equations import inverse_spd, solve_spd
 from motorid.ident.regressors import cross_sums, lag_stack
 
 __all__ = ["output_error", "SOLVERS"]
@@ -26,27 +33,31 @@ SOLVERS = ("lm", "least_squares")
 
 
 def _cost(theta: np.ndarray, orders: Orders, blocks_y, blocks_u) -> tuple[np.ndarray, list]:
+    """``Σ (y − B/A u)²`` over the fitted rows per group, and the simulated outputs."""
     k0 = orders.first_row
     cost = np.zeros(theta.shape[0])
     sims = []
     for y, u in zip(blocks_y, blocks_u, strict=True):
-        y_sim, w = simulate(theta, orders.na, orders.nk, u)
+        y_sim = simulate_output(theta, orders.na, orders.nk, u)
         e = y[k0:] - y_sim[k0:]
         cost += np.einsum("kge,kge->g", e, e)
-        sims.append((y_sim, w))
+        sims.append(y_sim)
     return cost, sims
 
 
-def _normal_equations(theta, orders, blocks_y, sims):
+def _normal_equations(theta, orders, blocks_y, blocks_u, sims):
+    """``Σ ψψᵀ`` and ``Σ ψ e`` per group at ``theta`` (``sims``: its simulated outputs)."""
     p = orders.n_params
     k0 = orders.first_row
     a = denominators(theta, orders.na)
     jtj = np.zeros((theta.shape[0], p, p))
     jte = np.zeros((theta.shape[0], p))
-    for y, (y_sim, w) in zip(blocks_y, sims, strict=True):
+    for y, u, y_sim in zip(blocks_y, blocks_u, sims, strict=True):
+        w = iir(a, u)
         v = iir(a, y_sim)
-        e = np.zeros_like(y)
-        e[k0:] = y[k0:] - y_sim[k0:]
+        e = np.empty_like(y)
+        e[:k0] = 0.0
+        np.subtract(y[k0:], y_sim[k0:], out=e[k0:])
         s = cross_sums(v, w, v, w, orders, target=e)
         jtj += s[:, :, :p]
         jte += s[:, :, p]
@@ -54,53 +65,85 @@ def _normal_equations(theta, orders, blocks_y, sims):
 
 
 def _take(blocks, idx):
-    return [b[:, idx] for b in blocks]
+    return [np.ascontiguousarray(b[:, idx]) for b in blocks]
+
+
+STATISTICAL_TOLERANCE = 1e-4
+"""LM stops when the Gauss–Newton step would move θ by less than this many standard errors.
+
+The predicted decrease ``δᵀ Jᵀe`` of a full Gauss–Newton step equals ``δᵀ (JᵀJ) δ``, the
+squared length of the step measured in units of the parameter standard errors times σ̂²;
+below ``(1e-4)² σ̂²`` further iterations change nothing that the data can resolve.
+"""
 
 
 def _levenberg_marquardt(start: np.ndarray, ok: np.ndarray, orders: Orders, blocks_y, blocks_u,
-                         options: IterativeOptions) -> np.ndarray:
+                         options: IterativeOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Returns ``theta``, the cost ``Σ e²`` and ``Σ ψψᵀ`` at ``theta`` (for every group).
+
+    Groups that have converged are dropped from the working arrays, so late iterations
+    cost only what the remaining groups need.
+    """
     theta = start.copy()
-    g = theta.shape[0]
-    active = ok.copy()
-    mu = np.full(g, 1e-3)
-    idx = np.flatnonzero(active)
-    if idx.size == 0:
-        return theta
-    sub_y, sub_u = (blocks_y, blocks_u) if idx.size == g else (_take(blocks_y, idx),
-                                                              _take(blocks_u, idx))
-    th = theta[idx]
+    g, p = theta.shape
+    pos = np.flatnonzero(ok)
+    cost_all = np.full(g, np.nan)
+    info_all = np.full((g, p, p), np.nan)
+    if pos.size == 0:
+        return theta, cost_all, info_all
+    n_rows = sum(y.shape[2] * (y.shape[0] - orders.first_row) for y in blocks_y)
+    dof = max(n_rows - p, 1)
+    sub_y, sub_u = (blocks_y, blocks_u) if pos.size == g else (_take(blocks_y, pos),
+                                                              _take(blocks_u, pos))
+    th = theta[pos]
     cost, sims = _cost(th, orders, sub_y, sub_u)
-    jtj, jte = _normal_equations(th, orders, sub_y, sims)
-    act = np.ones(idx.size, dtype=bool)
-    m = mu[idx]
-    for _ in range(options.max_iterations * 2):
-        if not act.any():
-            break
+    jtj, jte = _normal_equations(th, orders, sub_y, sub_u, sims)
+    m = np.full(pos.size, 1e-3)
+    eye = np.eye(p)
+
+    def retire(done: np.ndarray) -> None:
+        theta[pos[done]] = th[done]
+        cost_all[pos[done]] = cost[done]
+        info_all[pos[done]] = jtj[done]
+
+    flat = np.zeros(pos.size, dtype=bool)
+    for _ in range(options.max_iterations):
         diag = np.einsum("gii->gi", jtj)
-        damped = jtj + (m[:, None] * diag)[:, :, None] * np.eye(th.shape[1])
+        damped = jtj + (m[:, None] * diag)[:, :, None] * eye
         step, solved, _ = solve_spd(damped, jte)
-        step = np.where(solved[:, None] & act[:, None], step, 0.0)
-        trial = th + step
-        stable = is_stable(denominators(trial, orders.na))
-        trial_cost, trial_sims = _cost(np.where(stable[:, None], trial, th), orders, sub_y,
-                                       sub_u)
-        accept = act & solved & stable & (trial_cost <= cost)
+        step = np.where(solved[:, None], step, 0.0)
         small = np.max(np.abs(step), axis=1) <= options.tolerance * (
             1.0 + np.max(np.abs(th), axis=1))
-        flat = (cost - trial_cost) <= 1e-12 * cost
+        decrement = np.einsum("gi,gi->g", step, jte)
+        resolved = decrement <= STATISTICAL_TOLERANCE**2 * cost / dof
+        act = solved & ~small & ~resolved & ~flat & (m <= 1e8)
+        if not act.any():
+            break
+        if np.count_nonzero(act) < 0.7 * act.size:
+            retire(~act)
+            keep = np.flatnonzero(act)
+            pos, th, cost, jtj, jte, m, step, act = (
+                x[keep] for x in (pos, th, cost, jtj, jte, m, step, act))
+            sub_y, sub_u, sims = _take(sub_y, keep), _take(sub_u, keep), _take(sims, keep)
+        step = np.where(act[:, None], step, 0.0)
+        trial = th + step
+        stable = is_stable(denominators(trial, orders.na))
+        trial = np.where(stable[:, None], trial, th)
+        trial_cost, trial_sims = _cost(trial, orders, sub_y, sub_u)
+        accept = act & stable & (trial_cost <= cost)
+        flat = accept & (cost - trial_cost <= 1e-10 * cost)
         if accept.any():
-            th = np.where(accept[:, None], trial, th)
-            cost = np.where(accept, trial_cost, cost)
-            keep = accept[:, None]
-            sims = [(np.where(keep, ys, yo), np.where(keep, ws, wo))
-                    for (ys, ws), (yo, wo) in zip(trial_sims, sims, strict=True)]
-            new_jtj, new_jte = _normal_equations(th, orders, sub_y, sims)
-            jtj = np.where(accept[:, None, None], new_jtj, jtj)
-            jte = np.where(accept[:, None], new_jte, jte)
-        m = np.where(accept, np.maximum(m / 3.0, 1e-12), m * 4.0)
-        act &= ~(small | (accept & flat) | (m > 1e10) | ~solved)
-    theta[idx] = th
-    return theta
+            every = bool(accept.all())
+            th = trial if every else np.where(accept[:, None], trial, th)
+            cost = trial_cost if every else np.where(accept, trial_cost, cost)
+            sims = trial_sims if every else [np.where(accept[:, None], ys, yo)
+                                              for ys, yo in zip(trial_sims, sims, strict=True)]
+            new_jtj, new_jte = _normal_equations(th, orders, sub_y, sub_u, sims)
+            jtj = new_jtj if every else np.where(accept[:, None, None], new_jtj, jtj)
+            jte = new_jte if every else np.where(accept[:, None], new_jte, jte)
+        m = np.where(accept, np.maximum(m / 3.0, 1e-12), np.where(act, m * 4.0, m))
+    retire(np.ones(pos.size, dtype=bool))
+    return theta, cost_all, info_all
 
 
 def _scipy_least_squares(start: np.ndarray, ok: np.ndarray, orders: Orders, blocks_y, blocks_u,
@@ -135,7 +178,7 @@ def _scipy_least_squares(start: np.ndarray, ok: np.ndarray, orders: Orders, bloc
                             max_nfev=100 * (orders.n_params + 1))
         if np.all(np.isfinite(res.x)) and is_stable(denominators(res.x[None], orders.na))[0]:
             theta[j] = res.x
-    return theta
+    return theta, None, None
 
 
 def output_error(start: LinearFit, orders: Orders, blocks_y: list[np.ndarray],
@@ -165,8 +208,14 @@ def output_error(start: LinearFit, orders: Orders, blocks_y: list[np.ndarray],
     a0 = stabilize(denominators(theta0, orders.na))
     theta0 = np.concatenate([a0[:, 1:], theta0[:, orders.na:]], axis=1)
     run = _levenberg_marquardt if solver == "lm" else _scipy_least_squares
-    theta = run(theta0, ok, orders, blocks_y, blocks_u, options)
-    safe = np.where(ok[:, None], theta, 0.0)
-    rss, n_rows, _info, cov = output_error_statistics(safe, orders, blocks_y, blocks_u)
+    theta, rss, info = run(theta0, ok, orders, blocks_y, blocks_u, options)
+    if info is None:
+        safe = np.where(ok[:, None], theta, 0.0)
+        rss, n_rows, _info, cov = output_error_statistics(safe, orders, blocks_y, blocks_u)
+    else:
+        n_rows = np.full(theta.shape[0], sum(y.shape[2] * (y.shape[0] - orders.first_row)
+                                             for y in blocks_y))
+        inv, _ = inverse_spd(np.where(ok[:, None, None], info, np.eye(orders.n_params)))
+        cov = inv * (rss / np.maximum(n_rows - orders.n_params, 1))[:, None, None]
     theta = np.where(ok[:, None], theta, np.nan)
     return LinearFit(theta, ok, np.where(ok, rss, np.nan), n_rows, cov, start.reason.copy())

@@ -68,6 +68,30 @@ def arx_columns(orders: Orders, y: int, u: int, target: int | None = None) -> li
     return cols
 
 
+def _lagged_sum(a: np.ndarray, b: np.ndarray, d: int, sample_major: bool) -> np.ndarray:
+    """``Σ_e Σ_m a[m + d] b[m]`` per group (BLAS dot for a single record)."""
+    if sample_major:
+        n = a.shape[0]
+        if a.shape[1] == 1 and a.shape[2] == 1:
+            return np.array([np.dot(a[d:, 0, 0], b[: n - d, 0, 0])])
+        return np.einsum("kge,kge->g", a[d:], b[: n - d])
+    n = a.shape[-1]
+    if a.shape[0] == 1 and a.shape[1] == 1:
+        return np.array([np.dot(a[0, 0, d:], b[0, 0, : n - d])])
+    return np.einsum("gek,gek->g", a[..., d:], b[..., : n - d])
+
+
+def _edge_product(memo: dict, ends: tuple, which: int, ca: int, ia: int, cb: int,
+                  ib: int) -> np.ndarray:
+    """``Σ_e a[ia]·b[ib]`` among the first (``which = 0``) or last ``k0`` samples, memoised."""
+    key = (which, *sorted(((ca, ia), (cb, ib))))
+    if key not in memo:
+        xa, xb = ends[which][ca][ia], ends[which][cb][ib]
+        memo[key] = (xa[:, 0] * xb[:, 0] if xa.shape[1] == 1 else
+                     np.einsum("ge,ge->g", xa, xb))
+    return memo[key]
+
+
 def lagged_products(signals: list[np.ndarray], rows: list[Column], cols: list[Column],
                     first_row: int, out: np.ndarray | None = None,
                     sample_major: bool = False) -> np.ndarray:
@@ -110,6 +134,9 @@ def lagged_products(signals: list[np.ndarray], rows: list[Column], cols: list[Co
             head = [np.ascontiguousarray(np.moveaxis(x[..., :k0], -1, 0)) for x in sig]
             tail = [np.ascontiguousarray(np.moveaxis(x[..., n - k0:], -1, 0)) for x in sig]
         full: dict[tuple[int, int, int], np.ndarray] = {}
+        edge: dict[tuple, np.ndarray] = {}
+        ends = (head, tail)
+
         block = out[:, :, s:s + step]
         for i, (ci, li, si) in enumerate(rows):
             for j, (cj, lj, sj) in enumerate(cols):
@@ -120,16 +147,14 @@ def lagged_products(signals: list[np.ndarray], rows: list[Column], cols: list[Co
                 d = lb - la
                 key = (min(ca, cb), max(ca, cb), 0) if d == 0 else (ca, cb, d)
                 if key not in full:
-                    full[key] = (np.einsum("kge,kge->g", sig[ca][d:], sig[cb][: n - d])
-                                 if sample_major else
-                                 np.einsum("gek,gek->g", sig[ca][..., d:], sig[cb][..., : n - d]))
+                    full[key] = _lagged_sum(sig[ca], sig[cb], d, sample_major)
                 total = full[key]
-                lo = k0 - lb          # window m = lo … n−1−lb of m = 0 … n−1−d
-                if lo > 0:
-                    total = total - np.einsum("kge,kge->g", head[ca][d:d + lo], head[cb][:lo])
-                if la > 0:
-                    total = total - np.einsum("kge,kge->g", tail[ca][k0 - la:],
-                                              tail[cb][k0 - lb: k0 - d])
+                # window m = k0 − lb … n − 1 − lb of the full m = 0 … n − 1 − d
+                cuts = [_edge_product(edge, ends, 0, ca, m + d, cb, m) for m in range(k0 - lb)]
+                cuts += [_edge_product(edge, ends, 1, ca, k0 - la + t, cb, k0 - lb + t)
+                         for t in range(la)]
+                if cuts:
+                    total = total - (cuts[0] if len(cuts) == 1 else sum(cuts))
                 if si * sj > 0:
                     block[i, j] += total
                 else:
@@ -146,12 +171,17 @@ def cross_sums(z_y: np.ndarray, z_u: np.ndarray, y: np.ndarray, u: np.ndarray,
     ``(n, groups, experiments)``. Returns shape ``(groups, p, p + 1)``.
     """
     t = y if target is None else target
-    signals = [z_y, z_u, y, u, t]
-    rows = arx_columns(orders, 0, 1)
-    cols = arx_columns(orders, 2, 3) + [(4, 0, 1.0)]
-    if z_y is y and z_u is u:
-        signals = [y, u, t]
-        rows = arx_columns(orders, 0, 1)
-        cols = rows + [(2, 0, 1.0)]
+    signals: list[np.ndarray] = []
+
+    def index(x: np.ndarray) -> int:
+        for i, known in enumerate(signals):
+            if known is x:
+                return i
+        signals.append(x)
+        return len(signals) - 1
+
+    zy, zu, yy, uu, tt = (index(x) for x in (z_y, z_u, y, u, t))
+    rows = arx_columns(orders, zy, zu)
+    cols = arx_columns(orders, yy, uu) + [(tt, 0, 1.0)]
     return np.moveaxis(lagged_products(signals, rows, cols, orders.first_row,
                                        sample_major=True), -1, 0)
