@@ -126,6 +126,9 @@ def test_hello_answers_info_with_the_boards_calibration(rig):
     with harness.DeviceLink(rig.port) as link:
         link.send(Hello())
         info = link.expect(Info)
+    stats = rig.stop()
+    # the hardware watchdog is armed as the firmware runs: WDE set, 250 ms (WDP2), no WDIE
+    assert stats["wdtcsr"] & 0b0110_1111 == 0b0000_1100
     assert info == Info(protocol_version=1, fw_major=0, fw_minor=1, fw_patch=0,
                         clock_hz=16_000_000, min_period_us=200, max_period_us=32767,
                         encoder_cpr=harness.ENCODER_CPR, pwm_max=256, supply_mv=12000,

@@ -195,6 +195,8 @@ def _closing_stats(log: str) -> dict[str, float]:
             stats["rx_bytes"], stats["tx_bytes"] = int(f[1]), int(f[2])
         elif f[:1] == ["encoder"]:
             stats["encoder_counts"] = int(f[1])
+        elif f[:1] == ["watchdog"]:
+            stats["wdtcsr"] = int(f[1], 16)
     return stats
 
 

@@ -24,6 +24,7 @@
  *   time <sim_s> <wall_s> <lag_dropped_s>
  *   uart <rx_bytes> <tx_bytes>
  *   encoder <counts>
+ *   watchdog <WDTCSR>                                          (the watchdog as left armed)
  */
 #define _GNU_SOURCE
 #include <getopt.h>
@@ -53,6 +54,7 @@
 #define DUTY_WINDOW_CYCLES 16384u
 #define UCSR0B_ADDR 0xC1 /* data-space address */
 #define RXEN0_BIT (1u << 4)
+#define WDTCSR_ADDR 0x60
 
 typedef struct {
     avr_cycle_count_t start, min, max, total, count;
@@ -327,6 +329,7 @@ static void finish(void)
     fprintf(sim.log, "time %.6f %.6f %.6f\n", sim_s, wall_s, (double)sim.lag_dropped_ns / 1e9);
     fprintf(sim.log, "uart %lu %lu\n", sim.rx_bytes, sim.tx_bytes);
     fprintf(sim.log, "encoder %lld\n", sim.encoder_count);
+    fprintf(sim.log, "watchdog 0x%02x\n", sim.avr->data[WDTCSR_ADDR]);
     fflush(sim.log);
     fflush(stdout);
     /* uart_pty_stop() hangs in simavr 1.6: leave its thread to the exit */
