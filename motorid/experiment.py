@@ -6,7 +6,9 @@ an :class:`~motorid.transport.base.ExperimentRequest`, passes every
 :class:`~motorid.transport.base.SampleBlock` to the session writer and the sinks (Rerun, a
 progress bar) and to the live recursive estimate, and when the experiment ends fits it
 (ARX least squares over its contiguous pieces: samples are never spliced across a gap) and
-updates the running mean of the estimates (the paper's method). At the end
+updates the running mean of the estimates (the paper's method). When the transport runs
+faster than the wall clock, the experiments that ended within the last 0.2 s are fitted
+together in one batched call before the sinks hear of them. At the end
 :func:`analyse` fits the pooled estimators of the config (LS, IV, SRIV, OE) on every piece
 of every experiment.
 
@@ -207,10 +209,8 @@ class Runner:
         self.rls_forgetting = rls_forgetting
         self.records: list[ExperimentRecord] = []
         self.result: StudyResult | None = None
+        self.abort_reason: str | None = None
         self.fit_seconds = 0.0
-
-    def _all_sinks(self) -> list[Any]:
-        return ([self.session] if self.session is not None else []) + self.sinks
 
     def run(self) -> StudyResult:
         """Run every experiment, then fit; return the :class:`StudyResult`.

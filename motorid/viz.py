@@ -43,7 +43,7 @@ More than a few dozen overlaid curves are unreadable, and each series costs one
 ``send_columns`` call (about 0.15 ms) per block: ``docs/performance.md`` has the numbers."""
 
 _SESSION_BUFFER = 20000
-_FLUSH_SECONDS = 0.25
+_FLUSH_SECONDS = 1.0
 
 
 class ViewerUnreachable(RuntimeError):
