@@ -110,8 +110,9 @@ def main() -> None:
                   f"dropped {d.tx_dropped}/{d.n_blocks} blocks, received {r['received']}/{r['n']}")
 
     lines = ["| baud | rate | block | sample ISR cycles mean (max) | encoder ISR | UART ISR | "
-             "CPU awake: all (ISRs + main loop) | blocks dropped | samples received |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "CPU awake: all (ISRs + main loop) | blocks dropped | samples received | "
+             "harness host CPU |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         d = r["done"]
         isr = sum(r[f"isr_{k}_count"] * r[f"isr_{k}_mean"] for k in ("sample", "encoder", "uart"))
@@ -121,7 +122,8 @@ def main() -> None:
                      f"{r['isr_encoder_mean']:.0f} | {r['isr_uart_mean']:.0f} | "
                      f"{100 * r['cpu_busy']:.1f} % ({100 * isr_share:.1f} + "
                      f"{100 * (r['cpu_busy'] - isr_share):.1f}) | "
-                     f"{d.tx_dropped} / {d.n_blocks} | {r['received']:,} / {r['n']:,} |")
+                     f"{d.tx_dropped} / {d.n_blocks} | {r['received']:,} / {r['n']:,} | "
+                     f"{100 * r['host_cpu_s'] / r['wall_s']:.0f} % |")
     by = {(r["baud"], r["rate"], r["block"]): r for r in rows}
     busy_5k = by[(1_000_000, 5000, 32)]["cpu_busy"]
     busy_1k = by[(1_000_000, 1000, 32)]["cpu_busy"]
@@ -141,7 +143,8 @@ def main() -> None:
         "experiment per variant (the harness runs about 0.3 s more, idle, around it: CPU "
         "awake is over the whole run). Interrupt costs are simavr's cycle counts from vector "
         "to reti; the main loop packs sample blocks (CRC and COBS byte by byte) and sleeps "
-        "otherwise.",
+        "otherwise. Harness host CPU is uno-sim's own CPU time over its wall time, in % of "
+        "one core of this machine.",
         "",
         *lines,
         "",

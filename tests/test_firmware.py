@@ -225,7 +225,7 @@ def test_device_clamps_the_duty_to_the_hosts_limit_on_the_pins(rig):
     assert len(driven) >= 3 and all(-101 <= d <= -99 for d in driven[1:-1])
 
 
-def test_stop_zeroes_the_output_at_once_and_ends_with_done_stopped(rig):
+def test_stop_zeroes_the_output_within_2_ms_and_ends_with_done_stopped(rig):
     with harness.DeviceLink(rig.port) as link:
         link.send(Hello())
         link.expect(Info)
@@ -243,4 +243,19 @@ def test_stop_zeroes_the_output_at_once_and_ends_with_done_stopped(rig):
     assert ack == Ack(acked=0x04)
     on = rig.wait_duty(lambda c: c.duty == 200)
     off = rig.wait_duty(lambda c: c.duty == 0 and c.sim_us > on.sim_us)
-    assert off.sim_us - off.last_rx_us <= 2100  # within two 1.024 ms windows of the STOP
+    # the STOP frame reaches the firmware 5 bytes x 11 us after its first byte entered the
+    # UART; the duty reads 0 in the first whole window after that: two windows at most
+    assert off.sim_us - off.last_rx_us <= 2 * 1024 + 100
+
+
+def test_two_harnesses_run_side_by_side_on_their_own_ptys(build_1m, tmp_path):
+    with harness.UnoSim(*build_1m, tmp_path / "a") as a, \
+            harness.UnoSim(*build_1m, tmp_path / "b") as b:
+        assert a.port != b.port and Path(a.port).exists() and Path(b.port).exists()
+        with harness.DeviceLink(a.port) as link_a, harness.DeviceLink(b.port) as link_b:
+            link_a.send(step_run(11, n=50, period_us=1000, block=10, level=30))
+            link_b.send(step_run(22, n=80, period_us=1000, block=10, level=-30))
+            _, done_a, _ = collect_experiment(link_a, timeout=3.0)
+            _, done_b, _ = collect_experiment(link_b, timeout=3.0)
+    assert (done_a.experiment_id, done_a.n_samples) == (11, 50)
+    assert (done_b.experiment_id, done_b.n_samples) == (22, 80)

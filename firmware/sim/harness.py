@@ -13,6 +13,7 @@ test can compare what the firmware measured with ``PLANT.discretize(dt)``.
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import subprocess
@@ -161,15 +162,26 @@ class UnoSim:
 
     def stop(self) -> dict[str, float]:
         """Stop the harness (SIGTERM) and return its closing statistics."""
-        if self._proc is not None and self._proc.poll() is None:
-            self._proc.send_signal(signal.SIGTERM)
-            try:
-                self._proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
-                self._proc.wait()
+        host_cpu = None
+        proc = self._proc
+        if proc is not None and proc.returncode is None:
+            proc.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + 10
+            while True:  # reap it ourselves to learn the CPU time it used
+                pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+                if pid:
+                    proc.returncode = os.waitstatus_to_exitcode(status)
+                    host_cpu = usage.ru_utime + usage.ru_stime
+                    break
+                if time.monotonic() > deadline:
+                    proc.kill()
+                    proc.wait()
+                    break
+                time.sleep(0.005)
         self._proc = None
         self.stats = _closing_stats(self.log_path.read_text() if self.log_path.exists() else "")
+        if host_cpu is not None:
+            self.stats["host_cpu_s"] = host_cpu
         return self.stats
 
     def __enter__(self) -> UnoSim:
