@@ -168,41 +168,50 @@ def fit_each(experiments: Experiment | Sequence[Experiment], method: str = "arx"
     options = IterativeOptions(max_iterations, tolerance)
     total = sum(len(i) for i in blocks.index)
     p = orders.n_params
-    theta = np.full((total, p), np.nan)
-    covs = []
-    nv = np.full(total, np.nan)
-    loss = np.full(total, np.nan)
-    n_rows = np.zeros(total, dtype=int)
-    ok = np.zeros(total, dtype=bool)
-    failures: dict[int, str] = {}
-    for y, u, index in zip(blocks.y, blocks.u, blocks.index, strict=True):
+    results = []
+    for y, u in zip(blocks.y, blocks.u, strict=True):
         by, bu = [y], [u]
         res = _run(method, lambda by=by, bu=bu: least_squares_batch(by, bu, orders), orders,
                    by, bu, options, solver)
-        good = res.ok.copy()
         if method != "arx":
+            good = res.ok.copy()
             stable = is_stable(denominators(np.where(good[:, None], res.theta, 0.0), orders.na))
             for j in np.flatnonzero(good & ~stable):
                 res.reason[j] = f"{method} ended with an unstable model"
-            good &= stable
-        theta[index] = np.where(good[:, None], res.theta, np.nan)
-        covs.append((index, res.covariance))
-        nv[index] = res.noise_variance
-        loss[index] = res.loss
-        n_rows[index] = res.n_rows
-        ok[index] = good
-        for j in np.flatnonzero(~good):
-            failures[int(index[j])] = str(res.reason[j])
+            res.ok = good & stable
+            res.theta[~res.ok] = np.nan
+        results.append(res)
+    if len(results) == 1:           # one length: the experiments are in order already
+        res = results[0]
+        theta, nv, loss, n_rows, ok = res.theta, res.noise_variance, res.loss, res.n_rows, res.ok
+        failures = {int(j): str(res.reason[j]) for j in np.flatnonzero(~ok)}
+        covariance = res.covariance
+    else:
+        theta = np.full((total, p), np.nan)
+        nv = np.full(total, np.nan)
+        loss = np.full(total, np.nan)
+        n_rows = np.zeros(total, dtype=int)
+        ok = np.zeros(total, dtype=bool)
+        failures = {}
+        for res, index in zip(results, blocks.index, strict=True):
+            theta[index] = res.theta
+            nv[index] = res.noise_variance
+            loss[index] = res.loss
+            n_rows[index] = res.n_rows
+            ok[index] = res.ok
+            failures.update({int(index[j]): str(res.reason[j]) for j in np.flatnonzero(~res.ok)})
+
+        def covariance() -> np.ndarray:
+            out = np.full((total, p, p), np.nan)
+            for res, index in zip(results, blocks.index, strict=True):
+                c = res.covariance
+                out[index] = c() if callable(c) else c
+            return out
+
     if failures:
         first = min(failures)
         warnings.warn(f"{len(failures)} of {total} experiments could not be fitted (first: "
                       f"experiment {first}: {failures[first]})", RuntimeWarning, stacklevel=2)
-
-    def covariance() -> np.ndarray:
-        out = np.full((total, p, p), np.nan)
-        for index, c in covs:
-            out[index] = c() if callable(c) else c
-        return out
 
     return ModelBatch(theta, orders.na, orders.nb, orders.nk, blocks.dt, method,
                       covariance, nv, n_rows, loss, ok, failures)

@@ -89,15 +89,27 @@ def solve_spd_entry_major(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.
     min_pivot : ndarray, shape (groups,)
         Smallest scaled pivot (≈ 1 / condition number).
     """
-    finite = np.isfinite(a).all(axis=(0, 1)) & np.isfinite(b).all(axis=0)
-    if not finite.all():
-        a = np.where(finite, a, np.eye(a.shape[0])[:, :, None])
-        b = np.where(finite, b, 0.0)
-    lower, diag, ok, min_pivot = _ldl(a)
-    ok &= finite
-    x = np.array(_ldl_solve(lower, diag, list(b)))
-    x[:, ~ok] = np.nan
+    p, _, g = a.shape
+    x = np.empty((p, g))
+    ok = np.empty(g, dtype=bool)
+    min_pivot = np.empty(g)
+    # chunks keep every temporary small (cache-resident, no fresh pages per operation)
+    for s in range(0, g, _CHUNK):
+        sl = slice(s, s + _CHUNK)
+        ac, bc = a[:, :, sl], b[:, sl]
+        finite = np.isfinite(ac).all(axis=(0, 1)) & np.isfinite(bc).all(axis=0)
+        if not finite.all():
+            ac = np.where(finite, ac, np.eye(p)[:, :, None])
+            bc = np.where(finite, bc, 0.0)
+        lower, diag, okc, mp = _ldl(ac)
+        okc &= finite
+        xc = np.array(_ldl_solve(lower, diag, list(bc)))
+        xc[:, ~okc] = np.nan
+        x[:, sl], ok[sl], min_pivot[sl] = xc, okc, mp
     return x, ok, min_pivot
+
+
+_CHUNK = 8192
 
 
 def solve_spd(a: np.ndarray, b: np.ndarray, inverse: bool = False):

@@ -17,10 +17,11 @@ from motorid.ident.arx import LinearFit
 from motorid.ident.experiment import Orders
 from motorid.ident.filtering import (
     denominators,
+    fir,
     iir,
     is_stable,
+    numerators,
     simulate,
-    simulate_output,
     stabilize,
 )
 from motorid.ident.iv import IterativeOptions, output_error_statistics
@@ -32,48 +33,44 @@ __all__ = ["output_error", "SOLVERS"]
 SOLVERS = ("lm", "least_squares")
 
 
-def _cost(theta: np.ndarray, orders: Orders, blocks_y, blocks_u) -> tuple[np.ndarray, list]:
-    """``Σ (y − B/A u)²`` over the fitted rows per group, and the simulated outputs."""
-    k0 = orders.first_row
-    cost = np.zeros(theta.shape[0])
-    sims = []
-    for y, u in zip(blocks_y, blocks_u, strict=True):
-        y_sim = simulate_output(theta, orders.na, orders.nk, u)
-        e = y[k0:] - y_sim[k0:]
-        cost += np.einsum("kge,kge->g", e, e)
-        sims.append(y_sim)
-    return cost, sims
+def _evaluate(theta: np.ndarray, orders: Orders, blocks_y, blocks_u):
+    """Cost ``Σ e²``, ``Σ ψψᵀ`` and ``Σ ψ e`` per group at ``theta`` (two IIR passes).
 
-
-def _normal_equations(theta, orders, blocks_y, blocks_u, sims):
-    """``Σ ψψᵀ`` and ``Σ ψ e`` per group at ``theta`` (``sims``: its simulated outputs)."""
+    ``w = u/A`` gives ``ŷ = B w`` and the ``b`` gradients; ``v = ŷ/A`` the ``a`` gradients.
+    """
     p = orders.n_params
     k0 = orders.first_row
     a = denominators(theta, orders.na)
-    jtj = np.zeros((theta.shape[0], p, p))
-    jte = np.zeros((theta.shape[0], p))
-    for y, u, y_sim in zip(blocks_y, blocks_u, sims, strict=True):
+    b = numerators(theta, orders.na, orders.nk)
+    g = theta.shape[0]
+    cost = np.zeros(g)
+    jtj = np.zeros((g, p, p))
+    jte = np.zeros((g, p))
+    for y, u in zip(blocks_y, blocks_u, strict=True):
         w = iir(a, u)
-        v = iir(a, y_sim)
+        y_sim = fir(b, w)
         e = np.empty_like(y)
         e[:k0] = 0.0
         np.subtract(y[k0:], y_sim[k0:], out=e[k0:])
+        cost += np.einsum("kge,kge->g", e[k0:], e[k0:])
+        v = iir(a, y_sim)
         s = cross_sums(v, w, v, w, orders, target=e)
         jtj += s[:, :, :p]
         jte += s[:, :, p]
-    return jtj, jte
+    return cost, jtj, jte
 
 
 def _take(blocks, idx):
     return [np.ascontiguousarray(b[:, idx]) for b in blocks]
 
 
-STATISTICAL_TOLERANCE = 1e-4
+STATISTICAL_TOLERANCE = 1e-2
 """LM stops when the Gauss–Newton step would move θ by less than this many standard errors.
 
 The predicted decrease ``δᵀ Jᵀe`` of a full Gauss–Newton step equals ``δᵀ (JᵀJ) δ``, the
 squared length of the step measured in units of the parameter standard errors times σ̂²;
-below ``(1e-4)² σ̂²`` further iterations change nothing that the data can resolve.
+below ``(1e-2)² σ̂²`` further iterations change the estimate by less than 1 % of its
+standard error, which adds about 1e-4 of its variance to its mean squared error.
 """
 
 
@@ -81,8 +78,9 @@ def _levenberg_marquardt(start: np.ndarray, ok: np.ndarray, orders: Orders, bloc
                          options: IterativeOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Returns ``theta``, the cost ``Σ e²`` and ``Σ ψψᵀ`` at ``theta`` (for every group).
 
-    Groups that have converged are dropped from the working arrays, so late iterations
-    cost only what the remaining groups need.
+    Every trial point is evaluated together with its normal equations, so an accepted step
+    costs two filter passes. Groups that have converged are dropped from the working
+    arrays, so late iterations cost only what the remaining groups need.
     """
     theta = start.copy()
     g, p = theta.shape
@@ -96,17 +94,16 @@ def _levenberg_marquardt(start: np.ndarray, ok: np.ndarray, orders: Orders, bloc
     sub_y, sub_u = (blocks_y, blocks_u) if pos.size == g else (_take(blocks_y, pos),
                                                               _take(blocks_u, pos))
     th = theta[pos]
-    cost, sims = _cost(th, orders, sub_y, sub_u)
-    jtj, jte = _normal_equations(th, orders, sub_y, sub_u, sims)
+    cost, jtj, jte = _evaluate(th, orders, sub_y, sub_u)
     m = np.full(pos.size, 1e-3)
     eye = np.eye(p)
+    flat = np.zeros(pos.size, dtype=bool)
 
     def retire(done: np.ndarray) -> None:
         theta[pos[done]] = th[done]
         cost_all[pos[done]] = cost[done]
         info_all[pos[done]] = jtj[done]
 
-    flat = np.zeros(pos.size, dtype=bool)
     for _ in range(options.max_iterations):
         diag = np.einsum("gii->gi", jtj)
         damped = jtj + (m[:, None] * diag)[:, :, None] * eye
@@ -124,23 +121,21 @@ def _levenberg_marquardt(start: np.ndarray, ok: np.ndarray, orders: Orders, bloc
             keep = np.flatnonzero(act)
             pos, th, cost, jtj, jte, m, step, act = (
                 x[keep] for x in (pos, th, cost, jtj, jte, m, step, act))
-            sub_y, sub_u, sims = _take(sub_y, keep), _take(sub_u, keep), _take(sims, keep)
+            sub_y, sub_u = _take(sub_y, keep), _take(sub_u, keep)
         step = np.where(act[:, None], step, 0.0)
         trial = th + step
         stable = is_stable(denominators(trial, orders.na))
         trial = np.where(stable[:, None], trial, th)
-        trial_cost, trial_sims = _cost(trial, orders, sub_y, sub_u)
+        trial_cost, trial_jtj, trial_jte = _evaluate(trial, orders, sub_y, sub_u)
         accept = act & stable & (trial_cost <= cost)
         flat = accept & (cost - trial_cost <= 1e-10 * cost)
-        if accept.any():
-            every = bool(accept.all())
-            th = trial if every else np.where(accept[:, None], trial, th)
-            cost = trial_cost if every else np.where(accept, trial_cost, cost)
-            sims = trial_sims if every else [np.where(accept[:, None], ys, yo)
-                                              for ys, yo in zip(trial_sims, sims, strict=True)]
-            new_jtj, new_jte = _normal_equations(th, orders, sub_y, sub_u, sims)
-            jtj = new_jtj if every else np.where(accept[:, None, None], new_jtj, jtj)
-            jte = new_jte if every else np.where(accept[:, None], new_jte, jte)
+        if accept.all():
+            th, cost, jtj, jte = trial, trial_cost, trial_jtj, trial_jte
+        elif accept.any():
+            th = np.where(accept[:, None], trial, th)
+            cost = np.where(accept, trial_cost, cost)
+            jtj = np.where(accept[:, None, None], trial_jtj, jtj)
+            jte = np.where(accept[:, None], trial_jte, jte)
         m = np.where(accept, np.maximum(m / 3.0, 1e-12), np.where(act, m * 4.0, m))
     retire(np.ones(pos.size, dtype=bool))
     return theta, cost_all, info_all

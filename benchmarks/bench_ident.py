@@ -1,0 +1,198 @@
+"""Identification speed and accuracy, measured side by side in one run.
+
+    python benchmarks/bench_ident.py            # full size, rewrites docs/performance.md#ident
+    python benchmarks/bench_ident.py --quick    # smaller, prints only
+
+Compared on the same data in the same process (best of several interleaved repeats):
+
+1. ARX on the paper's setup (2nd order, 32-sample steps): a Python loop of
+   ``np.linalg.lstsq``, plain batched normal equations in numpy (``np.linalg.solve``), and
+   ``motorid.ident.fit_each`` on one 2-D ``Experiment`` (validation and ``ModelBatch`` included).
+2. Output error per experiment: a Python loop of ``scipy.optimize.least_squares`` (the
+   reference OE fit), against batched ``fit_each(method="sriv"|"oe")``.
+3. One record of 1e6 samples: ``fit(method="arx")`` against ``fit(method="oe")``.
+4. Accuracy: MSE / trace(CRB) of every estimator on the paper's Monte Carlo study.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+from scipy.optimize import least_squares  # noqa: E402
+from scipy.signal import lfilter  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from _report import update_section  # noqa: E402
+
+from motorid.ident import DEFAULT_METHOD, Experiment, fit, fit_each  # noqa: E402
+from motorid.ident.study import paper_step_input, paper_study, paper_true_model  # noqa: E402
+
+
+def best_of(fn, repeats: int) -> float:
+    """Smallest wall-clock time of ``repeats`` calls (the machine is shared)."""
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def paper_batch(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    truth = paper_true_model()
+    u = np.tile(paper_step_input(), (n, 1))
+    y = truth.simulate(u) + 0.012 * rng.standard_normal(u.shape)
+    return u, y
+
+
+def lstsq_loop(u: np.ndarray, y: np.ndarray) -> np.ndarray:
+    out = np.empty((len(u), 4))
+    for i in range(len(u)):
+        phi = np.column_stack([-y[i, 1:-1], -y[i, :-2], u[i, 1:-1], u[i, :-2]])
+        out[i] = np.linalg.lstsq(phi, y[i, 2:], rcond=None)[0]
+    return out
+
+
+def numpy_normal_equations(u: np.ndarray, y: np.ndarray) -> np.ndarray:
+    phi = np.stack([-y[:, 1:-1], -y[:, :-2], u[:, 1:-1], u[:, :-2]], axis=2)
+    gram = np.einsum("gki,gkj->gij", phi, phi)
+    rhs = np.einsum("gki,gk->gi", phi, y[:, 2:])
+    return np.linalg.solve(gram, rhs[..., None])[..., 0]
+
+
+def oe_least_squares_loop(u: np.ndarray, y: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """The reference: one ``scipy.optimize.least_squares`` OE fit per experiment."""
+    out = np.empty_like(start)
+    for i in range(len(u)):
+        ui, yi = u[i], y[i]
+
+        def residual(th, ui=ui, yi=yi):
+            return (yi - lfilter([0.0, th[2], th[3]], [1.0, th[0], th[1]], ui))[2:]
+
+        def jac(th, ui=ui):
+            a = [1.0, th[0], th[1]]
+            w = lfilter([1.0], a, ui)
+            ys = lfilter([0.0, th[2], th[3]], a, ui)
+            v = lfilter([1.0], a, ys)
+            cols = [-np.r_[0.0, v[:-1]], -np.r_[0.0, 0.0, v[:-2]], np.r_[0.0, w[:-1]],
+                    np.r_[0.0, 0.0, w[:-2]]]
+            return -np.column_stack(cols)[2:]
+
+        out[i] = least_squares(residual, start[i], jac=jac, method="lm").x
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="smaller sizes; do not write docs")
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    warnings.simplefilter("ignore", RuntimeWarning)
+    repeats = 3 if args.quick else 5
+    rows: list[tuple[str, str]] = []
+    lines: list[str] = []
+
+    # 1. batched ARX ---------------------------------------------------------------------
+    n_batch = 20_000 if args.quick else 100_000
+    n_loop = 1_000 if args.quick else 3_000
+    u, y = paper_batch(n_batch, rng)
+    t_loop = t_ne = t_batch = float("inf")
+    for _ in range(repeats):          # interleaved, so that load changes hit all alike
+        t_loop = min(t_loop, best_of(lambda: lstsq_loop(u[:n_loop], y[:n_loop]), 1) / n_loop)
+        t_ne = min(t_ne, best_of(lambda: numpy_normal_equations(u, y), 1) / n_batch)
+        t_batch = min(t_batch, best_of(lambda: fit_each(Experiment(u, y, 0.1)), 1) / n_batch)
+    batch = fit_each(Experiment(u, y, 0.1))
+    np.testing.assert_allclose(batch.theta[:n_loop], lstsq_loop(u[:n_loop], y[:n_loop]),
+                               atol=1e-8)
+    lines.append(f"ARX, {n_batch} experiments × 32 samples (2nd order):")
+    lines.append(f"  lstsq loop                 {1 / t_loop:12,.0f} fits/s")
+    lines.append(f"  numpy normal equations     {1 / t_ne:12,.0f} fits/s  "
+                 f"({t_loop / t_ne:.0f}× the loop)")
+    lines.append(f"  motorid fit_each (arx)     {1 / t_batch:12,.0f} fits/s  "
+                 f"({t_loop / t_batch:.0f}× the loop; target ≥ 60×, ≥ 1 M fits/s)")
+    rows += [("ARX: Python loop of `np.linalg.lstsq`", f"{1 / t_loop:,.0f} fits/s"),
+             ("ARX: numpy batched normal equations", f"{1 / t_ne:,.0f} fits/s "
+              f"({t_loop / t_ne:.0f}× loop)"),
+             ("ARX: `fit_each` on a 2-D Experiment (ModelBatch included)",
+              f"{1 / t_batch:,.0f} fits/s (**{t_loop / t_batch:.0f}× loop**)")]
+
+    # 2. batched SRIV / OE vs a least_squares loop --------------------------------------
+    n_oe = 2_000 if args.quick else 10_000
+    n_ref = 100 if args.quick else 300
+    u, y = paper_batch(n_oe, rng)
+    start = fit_each(Experiment(u[:n_ref], y[:n_ref], 0.1), method="arx").theta
+    t_ref = best_of(lambda: oe_least_squares_loop(u[:n_ref], y[:n_ref], start), 2) / n_ref
+    t_sriv = best_of(lambda: fit_each(Experiment(u, y, 0.1), method="sriv"), repeats) / n_oe
+    t_oe = best_of(lambda: fit_each(Experiment(u, y, 0.1), method="oe"), repeats) / n_oe
+    lines.append(f"Output error, {n_oe} experiments × 32 samples:")
+    lines.append(f"  least_squares loop (OE)    {1 / t_ref:12,.0f} fits/s")
+    lines.append(f"  motorid fit_each (sriv)    {1 / t_sriv:12,.0f} fits/s  "
+                 f"({t_ref / t_sriv:.0f}× the loop)")
+    lines.append(f"  motorid fit_each (oe)      {1 / t_oe:12,.0f} fits/s  "
+                 f"({t_ref / t_oe:.0f}× the loop; target ≥ 20,000 fits/s)")
+    rows += [("OE: Python loop of `scipy.optimize.least_squares`", f"{1 / t_ref:,.0f} fits/s"),
+             ("SRIV: `fit_each(method=\"sriv\")`", f"{1 / t_sriv:,.0f} fits/s "
+              f"({t_ref / t_sriv:.0f}× loop)"),
+             ("OE: `fit_each(method=\"oe\")`", f"{1 / t_oe:,.0f} fits/s "
+              f"(**{t_ref / t_oe:.0f}× loop**)")]
+
+    # 3. one long record ------------------------------------------------------------------
+    n_long = 200_000 if args.quick else 1_000_000
+    truth = paper_true_model()
+    u1 = np.repeat(rng.choice([-1.0, 1.0], n_long // 10), 10)
+    y1 = truth.simulate(u1) + 0.02 * rng.standard_normal(n_long)
+    e1 = Experiment(u1, y1, 0.1)
+    t_ls = t_long = float("inf")
+    for _ in range(repeats):
+        t_ls = min(t_ls, best_of(lambda: fit(e1, method="arx"), 1))
+        t_long = min(t_long, best_of(lambda: fit(e1, method="oe"), 1))
+    m_oe = fit(e1, method="oe")
+    lines.append(f"One record of {n_long:,} samples:")
+    lines.append(f"  fit(method='arx')          {t_ls:8.3f} s")
+    lines.append(f"  fit(method='oe')           {t_long:8.3f} s  ({t_long / t_ls:.1f}× LS; "
+                 "target ≤ 5×)")
+    lines.append(f"  OE error / std: {np.round((m_oe.theta - truth.theta) / m_oe.theta_std, 2)}")
+    rows += [(f"LS, one record of {n_long:,} samples", f"{t_ls:.3f} s"),
+             ("OE, the same record", f"{t_long:.3f} s (**{t_long / t_ls:.1f}× LS**)")]
+
+    # 4. accuracy on the paper's study ----------------------------------------------------
+    reps = 50 if args.quick else 200
+    start_t = time.perf_counter()
+    table = paper_study(n_experiments=200, repetitions=reps, seed=0)
+    t_study = time.perf_counter() - start_t
+    lines.append(str(table))
+    lines.append(f"  ({t_study:.1f} s; default estimator {DEFAULT_METHOD!r}: MSE/CRB "
+                 f"{table['OE pooled'].mse_over_crb:.2f}, target ≤ 1.1)")
+    print("\n".join(lines))
+    if args.quick:
+        return
+    body = ["| measurement | result |", "|---|---|"]
+    body += [f"| {name} | {value} |" for name, value in rows]
+    body.append("")
+    body.append(f"The paper's study ({reps} Monte Carlo repetitions × 200 step experiments × "
+                f"32 samples, σ = 0.012, in {t_study:.1f} s):")
+    body.append("")
+    body.append(table.to_markdown())
+    body.append("")
+    body.append("Targets: batched ARX ≥ 60× the lstsq loop (≥ 1 M fits/s); batched SRIV/OE "
+                "≥ 20,000 fits/s; a 1e6-sample OE fit ≤ 5× the LS fit; MSE/trace(CRB) ≤ 1.1 for "
+                f"the default estimator (`{DEFAULT_METHOD}`). Times are the best of "
+                f"{repeats} interleaved repeats on a shared machine, BLAS single-threaded; "
+                "reproduce with `python benchmarks/bench_ident.py`.")
+    update_section("ident", "Identification (`motorid.ident`)", "\n".join(body))
+    print("\nwrote the ident section of docs/performance.md")
+
+
+if __name__ == "__main__":
+    main()
