@@ -189,3 +189,17 @@ def test_a_device_above_the_voltage_limit_stops_the_study(tmp_path):
         with transport:
             Runner(transport, cfg).run()
     assert transport.output_zeroed
+
+
+@pytest.mark.parametrize("kind", ["step", "prbs", "multisine", "chirp"])
+def test_every_excitation_drives_the_rig_and_oe_beats_the_mean_of_ls(kind):
+    cfg = _cfg(10, excitation=kind)
+    transport = SimTransport(config=cfg)
+    with transport:
+        runner = Runner(transport, cfg, true_model=transport.true_model(0.1))
+        result = runner.run()
+    expected_u = cfg.excitation.generate(32, 0.1)
+    for record in runner.records:
+        np.testing.assert_array_equal(record.u, expected_u)  # applied exactly: no PWM here
+    err = {k: result.metrics[k]["theta_error"] for k in ("mean", "oe")}
+    assert err["oe"] < 0.1 and err["oe"] < 0.5 * err["mean"]
