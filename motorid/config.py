@@ -156,6 +156,7 @@ class Config:
                 cfg, experiment=dataclasses.replace(cfg.experiment, experiments=experiments))
         if samples is not None:
             _check_int(f"{where}: --samples", samples, 1, MAX_SAMPLES)
+            _check_samples_for_orders(f"{where}: --samples", samples, cfg.fit)
             cfg = dataclasses.replace(
                 cfg, experiment=dataclasses.replace(cfg.experiment, samples=samples))
         if seed is not None:
@@ -280,11 +281,7 @@ def config_from_dict(data: dict[str, Any], name: str = "config",
         nk=_check_int(f"{where}: [fit] nk", fit_d.get("nk", fd.nk), 0, 100),
         methods=tuple(dict.fromkeys(methods)),
     )
-    lag = max(fit.na, fit.nb + fit.nk - 1)
-    if experiment.samples <= lag + fit.na + fit.nb:
-        raise ConfigError(f"{where}: [experiment] samples = {experiment.samples} is too few for "
-                          f"orders na={fit.na} nb={fit.nb} nk={fit.nk}; use more than "
-                          f"{lag + fit.na + fit.nb} samples")
+    _check_samples_for_orders(f"{where}: [experiment] samples", experiment.samples, fit)
 
     sim = _sim(dict(data.get("sim", {})), where)
 
@@ -383,6 +380,13 @@ def _check_limit(cfg: Config, where: str) -> None:
     if supply and limit > supply:
         raise ConfigError(f"{where}: [experiment] voltage_limit = {limit:g} V is above "
                           f"[sim] supply_voltage = {supply:g} V; allowed up to the supply")
+
+
+def _check_samples_for_orders(what: str, samples: int, fit: FitConfig) -> None:
+    lag = max(fit.na, fit.nb + fit.nk - 1)
+    if samples <= lag + fit.na + fit.nb:
+        raise ConfigError(f"{what} = {samples} is too few for orders na={fit.na} nb={fit.nb} "
+                          f"nk={fit.nk}; use more than {lag + fit.na + fit.nb} samples")
 
 
 def _known_methods() -> tuple[str, ...] | None:

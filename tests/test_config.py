@@ -101,3 +101,10 @@ def test_missing_config_file_lists_the_shipped_ones(tmp_path):
 def test_bad_override_is_a_config_error():
     with pytest.raises(ConfigError, match="--experiments = 0"):
         load_config("paper").with_overrides(experiments=0)
+
+
+def test_too_few_samples_for_the_orders_is_refused():
+    with pytest.raises(ConfigError, match="--samples = 5 is too few for orders na=2 nb=2"):
+        load_config("paper").with_overrides(samples=5)
+    with pytest.raises(ConfigError, match=r"\[experiment\] samples = 6 is too few"):
+        config_from_dict({"experiment": {"samples": 6}})
