@@ -81,15 +81,44 @@ def _lagged_sum(a: np.ndarray, b: np.ndarray, d: int, sample_major: bool) -> np.
     return np.einsum("gek,gek->g", a[..., d:], b[..., : n - d])
 
 
-def _edge_product(memo: dict, ends: tuple, which: int, ca: int, ia: int, cb: int,
-                  ib: int) -> np.ndarray:
-    """``Σ_e a[ia]·b[ib]`` among the first (``which = 0``) or last ``k0`` samples, memoised."""
-    key = (which, *sorted(((ca, ia), (cb, ib))))
-    if key not in memo:
-        xa, xb = ends[which][ca][ia], ends[which][cb][ib]
-        memo[key] = (xa[:, 0] * xb[:, 0] if xa.shape[1] == 1 else
-                     np.einsum("ge,ge->g", xa, xb))
-    return memo[key]
+def _plan(rows: list[Column], cols: list[Column], k0: int) -> tuple[list, list, np.ndarray]:
+    """Which sums make up every entry: full lagged sums, minus products of edge samples.
+
+    Entry ``(r, c)`` is ``Σ_{k=k0}^{n−1} r_k c_k``. With ``la ≤ lb`` the lags of its two
+    columns and ``d = lb − la``, it equals the full sum ``Σ_{m=0}^{n−1−d} a[m+d] b[m]`` minus
+    the ``k0 − lb`` terms before the window and the ``la`` terms after it; those lie among
+    the first and last ``k0`` samples.
+
+    Returns
+    -------
+    full : list of (a, b, d)
+    edge : list of (end, a, ia, b, ib)
+        ``end`` 0 for the first ``k0`` samples, 1 for the last ``k0`` (index within them).
+    coefficients : ndarray, shape (len(rows) · len(cols), len(full) + len(edge))
+    """
+    full: dict[tuple[int, int, int], int] = {}
+    edge: dict[tuple, int] = {}
+    entries = []
+    for ci, li, si in rows:
+        for cj, lj, sj in cols:
+            (ca, la), (cb, lb) = ((ci, li), (cj, lj)) if lj >= li else ((cj, lj), (ci, li))
+            d = lb - la
+            key = (min(ca, cb), max(ca, cb), 0) if d == 0 else (ca, cb, d)
+            terms = [(full.setdefault(key, len(full)), 1.0)]
+            pairs = [(0, ca, m + d, cb, m) for m in range(k0 - lb)]
+            pairs += [(1, ca, k0 - la + t, cb, k0 - lb + t) for t in range(la)]
+            for end, a, ia, b, ib in pairs:
+                ekey = (end, *sorted(((a, ia), (b, ib))))
+                terms.append((edge.setdefault(ekey, len(edge)), -1.0, "edge"))
+            entries.append((si * sj, terms))
+    coef = np.zeros((len(entries), len(full) + len(edge)))
+    for e, (sign, terms) in enumerate(entries):
+        for term in terms:
+            col = term[0] + (len(full) if len(term) == 3 else 0)
+            coef[e, col] += sign * term[1]
+    full_keys = sorted(full, key=full.get)
+    edge_keys = [(k[0], k[1][0], k[1][1], k[2][0], k[2][1]) for k in sorted(edge, key=edge.get)]
+    return full_keys, edge_keys, coef
 
 
 def lagged_products(signals: list[np.ndarray], rows: list[Column], cols: list[Column],
@@ -99,7 +128,8 @@ def lagged_products(signals: list[np.ndarray], rows: list[Column], cols: list[Co
 
     Every entry is a lagged product sum of two signals; entries sharing the signals and the
     lag difference share one full-length sum, from which only the samples outside the row
-    window (all within the first and last ``k0`` samples) are subtracted.
+    window (all within the first and last ``k0`` samples) are subtracted (see
+    :func:`_plan`). The entries are then one small matrix product away from those sums.
 
     Parameters
     ----------
@@ -122,43 +152,27 @@ def lagged_products(signals: list[np.ndarray], rows: list[Column], cols: list[Co
     k0 = first_row
     if out is None:
         out = np.zeros((len(rows), len(cols), g))
-    symmetric = rows == cols
-    step = g if sample_major else max(1, min(g, 2**17 // max(1, e * n)))
+    full_keys, edge_keys, coef = _plan(rows, cols, k0)
+    step = g if sample_major else max(1, min(g, 2**16 // max(1, e * n)))
     for s in range(0, g, step):
         if sample_major:
             sig = signals
-            head = [x[:k0] for x in sig]
-            tail = [x[n - k0:] for x in sig]
+            ends = ([x[:k0] for x in sig], [x[n - k0:] for x in sig])
         else:
             sig = [x[s:s + step] for x in signals]
-            head = [np.ascontiguousarray(np.moveaxis(x[..., :k0], -1, 0)) for x in sig]
-            tail = [np.ascontiguousarray(np.moveaxis(x[..., n - k0:], -1, 0)) for x in sig]
-        full: dict[tuple[int, int, int], np.ndarray] = {}
-        edge: dict[tuple, np.ndarray] = {}
-        ends = (head, tail)
-
-        block = out[:, :, s:s + step]
-        for i, (ci, li, si) in enumerate(rows):
-            for j, (cj, lj, sj) in enumerate(cols):
-                if symmetric and j < i:
-                    block[i, j] = block[j, i]
-                    continue
-                (ca, la), (cb, lb) = ((ci, li), (cj, lj)) if lj >= li else ((cj, lj), (ci, li))
-                d = lb - la
-                key = (min(ca, cb), max(ca, cb), 0) if d == 0 else (ca, cb, d)
-                if key not in full:
-                    full[key] = _lagged_sum(sig[ca], sig[cb], d, sample_major)
-                total = full[key]
-                # window m = k0 − lb … n − 1 − lb of the full m = 0 … n − 1 − d
-                cuts = [_edge_product(edge, ends, 0, ca, m + d, cb, m) for m in range(k0 - lb)]
-                cuts += [_edge_product(edge, ends, 1, ca, k0 - la + t, cb, k0 - lb + t)
-                         for t in range(la)]
-                if cuts:
-                    total = total - (cuts[0] if len(cuts) == 1 else sum(cuts))
-                if si * sj > 0:
-                    block[i, j] += total
-                else:
-                    block[i, j] -= total
+            ends = ([np.ascontiguousarray(np.moveaxis(x[..., :k0], -1, 0)) for x in sig],
+                    [np.ascontiguousarray(np.moveaxis(x[..., n - k0:], -1, 0)) for x in sig])
+        gc = sig[0].shape[1] if sample_major else sig[0].shape[0]
+        terms = np.empty((len(full_keys) + len(edge_keys), gc))
+        for t, (a, b, d) in enumerate(full_keys):
+            terms[t] = _lagged_sum(sig[a], sig[b], d, sample_major)
+        for t, (end, a, ia, b, ib) in enumerate(edge_keys, start=len(full_keys)):
+            xa, xb = ends[end][a][ia], ends[end][b][ib]
+            if xa.shape[1] == 1:
+                np.multiply(xa[:, 0], xb[:, 0], out=terms[t])
+            else:
+                terms[t] = np.einsum("ge,ge->g", xa, xb)
+        out[:, :, s:s + step] += (coef @ terms).reshape(len(rows), len(cols), gc)
     return out
 
 
