@@ -104,12 +104,15 @@ def _residual(y: np.ndarray, u: np.ndarray, theta: np.ndarray, orders: Orders) -
     return r
 
 
-def least_squares_pooled(blocks: Blocks, orders: Orders) -> LinearFit:
+def least_squares_pooled(blocks: Blocks, orders: Orders, refine: bool = True) -> LinearFit:
     """Least squares over every row of the single group of ``blocks``.
 
     The normal equations are formed by lagged product sums (no regressor matrix is built),
     solved by LDLᵀ and refined once with the residual computed from the data, which gives
     the accuracy of a QR solution for any reasonably conditioned problem.
+
+    With ``refine=False`` (a start for the iterative estimators) the refinement, the
+    residual sum of squares and the covariance are skipped (NaN).
 
     Raises
     ------
@@ -124,6 +127,10 @@ def least_squares_pooled(blocks: Blocks, orders: Orders) -> LinearFit:
         raise PoorExcitation(f"regressor columns are collinear (smallest scaled pivot "
                              f"{min_pivot[0]:.1e} ≤ {RANK_TOLERANCE:.0e}); {POOR_EXCITATION_HINT}")
     theta = theta[:, 0]
+    p = orders.n_params
+    if not refine:
+        return LinearFit(theta[None], np.ones(1, bool), np.full(1, np.nan), n_rows,
+                         np.full((1, p, p), np.nan), np.array([""], dtype=object))
     # one step of iterative refinement from the true residual
     res = [_residual(y, u, theta, orders) for y, u in zip(blocks.y, blocks.u, strict=True)]
     rhs = np.zeros((orders.n_params, 1, 1))
@@ -134,7 +141,6 @@ def least_squares_pooled(blocks: Blocks, orders: Orders) -> LinearFit:
     theta = theta + delta
     rss = max(rss, 0.0)
     n = int(n_rows[0])
-    p = orders.n_params
     inv = inverse_spd(np.moveaxis(a, -1, 0))[0][0]
     cov = inv * (rss / max(n - p, 1))
     return LinearFit(theta[None], np.ones(1, bool), np.array([rss]), np.array([n]),

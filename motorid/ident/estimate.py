@@ -27,7 +27,7 @@ from motorid.ident.oe import output_error
 
 __all__ = ["METHODS", "DEFAULT_METHOD", "fit", "fit_each", "fit_groups"]
 
-SRIV_START_ITERATIONS = 3
+SRIV_START_ITERATIONS = 2
 """SRIV iterations that start the output-error search (it converges from there)."""
 
 METHODS = ("arx", "iv", "sriv", "oe")
@@ -128,7 +128,8 @@ def fit(experiments: Experiment | Sequence[Experiment], method: str = DEFAULT_ME
     orders = check_orders(na, nb, nk)
     blocks = pooled_blocks(experiments, orders)
     options = IterativeOptions(max_iterations, tolerance)
-    result = _run(method, lambda: least_squares_pooled(blocks, orders), orders, blocks.y,
+    result = _run(method, lambda: least_squares_pooled(blocks, orders, refine=method == "arx"),
+                  orders, blocks.y,
                   blocks.u, options, solver)
     if not result.ok[0]:
         raise PoorExcitation(str(result.reason[0]))

@@ -29,7 +29,7 @@ from motorid.ident.filtering import (
     transfer,
 )
 from motorid.ident.normal_equations import inverse_spd, solve_general
-from motorid.ident.regressors import cross_sums
+from motorid.ident.regressors import arx_columns, cross_sums, lagged_products
 
 __all__ = ["IterativeOptions", "instrumental_variables", "sriv", "output_error_statistics"]
 
@@ -82,6 +82,27 @@ def output_error_statistics(theta: np.ndarray, orders: Orders, blocks_y: list[np
     return rss, np.full(g, rows), info, cov
 
 
+STATISTICAL_TOLERANCE = 1e-2
+"""SRIV stops when an iteration moves θ by less than this many standard errors."""
+
+
+def _resolved(s: np.ndarray, new: np.ndarray, old: np.ndarray, p: int, dof: int) -> np.ndarray:
+    """Whether the SRIV step ``new − old`` is below the statistical precision.
+
+    ``s`` holds, per group, the instrument sums (rows ``:p``), ``Σ yf [φf, yf]`` (row ``p``)
+    and ``Σ φf [φf, yf]`` (rows ``p+1:``). The step is measured with ``F = Σ φf φfᵀ``
+    (at least the information, so the test errs on the strict side) against the residual
+    variance of ``new``: ``σ̂² = (Σ yf² − 2 θᵀ Σ φf yf + θᵀ F θ) / dof``.
+    """
+    f = s[:, p + 1:, :p]
+    fy = s[:, p + 1:, p]
+    yy = s[:, p, p]
+    rss = yy - 2 * np.einsum("gi,gi->g", new, fy) + np.einsum("gi,gij,gj->g", new, f, new)
+    d = new - old
+    moved = np.einsum("gi,gij,gj->g", d, f, d)
+    return moved <= STATISTICAL_TOLERANCE**2 * np.maximum(rss, 0.0) / max(dof, 1)
+
+
 def _iterate(kind: str, start: LinearFit, orders: Orders, blocks_y: list[np.ndarray],
              blocks_u: list[np.ndarray], options: IterativeOptions,
              statistics: bool = True) -> LinearFit:
@@ -89,6 +110,7 @@ def _iterate(kind: str, start: LinearFit, orders: Orders, blocks_y: list[np.ndar
     theta = start.theta.copy()
     ok = start.ok.copy()
     reason = start.reason.copy()
+    n_rows = sum(y.shape[2] * (y.shape[0] - orders.first_row) for y in blocks_y)
     pos = np.flatnonzero(ok)          # groups still iterating, and their working data
     sub_y, sub_u = blocks_y, blocks_u
     if pos.size < g:
@@ -106,7 +128,15 @@ def _iterate(kind: str, start: LinearFit, orders: Orders, blocks_y: list[np.ndar
                 uf = iir(a, u)
                 yf = iir(a, y)
                 xf = transfer(b, a, uf)
-                return cross_sums(xf, uf, yf, uf, orders)
+                if not statistics:       # a start for OE: the instrument sums only
+                    return cross_sums(xf, uf, yf, uf, orders)
+                # rows: instruments ζ, then yf and φ (for the residual of the new θ)
+                zeta = arx_columns(orders, 0, 1)
+                phi = arx_columns(orders, 2, 1)
+                target = [(2, 0, 1.0)]
+                out = lagged_products([xf, uf, yf], zeta + target + phi, phi + target,
+                                      orders.first_row, sample_major=True)
+                return np.moveaxis(out, -1, 0)
         else:
             th_stable = np.concatenate([a[:, 1:], th[:, orders.na:]], axis=1)
 
@@ -115,13 +145,15 @@ def _iterate(kind: str, start: LinearFit, orders: Orders, blocks_y: list[np.ndar
                 return cross_sums(x, u, y, u, orders)
 
         s = sum(sums(y, u) for y, u in zip(sub_y, sub_u, strict=True))
-        new, solved = solve_general(s[:, :, :p], s[:, :, p])
+        new, solved = solve_general(s[:, :p, :p], s[:, :p, p])
         for i in pos[~solved]:
             ok[i] = False
             reason[i] = f"{kind}: instrument matrix is singular; {POOR_EXCITATION_HINT}"
         step = np.max(np.abs(np.where(solved[:, None], new - th, 0.0)), axis=1)
         theta[pos[solved]] = new[solved]
         done = ~solved | (step <= options.tolerance * (1.0 + np.max(np.abs(th), axis=1)))
+        if kind == "sriv" and statistics:
+            done |= _resolved(s, np.where(solved[:, None], new, th), th, p, n_rows - p)
         if done.all():
             break
         if done.any():
