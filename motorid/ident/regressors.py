@@ -7,7 +7,10 @@ sums run over experiments and rows of a group.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
+from scipy.sparse import csr_matrix
 
 from motorid.ident.experiment import Orders
 
@@ -81,7 +84,9 @@ def _lagged_sum(a: np.ndarray, b: np.ndarray, d: int, sample_major: bool) -> np.
     return np.einsum("gek,gek->g", a[..., d:], b[..., : n - d])
 
 
-def _plan(rows: list[Column], cols: list[Column], k0: int) -> tuple[list, list, np.ndarray]:
+@lru_cache(maxsize=256)
+def _plan(rows: tuple[Column, ...], cols: tuple[Column, ...],
+          k0: int) -> tuple[list, list, csr_matrix]:
     """Which sums make up every entry: full lagged sums, minus products of edge samples.
 
     Entry ``(r, c)`` is ``Σ_{k=k0}^{n−1} r_k c_k``. With ``la ≤ lb`` the lags of its two
@@ -94,7 +99,7 @@ def _plan(rows: list[Column], cols: list[Column], k0: int) -> tuple[list, list, 
     full : list of (a, b, d)
     edge : list of (end, a, ia, b, ib)
         ``end`` 0 for the first ``k0`` samples, 1 for the last ``k0`` (index within them).
-    coefficients : ndarray, shape (len(rows) · len(cols), len(full) + len(edge))
+    coefficients : scipy.sparse.csr_matrix, shape (len(rows) · len(cols), len(full) + len(edge))
     """
     full: dict[tuple[int, int, int], int] = {}
     edge: dict[tuple, int] = {}
@@ -118,7 +123,7 @@ def _plan(rows: list[Column], cols: list[Column], k0: int) -> tuple[list, list, 
             coef[e, col] += sign * term[1]
     full_keys = sorted(full, key=full.get)
     edge_keys = [(k[0], k[1][0], k[1][1], k[2][0], k[2][1]) for k in sorted(edge, key=edge.get)]
-    return full_keys, edge_keys, coef
+    return full_keys, edge_keys, csr_matrix(coef)
 
 
 def lagged_products(signals: list[np.ndarray], rows: list[Column], cols: list[Column],
@@ -152,7 +157,7 @@ def lagged_products(signals: list[np.ndarray], rows: list[Column], cols: list[Co
     k0 = first_row
     if out is None:
         out = np.zeros((len(rows), len(cols), g))
-    full_keys, edge_keys, coef = _plan(rows, cols, k0)
+    full_keys, edge_keys, coef = _plan(tuple(rows), tuple(cols), k0)
     step = g if sample_major else max(1, min(g, 2**16 // max(1, e * n)))
     for s in range(0, g, step):
         if sample_major:
