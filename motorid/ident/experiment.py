@@ -164,7 +164,9 @@ class Experiment:
             if index in (0, -1):
                 return self
             raise IndexError(f"experiment index {index} out of range for 1 experiment")
-        return Experiment(self.u[index], self.y[index], self.dt)
+        t = self._t
+        return Experiment(self.u[index], self.y[index], self.dt,
+                          None if t is None else (t[index] if t.ndim == 2 else t))
 
 
 @dataclass
