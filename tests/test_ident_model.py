@@ -80,7 +80,8 @@ def test_json_roundtrip_is_exact():
     y = paper_true_model().simulate(u) + 0.01 * rng.standard_normal(u.shape)
     fitted = fit(Experiment(u, y, 0.1))
     batch = fit_each(Experiment(u, y, 0.1))
-    models = [fitted, paper_true_model(), average(batch), merge(list(batch))]
+    # the mean of a single model has no spread: NaN, written as JSON null
+    models = [fitted, paper_true_model(), average(batch), merge(list(batch)), average([fitted])]
     for m in models:
         back = _roundtrip(m)
         assert type(back) is type(m) and back == m

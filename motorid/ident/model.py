@@ -35,9 +35,13 @@ METHOD_NAMES = {
 
 
 def _float_list(a: np.ndarray | None) -> Any:
+    """Nested lists of floats for JSON, ``None`` for NaN (``np.array(…, float)`` reads it back)."""
     if a is None:
         return None
-    return np.asarray(a, dtype=float).tolist()
+    arr = np.asarray(a, dtype=float)
+    if np.isnan(arr).any():
+        return np.where(np.isnan(arr), None, arr.astype(object)).tolist()
+    return arr.tolist()
 
 
 def _number(x: float) -> float | None:
