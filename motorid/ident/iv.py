@@ -83,24 +83,26 @@ def output_error_statistics(theta: np.ndarray, orders: Orders, blocks_y: list[np
 
 
 STATISTICAL_TOLERANCE = 1e-2
-"""SRIV stops when an iteration moves θ by less than this many standard errors."""
+"""SRIV stops when an iteration moves θ by less than this many standard errors.
+
+The step ``d`` is measured as ``|dᵀ S d|`` with ``S = Σ ζ φfᵀ`` (the information matrix
+at convergence, up to σ²) against ``σ̂²``, the output-error variance after the first
+iteration.
+"""
 
 
-def _resolved(s: np.ndarray, new: np.ndarray, old: np.ndarray, p: int, dof: int) -> np.ndarray:
-    """Whether the SRIV step ``new − old`` is below the statistical precision.
+def _residual_variance(s: np.ndarray, theta: np.ndarray, p: int, dof: int) -> np.ndarray:
+    """``σ̂²`` of the output error at ``theta`` from the sums of one SRIV iteration.
 
     ``s`` holds, per group, the instrument sums (rows ``:p``), ``Σ yf [φf, yf]`` (row ``p``)
-    and ``Σ φf [φf, yf]`` (rows ``p+1:``). The step is measured with ``F = Σ φf φfᵀ``
-    (at least the information, so the test errs on the strict side) against the residual
-    variance of ``new``: ``σ̂² = (Σ yf² − 2 θᵀ Σ φf yf + θᵀ F θ) / dof``.
+    and ``Σ φf [φf, yf]`` (rows ``p+1:``); the output error is ``yf − φfᵀθ``, so
+    ``RSS = Σ yf² − 2 θᵀ Σ φf yf + θᵀ (Σ φf φfᵀ) θ``.
     """
     f = s[:, p + 1:, :p]
     fy = s[:, p + 1:, p]
     yy = s[:, p, p]
-    rss = yy - 2 * np.einsum("gi,gi->g", new, fy) + np.einsum("gi,gij,gj->g", new, f, new)
-    d = new - old
-    moved = np.einsum("gi,gij,gj->g", d, f, d)
-    return moved <= STATISTICAL_TOLERANCE**2 * np.maximum(rss, 0.0) / max(dof, 1)
+    rss = yy - 2 * np.einsum("gi,gi->g", theta, fy) + np.einsum("gi,gij,gj->g", theta, f, theta)
+    return np.maximum(rss, 0.0) / max(dof, 1)
 
 
 def _iterate(kind: str, start: LinearFit, orders: Orders, blocks_y: list[np.ndarray],
@@ -111,6 +113,7 @@ def _iterate(kind: str, start: LinearFit, orders: Orders, blocks_y: list[np.ndar
     ok = start.ok.copy()
     reason = start.reason.copy()
     n_rows = sum(y.shape[2] * (y.shape[0] - orders.first_row) for y in blocks_y)
+    sigma2 = None
     pos = np.flatnonzero(ok)          # groups still iterating, and their working data
     sub_y, sub_u = blocks_y, blocks_u
     if pos.size < g:
@@ -124,11 +127,11 @@ def _iterate(kind: str, start: LinearFit, orders: Orders, blocks_y: list[np.ndar
         if kind == "sriv":
             b = numerators(th, orders.na, orders.nk)
 
-            def sums(y, u, a=a, b=b):
+            def sums(y, u, a=a, b=b, plain=not statistics or sigma2 is not None):
                 uf = iir(a, u)
                 yf = iir(a, y)
                 xf = transfer(b, a, uf)
-                if not statistics:       # a start for OE: the instrument sums only
+                if plain:                # the instrument sums only
                     return cross_sums(xf, uf, yf, uf, orders)
                 # rows: instruments ζ, then yf and φ (for the residual of the new θ)
                 zeta = arx_columns(orders, 0, 1)
@@ -153,12 +156,19 @@ def _iterate(kind: str, start: LinearFit, orders: Orders, blocks_y: list[np.ndar
         theta[pos[solved]] = new[solved]
         done = ~solved | (step <= options.tolerance * (1.0 + np.max(np.abs(th), axis=1)))
         if kind == "sriv" and statistics:
-            done |= _resolved(s, np.where(solved[:, None], new, th), th, p, n_rows - p)
+            if sigma2 is None:   # σ̂² of the first SRIV estimate, kept for the stopping rule
+                sigma2 = _residual_variance(s, np.where(solved[:, None], new, th), p,
+                                            n_rows - p)
+            d = np.where(solved[:, None], new, th) - th
+            moved = np.abs(np.einsum("gi,gij,gj->g", d, s[:, :p, :p], d))
+            done |= moved <= STATISTICAL_TOLERANCE**2 * sigma2
         if done.all():
             break
         if done.any():
             keep = np.flatnonzero(~done)
             pos = pos[keep]
+            if sigma2 is not None:
+                sigma2 = sigma2[keep]
             sub_y = [np.ascontiguousarray(y[:, keep]) for y in sub_y]
             sub_u = [np.ascontiguousarray(u[:, keep]) for u in sub_u]
     theta[~ok] = np.nan
