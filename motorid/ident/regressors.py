@@ -71,17 +71,28 @@ def arx_columns(orders: Orders, y: int, u: int, target: int | None = None) -> li
     return cols
 
 
-def _lagged_sum(a: np.ndarray, b: np.ndarray, d: int, sample_major: bool) -> np.ndarray:
+def _lagged_sum(a: np.ndarray, b: np.ndarray, d: int, sample_major: bool,
+                out: np.ndarray | None = None) -> np.ndarray:
     """``Σ_e Σ_m a[m + d] b[m]`` per group (BLAS dot for a single record)."""
     if sample_major:
         n = a.shape[0]
         if a.shape[1] == 1 and a.shape[2] == 1:
-            return np.array([np.dot(a[d:, 0, 0], b[: n - d, 0, 0])])
-        return np.einsum("kge,kge->g", a[d:], b[: n - d])
+            value = np.array([np.dot(a[d:, 0, 0], b[: n - d, 0, 0])])
+            if out is None:
+                return value
+            out[...] = value
+            return out
+        return np.einsum("kge,kge->g", a[d:], b[: n - d], out=out)
     n = a.shape[-1]
     if a.shape[0] == 1 and a.shape[1] == 1:
-        return np.array([np.dot(a[0, 0, d:], b[0, 0, : n - d])])
-    return np.einsum("gek,gek->g", a[..., d:], b[..., : n - d])
+        value = np.array([np.dot(a[0, 0, d:], b[0, 0, : n - d])])
+        if out is None:
+            return value
+        out[...] = value
+        return out
+    if a.shape[1] == 1:
+        return np.einsum("gk,gk->g", a[:, 0, d:], b[:, 0, : n - d], out=out)
+    return np.einsum("gek,gek->g", a[..., d:], b[..., : n - d], out=out)
 
 
 @lru_cache(maxsize=256)
@@ -170,7 +181,7 @@ def lagged_products(signals: list[np.ndarray], rows: list[Column], cols: list[Co
         gc = sig[0].shape[1] if sample_major else sig[0].shape[0]
         terms = np.empty((len(full_keys) + len(edge_keys), gc))
         for t, (a, b, d) in enumerate(full_keys):
-            terms[t] = _lagged_sum(sig[a], sig[b], d, sample_major)
+            _lagged_sum(sig[a], sig[b], d, sample_major, out=terms[t])
         for t, (end, a, ia, b, ib) in enumerate(edge_keys, start=len(full_keys)):
             xa, xb = ends[end][a][ia], ends[end][b][ib]
             if xa.shape[1] == 1:
