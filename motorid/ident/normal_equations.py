@@ -97,19 +97,17 @@ def solve_spd_entry_major(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.
     for s in range(0, g, _CHUNK):
         sl = slice(s, s + _CHUNK)
         ac, bc = a[:, :, sl], b[:, sl]
-        finite = np.isfinite(ac).all(axis=(0, 1)) & np.isfinite(bc).all(axis=0)
-        if not finite.all():
-            ac = np.where(finite, ac, np.eye(p)[:, :, None])
-            bc = np.where(finite, bc, 0.0)
-        lower, diag, okc, mp = _ldl(ac)
-        okc &= finite
-        xc = np.array(_ldl_solve(lower, diag, list(bc)))
+        # NaN/inf stay within their own group: they fail its pivot test or its solution
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            lower, diag, okc, mp = _ldl(ac)
+            xc = np.array(_ldl_solve(lower, diag, list(bc)))
+        okc &= np.isfinite(xc).all(axis=0)
         xc[:, ~okc] = np.nan
         x[:, sl], ok[sl], min_pivot[sl] = xc, okc, mp
     return x, ok, min_pivot
 
 
-_CHUNK = 8192
+_CHUNK = 16384
 
 
 def solve_spd(a: np.ndarray, b: np.ndarray, inverse: bool = False):
