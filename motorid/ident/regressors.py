@@ -14,10 +14,8 @@ from scipy.sparse import csr_matrix
 
 from motorid.ident.experiment import Orders
 
-__all__ = ["lag_stack", "cross_sums", "regressor_matrix", "gram_chunk_size", "Column",
+__all__ = ["lag_stack", "cross_sums", "regressor_matrix", "Column",
            "arx_columns", "lagged_products"]
-
-_CHUNK_BYTES = 8 * 2**20
 
 
 def lag_stack(y: np.ndarray, u: np.ndarray, orders: Orders, target: bool = False) -> np.ndarray:
@@ -52,11 +50,6 @@ def regressor_matrix(y: np.ndarray, u: np.ndarray, orders: Orders) -> tuple[np.n
     x = lag_stack(np.asarray(y, float)[None, None], np.asarray(u, float)[None, None], orders,
                   target=True)[0]
     return np.ascontiguousarray(x[1:].T), x[0].copy()
-
-
-def gram_chunk_size(n_groups: int, columns: int, per_group: int) -> int:
-    """Groups per chunk so that one stacked chunk stays near 8 MiB."""
-    return max(1, min(n_groups, _CHUNK_BYTES // max(1, 8 * columns * per_group)))
 
 
 Column = tuple[int, int, float]
