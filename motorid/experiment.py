@@ -31,6 +31,7 @@ import numpy as np
 
 from motorid import ident
 from motorid.config import Config, FitConfig
+from motorid.ident import metrics
 from motorid.transport.base import (
     DeviceInfo,
     ExperimentRequest,
@@ -576,36 +577,13 @@ def _by_length(data: list) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(np.array([e.u for e in g]), np.array([e.y for e in g])) for g in groups.values()]
 
 
-def _rmse_prediction(m: Any, groups: list, first_row: int) -> float:
-    sq, n = 0.0, 0
-    for u, y in groups:
-        r = (y - m.predict(u, y))[:, first_row:]
-        sq += float(np.sum(r**2))
-        n += r.size
-    return math.sqrt(sq / n) if n else math.nan
-
-
-def _rmse_simulation(m: Any, groups: list) -> float:
-    sq, n = 0.0, 0
-    for u, y in groups:
-        r = y - m.simulate(u)
-        sq += float(np.sum(r**2))
-        n += r.size
-    return math.sqrt(sq / n) if n else math.nan
-
-
-def _fit_percent(m: Any, groups: list) -> float:
-    y_all = np.concatenate([y.ravel() for _, y in groups])
-    r_all = np.concatenate([(y - m.simulate(u)).ravel() for u, y in groups])
-    return float(100.0 * (1.0 - np.linalg.norm(r_all) / np.linalg.norm(y_all - y_all.mean())))
-
-
 def _metrics(result: StudyResult, data: list, true: Any) -> dict[str, dict[str, float]]:
     out: dict[str, dict[str, float]] = {}
     models = dict(result.models)
     if true is not None:
         models = {"true": true, **models}
-    groups = _by_length(data)
+    groups = [ident.Experiment(u, y, data[0].dt) for u, y in _by_length(data)]
+    y_all = np.concatenate([g.y.ravel() for g in groups])
     n_step = result.step_samples
     y_true_step = true.step_response(n_step) if true is not None else None
     for name, m in models.items():
@@ -613,10 +591,10 @@ def _metrics(result: StudyResult, data: list, true: Any) -> dict[str, dict[str, 
             continue
         row: dict[str, Any] = {}
         try:
-            first_row = max(m.na, m.nb + m.nk - 1)
-            row["rmse_prediction"] = _num(_rmse_prediction(m, groups, first_row))
-            row["rmse_simulation"] = _num(_rmse_simulation(m, groups))
-            row["fit_percent"] = _num(_fit_percent(m, groups))
+            row["rmse_prediction"] = _num(metrics.rmse_prediction(m, groups))
+            row["rmse_simulation"] = _num(metrics.rmse_simulation(m, groups))
+            y_sim = np.concatenate([m.simulate(g.u).ravel() for g in groups])
+            row["fit_percent"] = _num(metrics.fit_percent(y_all, y_sim))
         except (ValueError, np.linalg.LinAlgError) as err:
             row["error"] = str(err)
         row["static_gain"] = _num(m.static_gain)
