@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import math
 import os
 import shutil
 import signal
@@ -19,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import motorid
+from motorid.argtypes import count, positive_float, positive_int
 
 __all__ = ["main", "build_parser", "UsageError"]
 
@@ -32,36 +32,6 @@ class UsageError(Exception):
 
 def _err(msg: str) -> None:
     print(f"motorid: error: {msg}", file=sys.stderr)
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number ≥ 1, got {value}")
-    return value
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a number ≥ 0, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
-    return value
 
 
 # -- parser --------------------------------------------------------------------------------
@@ -95,22 +65,22 @@ def build_parser(emulator: bool = True) -> argparse.ArgumentParser:
     src.add_argument("--can", metavar="SPEC",
                      help="CAN node through python-can: a channel such as can0, or "
                           "interface:channel such as virtual:bus0 or slcan:/dev/ttyACM0")
-    r.add_argument("--baud", type=_positive_int, default=1_000_000,
+    r.add_argument("--baud", type=positive_int, default=1_000_000,
                    help="serial baud rate (default 1000000; the firmware also speaks 115200)")
-    r.add_argument("--node", type=_nonneg_int, default=0, help="CAN node id, 0..63 (default 0)")
-    r.add_argument("--bitrate", type=_positive_int, default=None,
+    r.add_argument("--node", type=count, default=0, help="CAN node id, 0..63 (default 0)")
+    r.add_argument("--bitrate", type=positive_int, default=None,
                    help="CAN bit rate in bit/s (default: the interface's own)")
     r.add_argument("--config", metavar="FILE", default=None,
                    help="study config: a TOML file or the name of a shipped config "
                         "(paper, uno, can); default paper (the paper's study)")
-    r.add_argument("--experiments", type=_positive_int, metavar="N",
+    r.add_argument("--experiments", type=positive_int, metavar="N",
                    help="number of experiments (overrides [experiment] experiments)")
-    r.add_argument("--samples", type=_positive_int, metavar="N",
+    r.add_argument("--samples", type=positive_int, metavar="N",
                    help="samples per experiment (overrides [experiment] samples)")
     r.add_argument("--excitation", choices=EXCITATIONS,
                    help="excitation kind; its parameters come from the config's "
                         "[excitation.<kind>] table, else the kind's defaults")
-    r.add_argument("--seed", type=_nonneg_int, metavar="S",
+    r.add_argument("--seed", type=count, metavar="S",
                    help="seed of the simulated noise and load (overrides [sim] seed)")
     r.add_argument("--out", metavar="DIR", default="sessions",
                    help="parent folder of session folders (default ./sessions)")
@@ -142,7 +112,7 @@ def build_parser(emulator: bool = True) -> argparse.ArgumentParser:
     f.add_argument("--csv", metavar="FILE", help="fit the columns of this CSV file")
     f.add_argument("--u", metavar="COL", help="--csv: input column (name or 0-based index)")
     f.add_argument("--y", metavar="COL", help="--csv: output column (name or 0-based index)")
-    f.add_argument("--dt", type=_positive_float, metavar="S", help="--csv: sample period, s")
+    f.add_argument("--dt", type=positive_float, metavar="S", help="--csv: sample period, s")
     f.add_argument("--t", metavar="COL", help="--csv: time column (s) instead of --dt")
     f.add_argument("--derivative", action="store_true",
                    help="--csv: fit the time derivative of the --y column (e.g. velocity from a "
@@ -156,9 +126,9 @@ def build_parser(emulator: bool = True) -> argparse.ArgumentParser:
     v.add_argument("session", help="session folder")
     v.add_argument("--web", action="store_true",
                    help="serve the web viewer on 127.0.0.1 instead of opening a window")
-    v.add_argument("--port", type=_positive_int, default=9090,
+    v.add_argument("--port", type=positive_int, default=9090,
                    help="--web: HTTP port of the web viewer (default 9090)")
-    v.add_argument("--grpc-port", type=_positive_int, default=9876,
+    v.add_argument("--grpc-port", type=positive_int, default=9876,
                    help="--web: port of the gRPC server the web viewer reads (default 9876)")
     v.set_defaults(func=cmd_view)
 

@@ -19,32 +19,13 @@ import sys
 import threading
 from importlib import import_module
 
+from motorid.argtypes import count, positive_int
 from motorid.emulator.device import DeviceFaults, EmulatedDevice
 from motorid.motor import PAPER_MOTOR, DCMotor
 
 __all__ = ["add_arguments", "main", "device_from_args"]
 
 _MOTOR_PARAMS = ("J", "b", "R", "L", "K1", "K2")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number ≥ 1, got {value}")
-    return value
-
-
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a number ≥ 0, got {value}")
-    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -61,38 +42,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for name in _MOTOR_PARAMS:
         dev.add_argument(f"--{name}", type=float, default=None, metavar="VALUE",
                          help=f"motor parameter {name} (SI units), overriding the config")
-    dev.add_argument("--encoder-cpr", type=_positive_int, default=None,
+    dev.add_argument("--encoder-cpr", type=positive_int, default=None,
                      help="encoder counts per revolution after ×4 (default: config or 16384)")
     dev.add_argument("--supply", type=float, default=None, metavar="VOLTS",
                      help="H-bridge supply voltage (default: config or 12)")
-    dev.add_argument("--pwm-max", type=_positive_int, default=None,
+    dev.add_argument("--pwm-max", type=positive_int, default=None,
                      help="full-scale PWM duty (default: config or 255)")
-    dev.add_argument("--min-period-us", type=_positive_int, default=100,
+    dev.add_argument("--min-period-us", type=positive_int, default=100,
                      help="shortest sample period the device accepts (default 100 µs)")
-    dev.add_argument("--max-period-us", type=_positive_int, default=1_000_000,
+    dev.add_argument("--max-period-us", type=positive_int, default=1_000_000,
                      help="longest sample period the device accepts (default 1 s)")
     dev.add_argument("--time-scale", type=float, default=1.0, metavar="FACTOR",
                      help="device seconds per wall second (default 1: real time)")
     can = parser.add_argument_group("slcan")
-    can.add_argument("--node", type=_count, default=0,
+    can.add_argument("--node", type=count, default=0,
                      help="--slcan: CAN node id, 0..63 (default 0)")
-    can.add_argument("--bitrate", type=_positive_int, default=1_000_000,
+    can.add_argument("--bitrate", type=positive_int, default=1_000_000,
                      help="--slcan: CAN bit rate in bit/s (default 1000000)")
-    can.add_argument("--lose-sample", type=_count, action="append", default=[], metavar="K",
+    can.add_argument("--lose-sample", type=count, action="append", default=[], metavar="K",
                      help="--slcan: lose the CAN frame of sample K (repeatable)")
     faults = parser.add_argument_group("faults (for tests)")
-    faults.add_argument("--drop-block", type=_count, action="append", default=[], metavar="SEQ",
+    faults.add_argument("--drop-block", type=count, action="append", default=[], metavar="SEQ",
                         help="lose the SAMPLES block with this sequence number in every "
                              "experiment (repeatable)")
-    faults.add_argument("--corrupt-every", type=_positive_int, default=None, metavar="N",
+    faults.add_argument("--corrupt-every", type=positive_int, default=None, metavar="N",
                         help="flip a byte in every Nth frame sent")
-    faults.add_argument("--garbage-every", type=_positive_int, default=None, metavar="N",
+    faults.add_argument("--garbage-every", type=positive_int, default=None, metavar="N",
                         help="send random bytes and a delimiter before every Nth frame")
-    faults.add_argument("--stall-at", type=_count, default=None, metavar="K",
+    faults.add_argument("--stall-at", type=count, default=None, metavar="K",
                         help="stop streaming at sample K of every experiment (stay running)")
-    faults.add_argument("--disconnect-after", type=_count, default=None, metavar="N",
+    faults.add_argument("--disconnect-after", type=count, default=None, metavar="N",
                         help="vanish halfway through the experiment after N complete ones")
-    faults.add_argument("--protocol-version", type=_count, default=None, metavar="V",
+    faults.add_argument("--protocol-version", type=count, default=None, metavar="V",
                         help="announce this protocol version in INFO")
     faults.add_argument("--fault-seed", type=int, default=0,
                         help="seed of the byte-fault generator (default 0)")
