@@ -222,7 +222,9 @@ def test_device_clamps_the_duty_to_the_hosts_limit_on_the_pins(rig):
     # first and last windows straddle the switching instants
     last_on = rig.wait_duty(lambda c: c.duty == 0 and c.sim_us > 30_000)  # after the step
     driven = [c.duty for c in rig.duty_changes() if c.duty != 0 and c.sim_us < last_on.sim_us]
-    assert len(driven) >= 3 and all(-101 <= d <= -99 for d in driven[1:-1])
+    assert len(driven) >= 3, driven
+    outside = [(i, d) for i, d in enumerate(driven[1:-1], 1) if not -101 <= d <= -99]
+    assert not outside, (outside, len(driven))
 
 
 def test_stop_zeroes_the_output_within_2_ms_and_ends_with_done_stopped(rig):

@@ -45,6 +45,11 @@ PWM_MAX = 256
 """Full-scale duty of the firmware."""
 
 
+def _settings(baud: int) -> list[str]:
+    """The make variables of the harness's board (reported to the host in INFO)."""
+    return [f"BAUD={baud}", f"ENCODER_CPR={ENCODER_CPR}", f"SUPPLY_MV={int(SUPPLY_VOLTAGE * 1000)}"]
+
+
 def build(build_dir: Path, baud: int = 1_000_000) -> tuple[Path, Path]:
     """Build the firmware for ``baud`` and the harness into ``build_dir`` with ``make``.
 
@@ -59,18 +64,21 @@ def build(build_dir: Path, baud: int = 1_000_000) -> tuple[Path, Path]:
         ``make`` failed; the message carries its output.
     """
     build_dir = Path(build_dir)
-    cmd = ["make", "-s", "-C", str(FIRMWARE), f"BUILD={build_dir}", f"BAUD={baud}",
-           f"ENCODER_CPR={ENCODER_CPR}", f"SUPPLY_MV={int(SUPPLY_VOLTAGE * 1000)}", "all", "sim"]
+    cmd = ["make", "-s", "-C", str(FIRMWARE), f"BUILD={build_dir}", *_settings(baud), "all", "sim"]
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stdout}{done.stderr}")
     return build_dir / "motorid-uno.elf", build_dir / "uno-sim"
 
 
-def firmware_size(build_dir: Path) -> dict[str, int]:
-    """Flash and RAM bytes of the ELF in ``build_dir``, as ``make size`` prints them."""
-    done = subprocess.run(["make", "-s", "-C", str(FIRMWARE), f"BUILD={build_dir}", "size"],
-                          capture_output=True, text=True)
+def firmware_size(build_dir: Path, baud: int = 1_000_000) -> dict[str, int]:
+    """Flash and RAM bytes of the ELF that :func:`build` made in ``build_dir`` for ``baud``.
+
+    The same settings are passed to ``make size``, so it measures that ELF rather than
+    rebuilding it with the Makefile's defaults.
+    """
+    done = subprocess.run(["make", "-s", "-C", str(FIRMWARE), f"BUILD={build_dir}",
+                           *_settings(baud), "size"], capture_output=True, text=True)
     out = done.stdout + done.stderr
     sizes = {k: int(v) for k, v in re.findall(r"^(flash|ram): (\d+) bytes", out, re.M)}
     if done.returncode != 0 or len(sizes) != 2:
