@@ -116,8 +116,9 @@ def print_results(result: StudyResult, console: Any = None, title: str | None = 
     console.print(table)
     if result.paper:
         console.print("[dim]The paper prints P = [−a1, −a2, b1, b2]; its rows are converted to "
-                      "θ. Its RMSE is of prediction, ours is of one-step prediction on all "
-                      "samples.[/dim]")
+                      "θ. Its RMSE is of prediction; ours (RMSE pred) is of one-step "
+                      "prediction, RMSE sim of simulation from u alone, both on the rows "
+                      "the fit uses (k ≥ max(na, nk + nb − 1)).[/dim]")
     if "mean" in result.models and any(m in result.models for m in ("iv", "sriv", "oe")):
         console.print(f"[yellow]Note:[/yellow] {BIAS_NOTE}")
     for what, why in list(result.failures.items())[:5]:
