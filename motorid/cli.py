@@ -257,9 +257,21 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ViewerUnreachable as e:
             _err(str(e))
             return EXIT_USAGE
+    # reach the device before a session folder exists: a wrong port or a silent node is one
+    # line and no empty session
+    try:
+        transport.open()
+    except TransportError as e:
+        transport.close()
+        _err(f"{e} (nothing was recorded)")
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        transport.close()
+        return EXIT_INTERRUPTED
     try:
         session = SessionWriter(args.out, scheme, cfg.to_dict(), command=sys.argv)
     except SessionError as e:
+        transport.close()
         _err(str(e))
         return EXIT_USAGE
     true_model = None

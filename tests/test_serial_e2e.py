@@ -113,8 +113,9 @@ def paper_toml(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def uno_toml(tmp_path_factory) -> Path:
-    # PRBS 3..9 V at 1 kHz, 1,000 samples per experiment, 32 per block
-    return study_config(tmp_path_factory.mktemp("cfg"), "uno", experiments="2", rest="0.1")
+    # PRBS 3..9 V at 1 kHz, 1,000 samples per experiment, 32 per block; a rest of about
+    # 7 mechanical time constants, so the second experiment also starts from rest
+    return study_config(tmp_path_factory.mktemp("cfg"), "uno", experiments="2", rest="0.4")
 
 
 @pytest.fixture(scope="module")
