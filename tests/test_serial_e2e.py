@@ -228,3 +228,12 @@ def test_ports_lists_without_error():
     done = subprocess.run([*MOTORID, "ports"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0
     assert done.stdout.startswith(("PORT", "no serial ports found"))
+
+
+def test_missing_port_is_one_line_and_leaves_no_empty_session(tmp_path):
+    done = motorid_run("--port", str(tmp_path / "ttyACM9"), out=tmp_path / "sessions")
+    assert done.returncode == 1
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "does not exist" in lines[0] and "motorid ports" in lines[0]
+    assert "Traceback" not in done.stderr
+    assert not (tmp_path / "sessions").exists() or not any((tmp_path / "sessions").iterdir())
