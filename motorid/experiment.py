@@ -394,6 +394,8 @@ class StudyResult:
     step_samples: int = 32
     continuous_step: tuple[np.ndarray, np.ndarray] | None = None
     """Step response of the continuous motor (eq. 1) when the motor is known: (t, ω)."""
+    not_at_rest: list[dict[str, Any]] = field(default_factory=list)
+    """Experiments whose first sample shows the motor still turning (see :data:`REST_TOLERANCE`)."""
 
     @property
     def param_names(self) -> list[str]:
@@ -459,6 +461,7 @@ class StudyResult:
             "crb": self.crb,
             "summary": self.summary(),
             "paper": PAPER_RESULTS if self.paper else None,
+            "not_at_rest": self.not_at_rest,
         }
         if self.true is not None:
             out["true"] = {k: v for k, v in self.true.items() if k != "model"}
@@ -468,6 +471,23 @@ class StudyResult:
 def _num(x: float) -> float | None:
     x = float(x)
     return None if math.isnan(x) else x
+
+
+REST_TOLERANCE = 0.02
+"""An experiment whose first speed sample exceeds this share of its peak speed did not start
+from rest; IV, SRIV and OE simulate every record from rest, so such records bias them."""
+
+
+def _start_speeds(experiments: Sequence[tuple[int, list, int]]) -> list[dict[str, Any]]:
+    out = []
+    for e, pieces, _ in experiments:
+        if not pieces or len(pieces[0][0]) == 0 or pieces[0][0][0] != 0:
+            continue
+        peak = max(float(np.max(np.abs(p[3]))) for p in pieces if len(p[3]))
+        y0 = float(pieces[0][3][0])
+        if peak > 0 and abs(y0) > REST_TOLERANCE * peak:
+            out.append({"experiment": int(e), "start_speed": y0, "share_of_peak": abs(y0) / peak})
+    return out
 
 
 def analyse(experiments: Sequence[tuple[int, list, int]], fit: FitConfig, dt: float,
@@ -527,7 +547,7 @@ def analyse(experiments: Sequence[tuple[int, list, int]], fit: FitConfig, dt: fl
         except (ValueError, RuntimeError, np.linalg.LinAlgError) as err:
             failures[f"experiment {ids[i]}"] = str(err)
     result = StudyResult(dt, na, nb, nk, list(fit.methods), ids, thetas, ok, gaps, n_samples,
-                         failures=failures, paper=paper)
+                         failures=failures, paper=paper, not_at_rest=_start_speeds(experiments))
     all_pieces = [x for ps in per_exp for x in ps]
     if len(all_pieces):
         result.step_samples = max(len(all_pieces[0].u), 2)

@@ -15,8 +15,8 @@ import numpy as np
 
 from motorid.experiment import LABELS, PAPER_RESULTS, StudyResult
 
-__all__ = ["results_rows", "print_results", "markdown_table", "write_report", "plot_step",
-           "plot_estimates", "plot_experiment", "BIAS_NOTE"]
+__all__ = ["results_rows", "print_results", "not_at_rest_line", "markdown_table",
+           "write_report", "plot_step", "plot_estimates", "plot_experiment", "BIAS_NOTE"]
 
 BIAS_NOTE = (
     "Averaging per-experiment least-squares estimates (the paper's method) reduces their "
@@ -82,9 +82,20 @@ def _fmt(x: Any, digits: int = 4) -> str:
     return f"{x:.{digits}f}"
 
 
+def not_at_rest_line(rows: list[dict[str, Any]]) -> str:
+    """One sentence naming the experiments that started with the motor still turning."""
+    worst = max(rows, key=lambda r: r["share_of_peak"])
+    ids = ", ".join(str(r["experiment"]) for r in rows[:8]) + (" …" if len(rows) > 8 else "")
+    return (f"{len(rows)} experiment(s) ({ids}) started with the motor still turning (up to "
+            f"{worst['start_speed']:.3g} rad/s, {100 * worst['share_of_peak']:.0f} % of the peak "
+            "speed); IV, SRIV and OE assume each experiment starts from rest: lengthen "
+            "[experiment] rest")
+
+
 def print_results(result: StudyResult, console: Any = None, title: str | None = None) -> None:
     """Print the side-by-side table with rich."""
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     if console is None:
@@ -121,6 +132,8 @@ def print_results(result: StudyResult, console: Any = None, title: str | None = 
                       "the fit uses (k ≥ max(na, nk + nb − 1)).[/dim]")
     if "mean" in result.models and any(m in result.models for m in ("iv", "sriv", "oe")):
         console.print(f"[yellow]Note:[/yellow] {BIAS_NOTE}")
+    if result.not_at_rest:
+        console.print(f"[yellow]Warning:[/yellow] {escape(not_at_rest_line(result.not_at_rest))}")
     for what, why in list(result.failures.items())[:5]:
         console.print(f"[red]fit failed[/red] {what}: {why}")
 
@@ -306,6 +319,9 @@ def write_report(folder: Path, result: StudyResult, meta: dict[str, Any],
         lines += [f"![{caption}]({name})", ""]
     lines += ["Open the recording with `motorid view " + str(folder) + "`; re-fit with "
               "`motorid fit " + str(folder) + "`.", ""]
+    if result.not_at_rest:
+        lines += ["## Experiments that did not start from rest", "",
+                  not_at_rest_line(result.not_at_rest), ""]
     if result.failures:
         lines += ["## Fits that failed", ""]
         lines += [f"- {k}: {v}" for k, v in result.failures.items()]

@@ -203,3 +203,19 @@ def test_every_excitation_drives_the_rig_and_oe_beats_the_mean_of_ls(kind):
         np.testing.assert_array_equal(record.u, expected_u)  # applied exactly: no PWM here
     err = {k: result.metrics[k]["theta_error"] for k in ("mean", "oe")}
     assert err["oe"] < 0.1 and err["oe"] < 0.5 * err["mean"]
+
+
+@pytest.mark.parametrize("rest, flagged", [(0.05, [1, 2]), (0.5, [])])
+def test_experiments_that_start_before_the_motor_stopped_are_named(rest, flagged):
+    import dataclasses
+
+    # the uno rig's mechanical time constant is about 60 ms: a 50 ms rest leaves it turning
+    cfg = load_config("uno").with_overrides(experiments=3)
+    cfg = dataclasses.replace(cfg, experiment=dataclasses.replace(cfg.experiment, rest=rest))
+    transport = SimTransport(config=cfg)
+    with transport:
+        result = Runner(transport, cfg).run()
+    assert [r["experiment"] for r in result.not_at_rest] == flagged
+    for r in result.not_at_rest:
+        assert r["share_of_peak"] > 0.1 and r["start_speed"] > 0
+    assert result.to_dict()["not_at_rest"] == result.not_at_rest
