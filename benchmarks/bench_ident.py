@@ -8,6 +8,9 @@ Compared on the same data in the same process (best of several interleaved repea
 1. ARX on the paper's setup (2nd order, 32-sample steps): a Python loop of
    ``np.linalg.lstsq``, plain batched normal equations in numpy (``np.linalg.solve``), and
    ``motorid.ident.fit_each`` on one 2-D ``Experiment`` (validation and ``ModelBatch`` included).
+   ``fit_each`` shares a large batch over ``os.cpu_count()`` threads
+   (:mod:`motorid.ident.threads`); the loop and the numpy variant run in one thread (BLAS is
+   pinned to one thread here), and the output says so.
 2. Output error per experiment: a Python loop of ``scipy.optimize.least_squares`` (the
    reference OE fit), against batched ``fit_each(method="sriv"|"oe")``.
 3. One record of 1e6 samples: ``fit(method="arx")`` against ``fit(method="oe")``.
@@ -36,6 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from _report import update_section  # noqa: E402
 
 from motorid.ident import DEFAULT_METHOD, Experiment, fit, fit_each  # noqa: E402
+from motorid.ident import threads as ident_threads  # noqa: E402
+from motorid.ident.arx import PARALLEL_MIN  # noqa: E402
 from motorid.ident.study import paper_step_input, paper_study, paper_true_model  # noqa: E402
 
 
@@ -107,11 +112,17 @@ def main() -> None:
     n_batch = 20_000 if args.quick else 100_000
     n_loop = 1_000 if args.quick else 3_000
     u, y = paper_batch(n_batch, rng)
-    t_loop = t_ne = t_batch = float("inf")
+    t_loop = t_ne = t_batch = t_one = float("inf")
+    threads = ident_threads.THREADS
     for _ in range(repeats):          # interleaved, so that load changes hit all alike
         t_loop = min(t_loop, best_of(lambda: lstsq_loop(u[:n_loop], y[:n_loop]), 1) / n_loop)
         t_ne = min(t_ne, best_of(lambda: numpy_normal_equations(u, y), 1) / n_batch)
         t_batch = min(t_batch, best_of(lambda: fit_each(Experiment(u, y, 0.1)), 1) / n_batch)
+        ident_threads.THREADS = 1
+        try:
+            t_one = min(t_one, best_of(lambda: fit_each(Experiment(u, y, 0.1)), 1) / n_batch)
+        finally:
+            ident_threads.THREADS = threads
     batch = fit_each(Experiment(u, y, 0.1))
     np.testing.assert_allclose(batch.theta[:n_loop], lstsq_loop(u[:n_loop], y[:n_loop]),
                                atol=1e-8)
@@ -121,11 +132,20 @@ def main() -> None:
                  f"({t_loop / t_ne:.0f}× the loop)")
     lines.append(f"  motorid fit_each (arx)     {1 / t_batch:12,.0f} fits/s  "
                  f"({t_loop / t_batch:.0f}× the loop; target ≥ 60×, ≥ 1 M fits/s)")
+    lines.append(f"  motorid fit_each, 1 thread {1 / t_one:12,.0f} fits/s  "
+                 f"({t_loop / t_one:.0f}× the loop)")
+    used = threads if n_batch >= PARALLEL_MIN else 1
+    threads_note = (f"fit_each uses {used} thread{'s' if used > 1 else ''} "
+                    f"(os.cpu_count() = {os.cpu_count()}); the lstsq loop and the numpy normal "
+                    "equations are single-threaded (BLAS pinned to one thread)")
+    lines.append(f"  ({threads_note})")
     rows += [("ARX: Python loop of `np.linalg.lstsq`", f"{1 / t_loop:,.0f} fits/s"),
              ("ARX: numpy batched normal equations", f"{1 / t_ne:,.0f} fits/s "
               f"({t_loop / t_ne:.0f}× loop)"),
              ("ARX: `fit_each` on a 2-D Experiment (ModelBatch included)",
-              f"{1 / t_batch:,.0f} fits/s (**{t_loop / t_batch:.0f}× loop**)")]
+              f"{1 / t_batch:,.0f} fits/s (**{t_loop / t_batch:.0f}× loop**)"),
+             ("ARX: the same, `motorid.ident.threads.THREADS = 1`",
+              f"{1 / t_one:,.0f} fits/s ({t_loop / t_one:.0f}× loop)")]
 
     # 2. batched SRIV / OE vs a least_squares loop --------------------------------------
     n_oe = 2_000 if args.quick else 10_000
@@ -190,6 +210,9 @@ def main() -> None:
                 f"the default estimator (`{DEFAULT_METHOD}`). Times are the best of "
                 f"{repeats} interleaved repeats on a shared machine, BLAS single-threaded; "
                 "reproduce with `python benchmarks/bench_ident.py`.")
+    body.append("")
+    body.append(f"Threads: {threads_note}. The headline ARX ratio therefore compares {used} "
+                "cores with one; the one-thread row compares one core with one.")
     update_section("ident", "Identification (`motorid.ident`)", "\n".join(body))
     print("\nwrote the ident section of docs/performance.md")
 

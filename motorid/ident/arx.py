@@ -1,9 +1,16 @@
-"""ARX least squares: batched normal equations for many fits, QR for one pooled fit.
+"""ARX least squares: batched normal equations for many fits, LDLᵀ for one pooled fit.
 
 ``theta`` minimises ``Σ (y_k − φ_kᵀ θ)²`` over the rows of each group (see
 :mod:`motorid.ident.regressors`). The batched path forms the augmented Gram matrix
-``Σ [y_k, φ_k][y_k, φ_k]ᵀ`` of every group with one batched matrix product per chunk and
-solves all groups at once; the pooled path solves the stacked rows with ``lstsq``.
+``Σ [y_k, φ_k][y_k, φ_k]ᵀ`` of every group by lagged product sums and solves all groups at
+once; the pooled path refines its normal-equation solution from the true residual.
+
+One record per group (``fit_each``) takes a faster path: the records are processed in
+tasks of at most :data:`TASK_GROUPS` whose intermediates stay in cache (Gram entries by
+:func:`~motorid.ident.regressors.gram_rows`, solution by
+:func:`~motorid.ident.normal_equations.least_squares_packed`), and the tasks are shared
+by ``os.cpu_count()`` threads (:mod:`motorid.ident.threads`) for batches of at least
+:data:`PARALLEL_MIN` records.
 """
 
 from __future__ import annotations
@@ -13,10 +20,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from motorid.ident import threads as _threads
 from motorid.ident.errors import POOR_EXCITATION_HINT, PoorExcitation
 from motorid.ident.experiment import Blocks, Orders
-from motorid.ident.normal_equations import RANK_TOLERANCE, inverse_spd, solve_spd_entry_major
-from motorid.ident.regressors import arx_columns, lagged_products
+from motorid.ident.normal_equations import (
+    RANK_TOLERANCE,
+    inverse_spd,
+    least_squares_packed,
+    solve_spd_entry_major,
+)
+from motorid.ident.regressors import arx_columns, gram_rows, lagged_products, packed_index
 
 __all__ = ["LinearFit", "augmented_gram", "least_squares_batch", "least_squares_pooled"]
 
@@ -67,9 +80,17 @@ def least_squares_batch(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray],
     """Least squares for every group at once by its normal equations.
 
     A group whose Gram matrix is numerically rank deficient gets ``ok = False`` and the
-    poor-excitation reason; the other groups are unaffected.
+    poor-excitation reason; the other groups are unaffected. One record per group (a single
+    block of shape (groups, 1, n)) takes the chunked, threaded path of the module notes.
     """
+    if len(blocks_y) == 1 and blocks_y[0].shape[1] == 1:
+        return _least_squares_records(blocks_y[0][:, 0], blocks_u[0][:, 0], orders)
     gram, n_rows = augmented_gram(blocks_y, blocks_u, orders)
+    return _solve_gram(gram, n_rows, orders)
+
+
+def _solve_gram(gram: np.ndarray, n_rows: np.ndarray, orders: Orders) -> LinearFit:
+    """:func:`least_squares_batch` from entry-major augmented Gram matrices."""
     r = gram[1:, 0]
     a = gram[1:, 1:]
     theta_t, ok, min_pivot = solve_spd_entry_major(a, r)
@@ -87,6 +108,86 @@ def least_squares_batch(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray],
     for i in np.flatnonzero(~ok):
         reason[i] = (f"{POOR_EXCITATION_HINT} (smallest scaled pivot {min_pivot[i]:.1e} ≤ "
                      f"{RANK_TOLERANCE:.0e})")
+    return LinearFit(theta, ok, rss, n_rows, cov, reason)
+
+
+TASK_GROUPS = 16384
+"""Most records per task (work item) when threads share the batch: a task's numpy calls
+are long against the hand-over of the GIL between threads, which costs more than the
+spill of the solver's temporaries from L2 cache."""
+
+SINGLE_TASK_GROUPS = 8192
+"""Records per task in the calling thread alone (the solver's temporaries, 64 kB each,
+stay in L2 cache)."""
+
+GRAM_BYTES = 2**19
+"""Size of the lagged-product work buffer: records per Gram chunk = this / (8 · samples),
+so that a chunk's signals and product stay in a core's L2 cache."""
+
+PARALLEL_MIN = 8192
+"""Fewest records worth splitting over :data:`motorid.ident.threads.THREADS` threads."""
+
+
+def _records_task(y: np.ndarray, u: np.ndarray, orders: Orders, gram: np.ndarray,
+                  theta: np.ndarray, rss: np.ndarray, ok: np.ndarray, start: int,
+                  stop: int) -> None:
+    """Gram entries and LS solution of records ``start:stop`` (written into the outputs)."""
+    n = y.shape[1]
+    cols = arx_columns(orders, 0, 1, target=0)
+    step = max(1, GRAM_BYTES // (8 * n))
+    scratch = np.empty(min(step, stop - start) * n)
+    for s in range(start, stop, step):
+        e = min(s + step, stop)
+        gram_rows([y[s:e], u[s:e]], cols, orders.first_row, gram[:, s:e], scratch)
+    x, r, ok[start:stop] = least_squares_packed(gram[:, start:stop])
+    np.maximum(r, 0.0, out=rss[start:stop])     # rounding-level negatives for exact data
+    theta[start:stop].T[...] = x
+
+
+def _blank_reasons(g: int) -> np.ndarray:
+    reason = np.empty(g, dtype=object)
+    reason[:] = ""
+    return reason
+
+
+def _least_squares_records(y: np.ndarray, u: np.ndarray, orders: Orders) -> LinearFit:
+    """:func:`least_squares_batch` for one record per group: ``y``, ``u`` (groups, n).
+
+    Records that fail the screen of
+    :func:`~motorid.ident.normal_equations.least_squares_packed` are solved again by the
+    general path, which gives their reason (or their fit, if only the screen failed).
+    """
+    g, n = y.shape
+    p = orders.n_params
+    q = p + 1
+    gram = np.empty((q * (q + 1) // 2, g))
+    theta = np.empty((g, p))
+    rss = np.empty(g)
+    ok = np.empty(g, dtype=bool)
+    threads = _threads.THREADS if g >= PARALLEL_MIN else 1
+    size = min(TASK_GROUPS, -(-g // threads)) if threads > 1 else SINGLE_TASK_GROUPS
+    calls = [(y, u, orders, gram, theta, rss, ok, s, min(s + size, g))
+             for s in range(0, g, size)]
+    _threads.run_shared(_records_task, calls, threads)
+    reason = _blank_reasons(g)
+    bad = np.flatnonzero(~ok)
+    if len(bad):
+        sub_gram, _ = augmented_gram([y[bad][:, None]], [u[bad][:, None]], orders)
+        sub = _solve_gram(sub_gram, np.full(len(bad), n - orders.first_row), orders)
+        theta[bad], rss[bad], ok[bad], reason[bad] = sub.theta, sub.rss, sub.ok, sub.reason
+        for i in range(q):
+            for j in range(i + 1):
+                gram[packed_index(i, j), bad] = sub_gram[i, j]
+    n_rows = np.full(g, n - orders.first_row)
+    dof = np.maximum(n_rows - p, 1)
+
+    def cov() -> np.ndarray:
+        a = np.empty((g, p, p))
+        for i in range(p):
+            for j in range(i + 1):
+                a[:, i, j] = a[:, j, i] = gram[packed_index(i + 1, j + 1)]
+        return inverse_spd(a)[0] * (rss / dof)[:, None, None]
+
     return LinearFit(theta, ok, rss, n_rows, cov, reason)
 
 

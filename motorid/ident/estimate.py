@@ -162,6 +162,12 @@ def fit_each(experiments: Experiment | Sequence[Experiment], method: str = "arx"
         ``.theta`` has shape (experiments, na + nb); an experiment whose data does not
         determine the parameters is listed in ``.failures`` (and warned about once) while
         the others are fitted.
+
+    Notes
+    -----
+    A batch of at least :data:`motorid.ident.arx.PARALLEL_MIN` records of one length is
+    shared by :data:`motorid.ident.threads.THREADS` threads (``os.cpu_count()`` by default;
+    set it to 1 for a single thread).
     """
     _check_method(method)
     orders = check_orders(na, nb, nk)

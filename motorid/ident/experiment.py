@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from motorid.ident.threads import run_shared
+
 __all__ = ["Experiment", "Orders", "check_orders", "Blocks", "as_experiments",
            "pooled_blocks", "each_blocks"]
 
@@ -52,17 +54,39 @@ def check_orders(na: int, nb: int, nk: int) -> Orders:
     return Orders(int(na), int(nb), int(nk))
 
 
-def _finite_array(name: str, value: object) -> np.ndarray:
+PARALLEL_CHECK = 2**19
+"""Samples from which the checks of ``u`` and ``y`` run in two threads."""
+
+
+def _float_array(name: str, value: object) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.ndim not in (1, 2):
         raise ValueError(f"{name} must be 1-D (samples) or 2-D (experiments × samples), "
                          f"got shape {arr.shape}")
+    return arr
+
+
+def _check_finite(name: str, arr: np.ndarray) -> np.ndarray:
     # one summation finds NaN/inf (an overflowing sum of finite values is checked in full)
     if not np.isfinite(np.add.reduce(arr, axis=None)) and not np.isfinite(arr).all():
         bad = np.flatnonzero(~np.isfinite(arr.ravel()))[0]
         raise ValueError(f"{name} contains NaN or inf (first at flat index {bad}); drop or "
                          "interpolate those samples before fitting")
     return arr
+
+
+def _finite_array(name: str, value: object) -> np.ndarray:
+    return _check_finite(name, _float_array(name, value))
+
+
+def _finite_pair(u: object, y: object) -> tuple[np.ndarray, np.ndarray]:
+    """``u`` and ``y`` as checked float arrays (errors in that order: u first, then y)."""
+    u_arr = _float_array("u", u)
+    if u_arr.size < PARALLEL_CHECK or not isinstance(y, np.ndarray):
+        return _check_finite("u", u_arr), _finite_array("y", y)
+    # the summations release the GIL: check the two signals side by side
+    u_arr, y_arr = run_shared(_finite_array, [("u", u_arr), ("y", y)])
+    return u_arr, y_arr
 
 
 class Experiment:
@@ -95,8 +119,7 @@ class Experiment:
     __slots__ = ("u", "y", "dt", "_t")
 
     def __init__(self, u: object, y: object, dt: float, t: object | None = None) -> None:
-        u_arr = _finite_array("u", u)
-        y_arr = _finite_array("y", y)
+        u_arr, y_arr = _finite_pair(u, y)
         if u_arr.shape != y_arr.shape:
             raise ValueError(f"u and y must have the same shape, got u {u_arr.shape} and "
                              f"y {y_arr.shape}")

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["RANK_TOLERANCE", "solve_spd", "solve_spd_entry_major", "solve_general",
-           "inverse_spd", "IV_RANK_TOLERANCE"]
+           "inverse_spd", "least_squares_packed", "IV_RANK_TOLERANCE"]
 
 RANK_TOLERANCE = 1e-10
 """Smallest relative Cholesky pivot (of the unit-diagonal scaled matrix) accepted as full rank.
@@ -108,6 +108,75 @@ def solve_spd_entry_major(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.
 
 
 _CHUNK = 16384
+
+
+def least_squares_packed(gram: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least squares from packed augmented Gram matrices, by LDLᵀ elementwise over groups.
+
+    The factorisation of :func:`solve_spd_entry_major`, trimmed for throughput: failed
+    pivots are not replaced and no smallest pivot is kept.
+
+    Parameters
+    ----------
+    gram : ndarray, shape ((p + 1)(p + 2) / 2, groups)
+        Lower triangle of ``Σ [t_k, φ_k][t_k, φ_k]ᵀ`` (target first) packed row by row
+        (see :func:`motorid.ident.regressors.packed_index`), each entry a vector over the
+        groups.
+
+    Returns
+    -------
+    x : ndarray, shape (p, groups)
+        Solution of ``A x = r``; meaningless where not ``ok``.
+    rss : ndarray, shape (groups,)
+        ``t·t − x·r``, the residual sum of squares (rounding may leave it slightly negative).
+    ok : ndarray of bool, shape (groups,)
+        Every pivot ``d_j > RANK_TOLERANCE · A_jj`` (the scaled-pivot test of
+        :func:`solve_spd_entry_major`) and a finite ``rss``. Only a screen: a group that
+        fails it is to be solved again by :func:`solve_spd_entry_major` for its reason.
+    """
+    p = int(round((np.sqrt(8 * gram.shape[0] + 1) - 1) / 2)) - 1
+
+    def entry(i: int, j: int) -> np.ndarray:       # A (i, j ≥ 0) or r (j = −1)
+        return gram[(i + 1) * (i + 2) // 2 + j + 1]
+
+    lower: list[list] = [[None] * p for _ in range(p)]
+    diag: list = [None] * p
+    inv_diag: list = [None] * p
+    ok = None
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        for j in range(p):
+            w = [lower[j][k] * diag[k] for k in range(j)]
+            d = entry(j, j)
+            for k in range(j):
+                d = d - lower[j][k] * w[k] if k == 0 else np.subtract(d, lower[j][k] * w[k],
+                                                                      out=d)
+            good = d > RANK_TOLERANCE * entry(j, j)
+            ok = good if ok is None else np.logical_and(ok, good, out=ok)
+            diag[j] = d
+            inv_diag[j] = inv = 1.0 / d
+            for i in range(j + 1, p):
+                col = entry(i, j)
+                for k in range(j):
+                    col = col - lower[i][k] * w[k] if k == 0 else np.subtract(
+                        col, lower[i][k] * w[k], out=col)
+                lower[i][j] = col * inv
+        z: list = [None] * p
+        for i in range(p):
+            acc = entry(i, -1)
+            for k in range(i):
+                acc = acc - lower[i][k] * z[k] if k == 0 else np.subtract(
+                    acc, lower[i][k] * z[k], out=acc)
+            z[i] = acc
+        x = np.empty((p, gram.shape[1]))
+        for i in range(p - 1, -1, -1):
+            acc = np.multiply(z[i], inv_diag[i], out=x[i])
+            for k in range(i + 1, p):
+                acc -= lower[k][i] * x[k]
+        rss = gram[0] - x[0] * entry(0, -1)
+        for i in range(1, p):
+            rss -= x[i] * entry(i, -1)
+    ok &= np.isfinite(rss)
+    return x, rss, ok
 
 
 def solve_spd(a: np.ndarray, b: np.ndarray, inverse: bool = False):

@@ -15,7 +15,7 @@ from scipy.sparse import csr_matrix
 from motorid.ident.experiment import Orders
 
 __all__ = ["lag_stack", "cross_sums", "regressor_matrix", "Column",
-           "arx_columns", "lagged_products"]
+           "arx_columns", "lagged_products", "packed_index", "window_plan", "gram_rows"]
 
 
 def lag_stack(y: np.ndarray, u: np.ndarray, orders: Orders, target: bool = False) -> np.ndarray:
@@ -182,6 +182,89 @@ def lagged_products(signals: list[np.ndarray], rows: list[Column], cols: list[Co
             else:
                 terms[t] = np.einsum("ge,ge->g", xa, xb)
         out[:, :, s:s + step] += (coef @ terms).reshape(len(rows), len(cols), gc)
+    return out
+
+
+def packed_index(i: int, j: int) -> int:
+    """Position of entry ``(i, j)`` of a symmetric matrix in its packed lower triangle,
+    stored row by row (``(0, 0), (1, 0), (1, 1), (2, 0) …``)."""
+    if j > i:
+        i, j = j, i
+    return i * (i + 1) // 2 + j
+
+
+@lru_cache(maxsize=64)
+def window_plan(cols: tuple[Column, ...], first_row: int,
+                n: int) -> tuple[tuple[tuple[int, int, int, tuple[int, ...]], ...], np.ndarray]:
+    """How each packed Gram entry of ``cols`` (see :func:`packed_index`) sums one record.
+
+    Entry ``(i, j)`` is ``Σ_{k=k0}^{n−1} s_i s_j a[k − l_a] b[k − l_b]``; with ``l_a ≤ l_b``,
+    ``d = l_b − l_a`` and ``m = k − l_b`` it is the product ``a[m + d] b[m]`` summed over the
+    window ``k0 − l_b ≤ m ≤ n − 1 − l_b``. Entries sharing ``(a, b, d)`` share one product.
+
+    Returns
+    -------
+    products : tuple of (a, b, d, entries)
+        Signal indices, lag difference and the packed entries that sum this product.
+    weights : ndarray, shape (entries, n)
+        ``s_i s_j`` on the entry's window, 0 elsewhere (one row per packed entry).
+    """
+    q = len(cols)
+    weights = np.zeros((q * (q + 1) // 2, n))
+    products: dict[tuple[int, int, int], list[int]] = {}
+    for i in range(q):
+        for j in range(i + 1):
+            (ca, la, sa), (cb, lb, sb) = sorted((cols[i], cols[j]), key=lambda c: c[1])
+            d = lb - la
+            key = (min(ca, cb), max(ca, cb), 0) if d == 0 else (ca, cb, d)
+            e = packed_index(i, j)
+            products.setdefault(key, []).append(e)
+            weights[e, first_row - lb: n - lb] = sa * sb
+    weights.setflags(write=False)           # cached and shared between threads
+    return tuple((a, b, d, tuple(es)) for (a, b, d), es in products.items()), weights
+
+
+def gram_rows(signals: list[np.ndarray], cols: list[Column], first_row: int,
+              out: np.ndarray, scratch: np.ndarray) -> np.ndarray:
+    """Packed Gram entries of ``cols`` (:func:`packed_index`) for every record of ``signals``.
+
+    Each distinct lagged product ``a[m + d] b[m]`` of the chunk is one contiguous multiply of
+    the flattened records (a product that pairs the end of one record with the start of the
+    next lands outside every window); a matrix–vector product with the 0/±1 window weights
+    of :func:`window_plan` then sums it, per entry, over the rows of each record.
+
+    Parameters
+    ----------
+    signals : list of ndarray, each (records, n)
+    cols : list of Column
+    first_row : int
+        ``k0``; every lag must be ≤ ``k0``.
+    out : ndarray, shape (entries, records)
+        Each row contiguous (a column slice of a larger entry-major array is fine).
+    scratch : ndarray, shape (≥ records · n,)
+        Work space for one product.
+
+    Returns
+    -------
+    out
+
+    Notes
+    -----
+    A non-finite product outside the windows (overflow across a record boundary) still
+    reaches the sums of its record as NaN; callers re-check records whose solution fails.
+    """
+    m, n = signals[0].shape
+    size = m * n
+    flat = [np.ascontiguousarray(x).reshape(size) for x in signals]
+    products, weights = window_plan(tuple(cols), first_row, n)
+    prod = scratch[:size]
+    rows = prod.reshape(m, n)
+    for a, b, d, entries in products:
+        np.multiply(flat[a][d:], flat[b][: size - d], out=prod[: size - d])
+        if d:
+            prod[size - d:] = 0.0
+        for e in entries:
+            np.dot(rows, weights[e], out=out[e])
     return out
 
 
