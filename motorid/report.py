@@ -89,7 +89,7 @@ def not_at_rest_line(rows: list[dict[str, Any]]) -> str:
     return (f"{len(rows)} experiment(s) ({ids}) started with the motor still turning (up to "
             f"{worst['start_speed']:.3g} rad/s, {100 * worst['share_of_peak']:.0f} % of the peak "
             "speed); IV, SRIV and OE assume each experiment starts from rest: lengthen "
-            "[experiment] rest")
+            "[experiment] rest, or start a recorded file where the motor stands still")
 
 
 def print_results(result: StudyResult, console: Any = None, title: str | None = None) -> None:

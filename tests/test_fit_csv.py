@@ -53,3 +53,20 @@ def test_dcmotor_generator_by_column_index_and_dt(datasets_dir, tmp_path, capsys
     m = json.loads(out.read_text())
     assert m["experiments"][0]["n_samples"] == 1000
     assert abs(m["models"]["arx"]["theta"][0]) < 1  # a stable first-order fit
+
+
+def test_oe_starts_from_iv_where_sriv_fails_on_too_high_orders(datasets_dir, tmp_path, capsys):
+    # the EMPS velocity is close to first order: at (2, 2, 1) SRIV's prefiltered instruments
+    # are singular, and OE must still be fitted, from the IV estimate
+    csv = datasets_dir / "emps" / "DATA_EMPS.csv"
+    out = tmp_path / "emps2.json"
+    code = main(["fit", "--csv", str(csv), "--u", "vir", "--y", "qm", "--t", "t",
+                 "--derivative", "--orders", "2", "2", "1", "--method", "arx", "sriv", "oe",
+                 "--save", str(out)])
+    assert code == 0
+    m = json.loads(out.read_text())
+    assert "sriv" in m["failures"] and "singular" in m["failures"]["sriv"]
+    assert "oe" in m["models"] and "oe" not in m["failures"]
+    poles = np.roots([1.0, *m["models"]["oe"]["theta"][:2]])
+    assert np.all(np.abs(poles) < 1)
+    assert m["metrics"]["oe"]["rmse_simulation"] <= m["metrics"]["arx"]["rmse_simulation"]

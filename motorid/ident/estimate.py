@@ -42,6 +42,24 @@ def _check_method(method: str) -> None:
         raise ValueError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
 
 
+def _fall_back(primary: LinearFit, other: LinearFit) -> LinearFit:
+    """``primary`` with its failed groups taken from ``other`` where that one succeeded.
+
+    Used for the start of output error: where SRIV fails (its prefiltered instruments can be
+    singular when the orders exceed what the data support), plain IV often still gives a
+    stable start from which the OE minimisation converges.
+    """
+    take = ~primary.ok & other.ok
+    if not take.any():
+        return primary
+    theta = primary.theta.copy()
+    theta[take] = other.theta[take]
+    reason = primary.reason.copy()
+    reason[take] = ""
+    return LinearFit(theta, primary.ok | take, primary.rss, primary.n_rows, primary.covariance,
+                     reason)
+
+
 def _run(method, start_fn, orders, blocks_y, blocks_u, options, solver) -> LinearFit:
     fit0 = start_fn()
     if method == "arx":
@@ -53,6 +71,9 @@ def _run(method, start_fn, orders, blocks_y, blocks_u, options, solver) -> Linea
         start_options = IterativeOptions(min(options.max_iterations, SRIV_START_ITERATIONS),
                                          max(options.tolerance, 1e-6))
         fit1 = sriv(fit0, orders, blocks_y, blocks_u, start_options, statistics=False)
+        if not fit1.ok.all():
+            fit1 = _fall_back(fit1, instrumental_variables(fit0, orders, blocks_y, blocks_u,
+                                                           start_options))
         return output_error(fit1, orders, blocks_y, blocks_u, options, solver)
     if method == "iv":
         return instrumental_variables(fit0, orders, blocks_y, blocks_u, options)
