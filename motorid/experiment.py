@@ -474,18 +474,20 @@ def _num(x: float) -> float | None:
 
 
 REST_TOLERANCE = 0.02
-"""An experiment whose first speed sample exceeds this share of its peak speed did not start
-from rest; IV, SRIV and OE simulate every record from rest, so such records bias them."""
+"""An experiment whose first speed sample exceeds this share of its peak speed, and five
+times the measurement noise, did not start from rest; IV, SRIV and OE simulate every record
+from rest, so such records bias them."""
 
 
-def _start_speeds(experiments: Sequence[tuple[int, list, int]]) -> list[dict[str, Any]]:
+def _start_speeds(experiments: Sequence[tuple[int, list, int]],
+                  noise_std: float) -> list[dict[str, Any]]:
     out = []
     for e, pieces, _ in experiments:
         if not pieces or len(pieces[0][0]) == 0 or pieces[0][0][0] != 0:
             continue
         peak = max(float(np.max(np.abs(p[3]))) for p in pieces if len(p[3]))
         y0 = float(pieces[0][3][0])
-        if peak > 0 and abs(y0) > REST_TOLERANCE * peak:
+        if peak > 0 and abs(y0) > max(REST_TOLERANCE * peak, 5.0 * noise_std):
             out.append({"experiment": int(e), "start_speed": y0, "share_of_peak": abs(y0) / peak})
     return out
 
@@ -547,7 +549,7 @@ def analyse(experiments: Sequence[tuple[int, list, int]], fit: FitConfig, dt: fl
         except (ValueError, RuntimeError, np.linalg.LinAlgError) as err:
             failures[f"experiment {ids[i]}"] = str(err)
     result = StudyResult(dt, na, nb, nk, list(fit.methods), ids, thetas, ok, gaps, n_samples,
-                         failures=failures, paper=paper, not_at_rest=_start_speeds(experiments))
+                         failures=failures, paper=paper)
     all_pieces = [x for ps in per_exp for x in ps]
     if len(all_pieces):
         result.step_samples = max(len(all_pieces[0].u), 2)
@@ -586,7 +588,17 @@ def analyse(experiments: Sequence[tuple[int, list, int]], fit: FitConfig, dt: fl
     if all_pieces:
         result.metrics = _metrics(result, all_pieces, true)
         result.crb = _crb(result, all_pieces, true)
+    result.not_at_rest = _start_speeds(experiments, _noise_std(result))
     return result
+
+
+def _noise_std(result: StudyResult) -> float:
+    """Measurement noise of the study: the residual spread of its best pooled fit (0 if none)."""
+    for name in ("oe", "sriv", "iv", "arx"):
+        m = result.models.get(name)
+        if m is not None and np.isfinite(m.noise_variance):
+            return math.sqrt(max(float(m.noise_variance), 0.0))
+    return 0.0
 
 
 def _by_length(data: list) -> list[tuple[np.ndarray, np.ndarray]]:

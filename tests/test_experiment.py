@@ -219,3 +219,17 @@ def test_experiments_that_start_before_the_motor_stopped_are_named(rest, flagged
     for r in result.not_at_rest:
         assert r["share_of_peak"] > 0.1 and r["start_speed"] > 0
     assert result.to_dict()["not_at_rest"] == result.not_at_rest
+
+
+def test_measurement_noise_at_the_first_sample_is_not_taken_for_motion():
+    # the paper's study: 3 % noise on a motor at rest at k = 0; 200 experiments give first
+    # samples up to about 3 σ, which is more than 2 % of the peak but not motion
+    cfg = load_config("paper")
+    transport = SimTransport(config=cfg)
+    with transport:
+        runner = Runner(transport, cfg)
+        result = runner.run()
+    y0 = np.abs([r.y[0] for r in runner.records])
+    peak = max(np.max(np.abs(r.y)) for r in runner.records)
+    assert np.sum(y0 > 0.02 * peak) > 0  # the plain share-of-peak test would flag these
+    assert result.not_at_rest == []
