@@ -32,6 +32,7 @@ import numpy as np
 from motorid import ident
 from motorid.config import Config, FitConfig
 from motorid.ident import metrics
+from motorid.session import contiguous_pieces
 from motorid.transport.base import (
     DeviceInfo,
     ExperimentRequest,
@@ -124,12 +125,7 @@ class ExperimentRecord:
     @property
     def pieces_kt(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
         """``(k, t, u, y)`` of each run of consecutive samples."""
-        if len(self.k) == 0:
-            return []
-        cuts = np.flatnonzero(np.diff(self.k) != 1) + 1
-        b = [0, *cuts.tolist(), len(self.k)]
-        return [(self.k[i:j], self.t[i:j], self.u[i:j], self.y[i:j])
-                for i, j in zip(b[:-1], b[1:], strict=True)]
+        return contiguous_pieces(self.k, self.t, self.u, self.y)
 
 
 @dataclass

@@ -36,6 +36,7 @@ __all__ = [
     "SessionWriter",
     "SessionData",
     "ExperimentData",
+    "contiguous_pieces",
     "load_session",
     "list_sessions",
     "write_json_atomic",
@@ -267,6 +268,20 @@ class SessionWriter:
 
 # -- reading -----------------------------------------------------------------------------
 
+
+def contiguous_pieces(k: np.ndarray, t: np.ndarray, u: np.ndarray,
+                      y: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Split one experiment's samples into runs of consecutive sample indices ``k``.
+
+    Returns ``(k, t, u, y)`` per run: what is fitted when a gap lost samples, so that no
+    regressor ever spans the gap.
+    """
+    if len(k) == 0:
+        return []
+    cuts = np.flatnonzero(np.diff(k) != 1) + 1
+    bounds = [0, *cuts.tolist(), len(k)]
+    return [(k[a:b], t[a:b], u[a:b], y[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+
 @dataclass
 class ExperimentData:
     """The samples of one experiment, and its contiguous pieces (split at gaps in k)."""
@@ -279,12 +294,7 @@ class ExperimentData:
 
     def pieces(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
         """``(k, t, u, y)`` of each run of consecutive sample indices."""
-        if len(self.k) == 0:
-            return []
-        cuts = np.flatnonzero(np.diff(self.k) != 1) + 1
-        bounds = [0, *cuts.tolist(), len(self.k)]
-        return [(self.k[a:b], self.t[a:b], self.u[a:b], self.y[a:b])
-                for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        return contiguous_pieces(self.k, self.t, self.u, self.y)
 
     @property
     def gaps(self) -> int:
