@@ -29,10 +29,10 @@ OBJCOPY := avr-objcopy
 AVRSIZE := avr-size
 HOSTCC ?= gcc
 
+# core/hal.h includes the port's hal_port.h from the include path: avr/ here, test/ on the host.
 CONFIG := -DF_CPU=$(F_CPU) -DBAUD=$(BAUD)UL -DDEVICE_ENCODER_CPR=$(ENCODER_CPR)u \
-          -DDEVICE_SUPPLY_MV=$(SUPPLY_MV)u -DPWM_PRESCALER=$(PWM_PRESCALER) \
-          -DDEVICE_CLOCK_HZ=$(F_CPU)
-CFLAGS := -mmcu=$(MCU) $(CONFIG) -std=c99 -Os -Wall -Wextra -Werror -flto \
+          -DDEVICE_SUPPLY_MV=$(SUPPLY_MV)u -DPWM_PRESCALER=$(PWM_PRESCALER)
+CFLAGS := -mmcu=$(MCU) $(CONFIG) -Iavr -std=c99 -Os -Wall -Wextra -Werror -flto \
           -ffunction-sections -fdata-sections
 LDFLAGS := -mmcu=$(MCU) -Os -Wall -Wextra -Werror -flto -Wl,--gc-sections
 
@@ -82,10 +82,10 @@ size: $(ELF)
 flash: $(HEX)
 	avrdude -p m328p -c arduino -P $(PORT) -b 115200 -D -U flash:w:$(HEX):i
 
-$(TEST_BIN): $(HOST_SRC) $(HEADERS) test/fake_hal.h
+$(TEST_BIN): $(HOST_SRC) $(HEADERS) test/fake_hal.h test/hal_port.h
 	@mkdir -p $(dir $@)
-	$(HOSTCC) $(HOST_CFLAGS) -DDEVICE_ENCODER_CPR=$(ENCODER_CPR)u -DDEVICE_SUPPLY_MV=$(SUPPLY_MV)u \
-	  $(HOST_SRC) -o $@
+	$(HOSTCC) $(HOST_CFLAGS) -Itest -DDEVICE_ENCODER_CPR=$(ENCODER_CPR)u \
+	  -DDEVICE_SUPPLY_MV=$(SUPPLY_MV)u $(HOST_SRC) -o $@
 
 $(PRBS_VECTORS): test/prbs_vectors.py
 	@mkdir -p $(dir $@)

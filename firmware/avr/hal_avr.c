@@ -1,11 +1,10 @@
-/* core/hal.h for the ATmega328P at 16 MHz. */
+/* core/hal.h for the ATmega328P at 16 MHz; its constants are in hal_port.h. */
 #include "hal_avr.h"
 
 #include <avr/interrupt.h>
 #include <avr/io.h>
 #include <avr/sleep.h>
 
-#include "../core/device.h"
 #include "../core/hal.h"
 
 #ifndef BAUD
@@ -97,7 +96,7 @@ void hal_pwm_set(int16_t duty)
     if (magnitude == 0) {
         TCCR0A = _BV(WGM01) | _BV(WGM00);
         PORTD &= (uint8_t)~PWM_BIT;
-    } else if (magnitude >= DEVICE_PWM_MAX) {
+    } else if (magnitude >= HAL_PWM_MAX) {
         TCCR0A = _BV(WGM01) | _BV(WGM00);
         PORTD |= PWM_BIT;
     } else {
@@ -117,11 +116,11 @@ int16_t hal_encoder_count(void)
 
 void hal_sample_timer_start(uint16_t period_us)
 {
-    /* Timer1 CTC (mode 4), prescaler 8: 2 counts per microsecond */
+    /* Timer1 CTC (mode 4), prescaler 8: HAL_TIMER1_COUNTS_PER_US (2 at 16 MHz) */
     TCCR1B = 0;
     TCCR1A = 0;
     TCNT1 = 0;
-    OCR1A = (uint16_t)(2u * period_us - 1u);
+    OCR1A = (uint16_t)(HAL_TIMER1_COUNTS_PER_US * period_us - 1u);
     TIFR1 = _BV(OCF1A);
     TIMSK1 = _BV(OCIE1A);
     TCCR1B = _BV(WGM12) | _BV(CS11);
@@ -133,7 +132,7 @@ uint16_t hal_sample_timer_elapsed_us(void)
     if (TIFR1 & _BV(OCF1A)) { /* a tick is pending: count its whole period too */
         counts = (uint32_t)TCNT1 + OCR1A + 1u;
     }
-    return (uint16_t)(counts >> 1);
+    return (uint16_t)(counts / HAL_TIMER1_COUNTS_PER_US);
 }
 
 void hal_tx_kick(void)
@@ -207,10 +206,9 @@ ISR(USART_RX_vect)
 
 ISR(USART_UDRE_vect)
 {
-    uint8_t tail = dev_tx.tail;
-    if (tail != dev_tx.head) {
-        UDR0 = dev_tx.data[tail];
-        dev_tx.tail = (uint8_t)(tail + 1u);
+    int16_t byte = dev_tx_pop();
+    if (byte >= 0) {
+        UDR0 = (uint8_t)byte;
     } else {
         UCSR0B &= (uint8_t)~_BV(UDRIE0);
     }

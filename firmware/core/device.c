@@ -1,8 +1,13 @@
 #include "device.h"
 
 #include "excitation.h"
+#include "frame.h"
 #include "hal.h"
 #include "protocol.h"
+
+#if DEVICE_IDLE_PERIOD_US < HAL_SAMPLE_PERIOD_MIN_US || DEVICE_IDLE_PERIOD_US > HAL_SAMPLE_PERIOD_MAX_US
+#error "DEVICE_IDLE_PERIOD_US is outside the port's sample period range"
+#endif
 
 /* Experiment phase, written by the main loop and the sample interrupt. */
 enum {
@@ -51,7 +56,7 @@ typedef struct {
 } device_t;
 
 static device_t dev;
-tx_ring_t dev_tx;
+static tx_ring_t tx_ring; /* bytes for the UART: the transmit interrupt takes them (dev_tx_pop) */
 dev_counters_t dev_counters;
 
 /* ---- time ---------------------------------------------------------------------------- */
@@ -76,11 +81,11 @@ static void retime(uint16_t period_us)
 
 static void reply_begin(frame_writer_t *w, uint8_t payload_len, uint8_t type)
 {
-    while (tx_ring_free(&dev_tx) < FRAME_ENCODED_MAX(payload_len)) {
+    while (tx_ring_free(&tx_ring) < FRAME_ENCODED_MAX(payload_len)) {
         hal_tx_kick();
         hal_tx_wait();
     }
-    frame_begin(w, &dev_tx);
+    frame_begin(w, &tx_ring);
     frame_put(w, type);
 }
 
@@ -124,11 +129,11 @@ static void send_info(void)
     frame_put(&w, FW_VERSION_MAJOR);
     frame_put(&w, FW_VERSION_MINOR);
     frame_put(&w, FW_VERSION_PATCH);
-    frame_put_u32(&w, DEVICE_CLOCK_HZ);
-    frame_put_u32(&w, DEVICE_MIN_PERIOD_US);
-    frame_put_u32(&w, DEVICE_MAX_PERIOD_US);
+    frame_put_u32(&w, HAL_CLOCK_HZ);
+    frame_put_u32(&w, HAL_SAMPLE_PERIOD_MIN_US);
+    frame_put_u32(&w, HAL_SAMPLE_PERIOD_MAX_US);
     frame_put_u16(&w, DEVICE_ENCODER_CPR);
-    frame_put_u16(&w, DEVICE_PWM_MAX);
+    frame_put_u16(&w, HAL_PWM_MAX);
     frame_put_u16(&w, DEVICE_SUPPLY_MV);
     frame_put(&w, MAX_BLOCK);
     frame_put(&w, dev.latched_fault);
@@ -180,9 +185,9 @@ static uint8_t samples_ready(void)
 static void send_block(uint8_t n)
 {
     uint8_t payload = (uint8_t)(12u + 4u * n);
-    if (tx_ring_free(&dev_tx) >= FRAME_ENCODED_MAX(payload)) {
+    if (tx_ring_free(&tx_ring) >= FRAME_ENCODED_MAX(payload)) {
         frame_writer_t w;
-        frame_begin(&w, &dev_tx);
+        frame_begin(&w, &tx_ring);
         frame_put(&w, MSG_SAMPLES);
         frame_put_u16(&w, dev.experiment_id);
         frame_put_u16(&w, dev.seq);
@@ -229,7 +234,7 @@ static void pack_blocks(bool drain)
             }
         }
         uint8_t payload = (uint8_t)(12u + 4u * n);
-        bool fits = tx_ring_free(&dev_tx) >= FRAME_ENCODED_MAX(payload);
+        bool fits = tx_ring_free(&tx_ring) >= FRAME_ENCODED_MAX(payload);
         if (!fits) {
             if (drain) {
                 hal_tx_kick();
@@ -294,7 +299,7 @@ static void command_run(const uint8_t *b)
     uint8_t order = b[18];
     uint16_t seed = get_u16(b + 21);
     uint16_t clock = get_u16(b + 23);
-    bool ok = period >= DEVICE_MIN_PERIOD_US && period <= DEVICE_MAX_PERIOD_US && n >= 1
+    bool ok = period >= HAL_SAMPLE_PERIOD_MIN_US && period <= HAL_SAMPLE_PERIOD_MAX_US && n >= 1
               && block >= 1 && block <= MAX_BLOCK;
     if (kind == EXCITATION_PRBS) {
         ok = ok && order >= 2 && order <= 16 && seed != 0 && clock != 0;
@@ -315,7 +320,7 @@ static void command_run(const uint8_t *b)
     e->clock_count = 0;
     e->low = (int16_t)get_u16(b + 25);
     e->high = (int16_t)get_u16(b + 27);
-    e->limit = (int16_t)(limit < DEVICE_PWM_MAX ? limit : DEVICE_PWM_MAX);
+    e->limit = (int16_t)(limit < HAL_PWM_MAX ? limit : HAL_PWM_MAX);
     e->k = 0;
     dev.experiment_id = get_u16(b);
     dev.n_samples = n;
@@ -397,8 +402,8 @@ void dev_init(uint8_t reset_fault)
     dev.phase = PHASE_IDLE;
     dev.time_us = 0;
     dev.period_us = DEVICE_IDLE_PERIOD_US;
-    dev_tx.head = 0;
-    dev_tx.tail = 0;
+    tx_ring.head = 0;
+    tx_ring.tail = 0;
     frame_reader_init(&dev.rx);
     latch_fault(reset_fault, 0);
     hal_sample_timer_start(DEVICE_IDLE_PERIOD_US);
@@ -447,6 +452,17 @@ void dev_poll(void)
         end_experiment(dev.overruns ? DONE_FAULT : DONE_COMPLETE,
                        dev.overruns ? FAULT_OVERRUN : FAULT_NONE);
     }
+}
+
+int16_t dev_tx_pop(void)
+{
+    uint8_t tail = tx_ring.tail;
+    if (tail == tx_ring.head) {
+        return -1;
+    }
+    uint8_t byte = tx_ring.data[tail];
+    tx_ring.tail = (uint8_t)(tail + 1u); /* frees the byte for the main loop */
+    return byte;
 }
 
 bool dev_idle(void)

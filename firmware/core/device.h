@@ -6,30 +6,21 @@
 #include <stdbool.h>
 #include <stdint.h>
 
-#include "frame.h"
-
-/* Calibration reported in INFO; set them for your hardware with make variables. */
+/* Calibration reported in INFO; set them for your hardware with make variables. The chip's
+ * own figures (clock, full-scale duty, sample periods) come from the port's hal_port.h
+ * (core/hal.h). */
 #ifndef DEVICE_ENCODER_CPR
 #define DEVICE_ENCODER_CPR 1200u /* counts per revolution after x4 decoding */
 #endif
 #ifndef DEVICE_SUPPLY_MV
 #define DEVICE_SUPPLY_MV 12000u /* H-bridge supply */
 #endif
-#ifndef DEVICE_CLOCK_HZ
-#define DEVICE_CLOCK_HZ 16000000UL
-#endif
-#define DEVICE_PWM_MAX 256           /* duty 256 = pin always high = full supply */
-#define DEVICE_MIN_PERIOD_US 200u    /* 5 kHz */
-#define DEVICE_MAX_PERIOD_US 32767u  /* Timer1 at 2 counts per microsecond */
 #define DEVICE_IDLE_PERIOD_US 1000u  /* timer tick while no experiment runs */
 #define FW_VERSION_MAJOR 0u
 #define FW_VERSION_MINOR 1u
 #define FW_VERSION_PATCH 0u
 
 #define SAMPLE_RING_SIZE 64u /* samples between the timer interrupt and the main loop */
-
-/* Bytes waiting for the UART (the UART data-register-empty interrupt drains it). */
-extern tx_ring_t dev_tx;
 
 /* Power-on: output zero, idle; reset_fault is latched for the next HELLO (0 for none). */
 void dev_init(uint8_t reset_fault);
@@ -40,14 +31,11 @@ void dev_rx_byte(uint8_t byte);
 /* Main loop: host-silence watchdog, sample blocks, end of experiment. */
 void dev_poll(void);
 
-/* Sample-timer interrupt, with the encoder count read at the tick. */
-void dev_tick(int16_t encoder_count);
-
 /* True when the main loop has nothing to do until the next interrupt. Call with
  * interrupts disabled (the sleep decision must not race an interrupt). */
 bool dev_idle(void);
 
-/* Counters for diagnostics and tests. */
+/* Counters for diagnostics and tests, since power-on. */
 typedef struct {
     uint16_t rx_bad_crc;
     uint16_t rx_bad_frame; /* COBS error, too short, too long */

@@ -1,23 +1,51 @@
-/* The one interface between core/ and a chip: avr/hal_avr.c implements it for the ATmega328P,
- * test/fake_hal.c for the host unit tests. core/ never touches a register. */
+/* The one interface between core/ and a chip: avr/ implements it for the ATmega328P, test/
+ * fakes it on the host. core/ never touches a register. Three parts:
+ *
+ *   - the port's constants: the port's own hal_port.h, found on the include path
+ *     (avr/hal_port.h for the Uno, test/hal_port.h for the host tests);
+ *   - calls down, hal_*: the port implements them, core calls them from the main loop
+ *     (and dev_tick calls hal_pwm_set from the sample interrupt);
+ *   - calls up, dev_*: core implements them, the port's interrupts call them. They are the
+ *     only way an interrupt reaches core's state.
+ */
 #ifndef MOTORID_HAL_H
 #define MOTORID_HAL_H
 
 #include <stdint.h>
 
-/* Apply a signed duty, |duty| <= DEVICE_PWM_MAX; the sign selects the bridge direction. */
+/* ---- the port's constants -------------------------------------------------------------
+ * hal_port.h defines, as integer constants the preprocessor can evaluate:
+ *   HAL_CLOCK_HZ              CPU clock, reported in INFO
+ *   HAL_PWM_MAX               full-scale duty: |duty| = HAL_PWM_MAX applies the whole supply
+ *   HAL_SAMPLE_PERIOD_MIN_US  shortest sample period the port sustains (interrupt and link)
+ *   HAL_SAMPLE_PERIOD_MAX_US  longest period the sample timer can count (<= 65535)
+ * and nothing core must not see: hal_port.h includes no chip header. */
+#include "hal_port.h"
+
+#if !defined(HAL_CLOCK_HZ) || !defined(HAL_PWM_MAX) || !defined(HAL_SAMPLE_PERIOD_MIN_US) \
+    || !defined(HAL_SAMPLE_PERIOD_MAX_US)
+#error "hal_port.h must define HAL_CLOCK_HZ, HAL_PWM_MAX and HAL_SAMPLE_PERIOD_MIN_US/MAX_US"
+#endif
+#if HAL_SAMPLE_PERIOD_MAX_US > 65535u || HAL_SAMPLE_PERIOD_MIN_US > HAL_SAMPLE_PERIOD_MAX_US
+#error "hal_port.h: the sample period range must lie within 1 .. 65535 us"
+#endif
+
+/* ---- calls down: the port implements these -------------------------------------------- */
+
+/* Apply a signed duty, |duty| <= HAL_PWM_MAX; the sign selects the bridge direction. */
 void hal_pwm_set(int16_t duty);
 
 /* Encoder position in counts (x4 quadrature), wrapping at 16 bits. */
 int16_t hal_encoder_count(void);
 
-/* Restart the sample timer: the next tick comes period_us from now, then every period_us. */
+/* Restart the sample timer: the next tick comes period_us from now, then every period_us.
+ * HAL_SAMPLE_PERIOD_MIN_US <= period_us <= HAL_SAMPLE_PERIOD_MAX_US. */
 void hal_sample_timer_start(uint16_t period_us);
 
 /* Microseconds since the last tick (including a tick that is pending but not yet handled). */
 uint16_t hal_sample_timer_elapsed_us(void);
 
-/* New bytes are in the transmit ring: make sure the UART is sending. */
+/* New bytes are in the transmit ring: make sure the UART is sending (it calls dev_tx_pop). */
 void hal_tx_kick(void);
 
 /* Called while the main loop waits for room in the transmit ring. */
@@ -26,5 +54,14 @@ void hal_tx_wait(void);
 /* Disable interrupts and return the previous state / restore it. */
 uint8_t hal_irq_save(void);
 void hal_irq_restore(uint8_t state);
+
+/* ---- calls up: core implements these, the port's interrupts call them ----------------- */
+
+/* Sample-timer interrupt, with the encoder count read at the tick. */
+void dev_tick(int16_t encoder_count);
+
+/* Transmit interrupt: the next byte for the UART, or -1 when the transmit ring is empty
+ * (the port then stops the interrupt until the next hal_tx_kick()). */
+int16_t dev_tx_pop(void);
 
 #endif

@@ -32,11 +32,11 @@ void hal_irq_restore(uint8_t state) { (void)state; }
 
 void fake_uart_drain(void)
 {
-    while (dev_tx.tail != dev_tx.head) {
+    int16_t byte;
+    while ((byte = dev_tx_pop()) >= 0) {
         if (fake_wire_len < FAKE_WIRE_MAX) {
-            fake_wire[fake_wire_len++] = dev_tx.data[dev_tx.tail];
+            fake_wire[fake_wire_len++] = (uint8_t)byte;
         }
-        dev_tx.tail++;
     }
 }
 

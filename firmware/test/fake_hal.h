@@ -15,7 +15,7 @@ extern uint8_t fake_wire[FAKE_WIRE_MAX]; /* bytes the UART sent */
 extern size_t fake_wire_len;
 extern unsigned fake_tx_waits;         /* times core waited for transmit room */
 
-/* The UART sends everything in the transmit ring. */
+/* The UART sends everything in the transmit ring (as the transmit interrupt: dev_tx_pop). */
 void fake_uart_drain(void);
 
 /* One sample-timer interrupt. */

@@ -10,6 +10,7 @@
 #include "../core/frame.h"
 #include "../core/protocol.h"
 #include "fake_hal.h"
+#include "hal_port.h"
 
 static int failures;
 static int checks;
@@ -186,7 +187,7 @@ static void test_excitation(const char *path)
     static excitation_case_t c;
     int cases = 0;
     while (read_case(f, &c)) {
-        excitation_t e = excitation_of(&c, DEVICE_PWM_MAX);
+        excitation_t e = excitation_of(&c, HAL_PWM_MAX);
         int first_diff = -1;
         for (int k = 0; k < c.n; k++) {
             int16_t u = excitation_next(&e);
@@ -319,7 +320,6 @@ static void start_device(uint8_t reset_fault)
 {
     fake_reset();
     dev_init(reset_fault);
-    dev_tx.head = dev_tx.tail = 0;
 }
 
 static void expect_message(int i, const uint8_t *want, uint8_t len, const char *what)
@@ -342,10 +342,11 @@ static void test_hello_info(void)
     CHECK(n_messages == 1 && messages[0].len == 25 && messages[0].p[0] == MSG_INFO, "no INFO");
     const uint8_t *p = messages[0].p;
     CHECK(p[1] == PROTOCOL_VERSION, "protocol %u", p[1]);
-    CHECK(u32_at(p + 5) == 16000000u, "clock %u", u32_at(p + 5));
-    CHECK(u32_at(p + 9) == DEVICE_MIN_PERIOD_US && u32_at(p + 13) == DEVICE_MAX_PERIOD_US,
-          "periods");
-    CHECK(u16_at(p + 17) == DEVICE_ENCODER_CPR && u16_at(p + 19) == 256
+    /* the chip's figures are the port's (test/hal_port.h), not an Uno's */
+    CHECK(u32_at(p + 5) == HAL_CLOCK_HZ, "clock %u", u32_at(p + 5));
+    CHECK(u32_at(p + 9) == HAL_SAMPLE_PERIOD_MIN_US && u32_at(p + 13) == HAL_SAMPLE_PERIOD_MAX_US,
+          "periods %u %u", u32_at(p + 9), u32_at(p + 13));
+    CHECK(u16_at(p + 17) == DEVICE_ENCODER_CPR && u16_at(p + 19) == HAL_PWM_MAX
               && u16_at(p + 21) == DEVICE_SUPPLY_MV, "calibration");
     CHECK(p[23] == 32 && p[24] == 0, "max_block %u last_fault %u", p[23], p[24]);
 
@@ -428,8 +429,8 @@ static void test_run_parameters(void)
     for (int i = 0; i < 9; i++) {
         bad[i] = good;
     }
-    bad[0].period = DEVICE_MIN_PERIOD_US - 1;
-    bad[1].period = DEVICE_MAX_PERIOD_US + 1;
+    bad[0].period = HAL_SAMPLE_PERIOD_MIN_US - 1;
+    bad[1].period = HAL_SAMPLE_PERIOD_MAX_US + 1;
     bad[2].n = 0;
     bad[3].block = 0;
     bad[4].block = 33;
@@ -452,6 +453,24 @@ static void test_run_parameters(void)
     expect_message(0, ack_run, 2, "good RUN");
     expect_message(1, busy, 3, "RUN while running");
     CHECK(fake_timer_period_us == 1000, "sample period %u", fake_timer_period_us);
+
+    /* the port's whole period range is accepted, and a limit above its full scale clamped */
+    uint16_t edges[] = {HAL_SAMPLE_PERIOD_MIN_US, HAL_SAMPLE_PERIOD_MAX_US};
+    for (int i = 0; i < 2; i++) {
+        start_device(FAULT_NONE);
+        run_t r = good;
+        r.period = edges[i];
+        r.kind = EXCITATION_STEP;
+        r.level = HAL_PWM_MAX + 100;
+        r.limit = 0xFFFF;
+        send_run(&r);
+        collect();
+        expect_message(0, ack_run, 2, "RUN at the edge of the period range");
+        CHECK(fake_timer_period_us == edges[i], "period %u, expected %u", fake_timer_period_us,
+              edges[i]);
+        fake_tick();
+        CHECK(fake_pwm == HAL_PWM_MAX, "duty %d, expected full scale %d", fake_pwm, HAL_PWM_MAX);
+    }
 }
 
 /* Run an experiment to its end on the fake chip; the encoder gains k counts at tick k. */
