@@ -14,6 +14,7 @@
 MCU ?= atmega328p
 F_CPU ?= 16000000UL
 BAUD ?= 1000000
+# keep ENCODER_CPR's and SUPPLY_MV's defaults equal to those of core/device.h
 ENCODER_CPR ?= 4000
 SUPPLY_MV ?= 12000
 PWM_PRESCALER ?= 1

@@ -6,11 +6,12 @@
 #include <stdbool.h>
 #include <stdint.h>
 
-/* Calibration reported in INFO; set them for your hardware with make variables. The chip's
- * own figures (clock, full-scale duty, sample periods) come from the port's hal_port.h
- * (core/hal.h). */
+/* Calibration reported in INFO; set them for your hardware with make variables. The
+ * defaults here are the Makefile's (ENCODER_CPR, SUPPLY_MV), for a build without it. The
+ * chip's own figures (clock, full-scale duty, sample periods) come from the port's
+ * hal_port.h (core/hal.h). */
 #ifndef DEVICE_ENCODER_CPR
-#define DEVICE_ENCODER_CPR 1200u /* counts per revolution after x4 decoding */
+#define DEVICE_ENCODER_CPR 4000u /* counts per revolution after x4 decoding */
 #endif
 #ifndef DEVICE_SUPPLY_MV
 #define DEVICE_SUPPLY_MV 12000u /* H-bridge supply */
