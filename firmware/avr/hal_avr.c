@@ -34,11 +34,12 @@
 
 #define RX_RING_SIZE 64u
 
+/* Written by an interrupt and read by the main loop, or the other way round: volatile. */
 static volatile int16_t encoder_count;
-static uint8_t encoder_state;
+static uint8_t encoder_state; /* encoder interrupts only */
 static volatile uint8_t rx_buf[RX_RING_SIZE];
-static volatile uint8_t rx_head;
-static uint8_t rx_tail;
+static volatile uint8_t rx_head; /* written by the receive interrupt */
+static volatile uint8_t rx_tail; /* written by the main loop */
 volatile uint16_t hal_rx_overflows;
 
 /* x4 quadrature: index (previous << 2 | current), state = A | B << 1 */
@@ -158,6 +159,7 @@ uint8_t hal_irq_save(void)
 
 void hal_irq_restore(uint8_t state)
 {
+    __asm__ __volatile__("" ::: "memory"); /* core's writes land before interrupts return */
     SREG = state;
 }
 

@@ -23,21 +23,23 @@ typedef struct {
 } sample_t;
 
 typedef struct {
-    /* shared with the sample interrupt */
+    /* Shared with the sample interrupt. Volatile: what one side writes while the other may
+     * run. The rest belongs to the tick while an experiment runs; the main loop sets it up
+     * only while the tick leaves it alone (phase IDLE) or with interrupts disabled. */
     volatile uint32_t time_us;  /* device clock at the last tick */
     volatile uint8_t phase;
     volatile uint8_t ticked;    /* a tick since the main loop last looked */
     volatile uint8_t s_head;    /* sample ring: written by the tick */
-    uint8_t s_tail;             /* sample ring: read by the main loop */
+    volatile uint8_t s_tail;    /* sample ring: written by the main loop, checked by the tick */
     volatile uint16_t overruns;
     uint16_t period_us;
     uint16_t n_samples;
     volatile uint16_t n_taken;  /* samples recorded by the tick */
     int16_t next_duty;
     int16_t last_count;
-    uint32_t t_first;           /* device time of sample 0 */
+    volatile uint32_t t_first;  /* device time of sample 0, written by the tick */
     excitation_t excitation;
-    sample_t samples[SAMPLE_RING_SIZE];
+    volatile sample_t samples[SAMPLE_RING_SIZE]; /* the main loop reads them after s_head */
 
     /* main loop only */
     uint16_t experiment_id;
@@ -185,6 +187,7 @@ static uint8_t samples_ready(void)
 static void send_block(uint8_t n)
 {
     uint8_t payload = (uint8_t)(12u + 4u * n);
+    uint8_t tail = dev.s_tail;
     if (tx_ring_free(&tx_ring) >= FRAME_ENCODED_MAX(payload)) {
         frame_writer_t w;
         frame_begin(&w, &tx_ring);
@@ -195,7 +198,7 @@ static void send_block(uint8_t n)
         frame_put_u16(&w, dev.n_packed);
         frame_put(&w, n);
         for (uint8_t i = 0; i < n; i++) {
-            const sample_t *s = &dev.samples[(dev.s_tail + i) & (SAMPLE_RING_SIZE - 1u)];
+            const volatile sample_t *s = &dev.samples[(tail + i) & (SAMPLE_RING_SIZE - 1u)];
             frame_put_u16(&w, (uint16_t)s->u);
             frame_put_u16(&w, (uint16_t)s->dcount);
         }
@@ -204,7 +207,7 @@ static void send_block(uint8_t n)
     } else {
         dev.tx_dropped++;
     }
-    dev.s_tail = (uint8_t)((dev.s_tail + n) & (SAMPLE_RING_SIZE - 1u));
+    dev.s_tail = (uint8_t)((tail + n) & (SAMPLE_RING_SIZE - 1u)); /* frees the slots for the tick */
     dev.n_packed += n;
     dev.seq++;
 }

@@ -13,9 +13,10 @@
 #define TX_RING_SIZE 256u /* u8 indices wrap by themselves */
 #define RX_FRAME_MAX 40u  /* encoded bytes; the longest host frame (RUN) is 34 with its 0x00 */
 
-/* Bytes waiting for the UART: the main loop writes at head, the UART interrupt reads at tail. */
+/* Bytes waiting for the UART: the main loop writes at head, the UART interrupt reads at tail.
+ * The bytes are volatile too, so they are stored before head moves past them. */
 typedef struct {
-    uint8_t data[TX_RING_SIZE];
+    volatile uint8_t data[TX_RING_SIZE];
     volatile uint8_t head;
     volatile uint8_t tail;
 } tx_ring_t;

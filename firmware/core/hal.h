@@ -51,7 +51,8 @@ void hal_tx_kick(void);
 /* Called while the main loop waits for room in the transmit ring. */
 void hal_tx_wait(void);
 
-/* Disable interrupts and return the previous state / restore it. */
+/* Disable interrupts and return the previous state / restore it. Both are compiler barriers:
+ * what core wrote before hal_irq_restore() is in memory when an interrupt can next run. */
 uint8_t hal_irq_save(void);
 void hal_irq_restore(uint8_t state);
 
