@@ -34,20 +34,25 @@
 
 #define RX_RING_SIZE 64u
 
-/* Written by an interrupt and read by the main loop, or the other way round: volatile. */
+/* Written by an interrupt and read by the main loop, or the other way round: volatile. The
+ * 16-bit ones are read with interrupts disabled. (uno-sim reads the two counters by name.) */
 static volatile int16_t encoder_count;
 static uint8_t encoder_state; /* encoder interrupts only */
+static volatile uint16_t quadrature_errors;
 static volatile uint8_t rx_buf[RX_RING_SIZE];
 static volatile uint8_t rx_head; /* written by the receive interrupt */
 static volatile uint8_t rx_tail; /* written by the main loop */
-volatile uint16_t hal_rx_overflows;
+static volatile uint16_t rx_overflows;
 
-/* x4 quadrature: index (previous << 2 | current), state = A | B << 1 */
+/* x4 quadrature: index (previous << 2 | current), state = A | B << 1. ILLEGAL marks a change
+ * of both channels at once: a step was missed and its direction is unknown, so the count
+ * stays and hal_quadrature_errors() counts it. */
+#define ILLEGAL 2
 static const int8_t quadrature_step[16] = {
-    0, +1, -1, 0,
-    -1, 0, 0, +1,
-    +1, 0, 0, -1,
-    0, -1, +1, 0,
+    0, +1, -1, ILLEGAL,
+    -1, 0, ILLEGAL, +1,
+    +1, ILLEGAL, 0, -1,
+    ILLEGAL, -1, +1, 0,
 };
 
 void hal_init(void)
@@ -163,6 +168,22 @@ void hal_irq_restore(uint8_t state)
     SREG = state;
 }
 
+uint16_t hal_rx_overflows(void)
+{
+    uint8_t s = hal_irq_save();
+    uint16_t n = rx_overflows;
+    hal_irq_restore(s);
+    return n;
+}
+
+uint16_t hal_quadrature_errors(void)
+{
+    uint8_t s = hal_irq_save();
+    uint16_t n = quadrature_errors;
+    hal_irq_restore(s);
+    return n;
+}
+
 int16_t hal_rx_byte(void)
 {
     uint8_t tail = rx_tail;
@@ -186,9 +207,15 @@ ISR(TIMER1_COMPA_vect)
 
 ISR(INT0_vect)
 {
-    uint8_t state = (uint8_t)((PIND & ENC_MASK) >> PD2);
-    encoder_count += quadrature_step[(uint8_t)(encoder_state << 2) | state];
+    uint8_t state = (uint8_t)(PIND & ENC_MASK);
+    state >>= PD2; /* shifted as a byte: the int shift costs the interrupt 3 cycles more */
+    int8_t step = quadrature_step[(uint8_t)(encoder_state << 2) | state];
     encoder_state = state;
+    if (__builtin_expect(step == ILLEGAL, 0)) {
+        quadrature_errors++;
+    } else {
+        encoder_count += step;
+    }
 }
 
 ISR(INT1_vect, ISR_ALIASOF(INT0_vect));
@@ -199,7 +226,7 @@ ISR(USART_RX_vect)
     uint8_t head = rx_head;
     uint8_t next = (uint8_t)((head + 1u) & (RX_RING_SIZE - 1u));
     if (next == rx_tail) {
-        hal_rx_overflows++; /* the frame then fails its CRC and is answered with NACK */
+        rx_overflows++; /* the frame then fails its CRC and is answered with NACK */
         return;
     }
     rx_buf[head] = byte;

@@ -55,11 +55,14 @@ typedef struct {
     uint8_t latched_fault;
     uint32_t fault_time_us;
     frame_reader_t rx;
+    uint16_t rx_overflows_at_run;      /* the port's counters when the experiment began */
+    uint16_t quadrature_errors_at_run;
 } device_t;
 
 static device_t dev;
 static tx_ring_t tx_ring; /* bytes for the UART: the transmit interrupt takes them (dev_tx_pop) */
 dev_counters_t dev_counters;
+dev_experiment_counters_t dev_experiment_counters;
 
 /* ---- time ---------------------------------------------------------------------------- */
 
@@ -262,6 +265,9 @@ static void end_experiment(uint8_t reason, uint8_t fault)
         hal_pwm_set(0);
     }
     hal_irq_restore(s);
+    /* the encoder matters while samples are taken; the receiver until DONE */
+    dev_experiment_counters.quadrature_errors =
+        (uint16_t)(hal_quadrature_errors() - dev.quadrature_errors_at_run);
     pack_blocks(true);
     if (fault != FAULT_NONE) {
         uint32_t t = now_us();
@@ -269,6 +275,7 @@ static void end_experiment(uint8_t reason, uint8_t fault)
         send_fault(fault, t);
     }
     dev.end_reason = reason;
+    dev_experiment_counters.rx_overflows = (uint16_t)(hal_rx_overflows() - dev.rx_overflows_at_run);
     send_done();
     s = hal_irq_save();
     dev.phase = PHASE_IDLE;
@@ -335,6 +342,9 @@ static void command_run(const uint8_t *b)
     dev.seq = 0;
     dev.n_packed = 0;
     dev.tx_dropped = 0;
+    dev_experiment_counters.rx_overflows = 0;
+    dev_experiment_counters.quadrature_errors = 0;
+    dev.rx_overflows_at_run = hal_rx_overflows();
     send_ack(MSG_RUN); /* before any SAMPLES */
 
     uint8_t s = hal_irq_save();
@@ -344,6 +354,7 @@ static void command_run(const uint8_t *b)
     dev.overruns = 0;
     dev.next_duty = excitation_next(e);
     dev.last_count = hal_encoder_count();
+    dev.quadrature_errors_at_run = hal_quadrature_errors(); /* with the count they belong to */
     retime((uint16_t)period);
     dev.last_rx_us = dev.time_us;
     dev.phase = PHASE_SAMPLING;

@@ -43,4 +43,13 @@ typedef struct {
 } dev_counters_t;
 extern dev_counters_t dev_counters;
 
+/* What the port counted during the current (or last) experiment: the difference of its
+ * counters (core/hal.h) from RUN on, both zero while it runs and set when it ends, just
+ * before DONE. Protocol v1's DONE does not carry them. */
+typedef struct {
+    uint16_t rx_overflows;      /* received bytes dropped, from RUN to DONE */
+    uint16_t quadrature_errors; /* encoder changes not decoded, from RUN to the end of sampling */
+} dev_experiment_counters_t;
+extern dev_experiment_counters_t dev_experiment_counters;
+
 #endif

@@ -56,6 +56,15 @@ void hal_tx_wait(void);
 uint8_t hal_irq_save(void);
 void hal_irq_restore(uint8_t state);
 
+/* Received bytes the port discarded because its receive ring was full, since power-on,
+ * wrapping at 16 bits. The frame they belonged to then fails its CRC. */
+uint16_t hal_rx_overflows(void);
+
+/* Encoder changes the port could not decode, since power-on, wrapping at 16 bits: both
+ * channels had changed at once (the interrupt came a whole quadrature step late), so two
+ * counts were lost and the position is off by two from then on. */
+uint16_t hal_quadrature_errors(void);
+
 /* ---- calls up: core implements these, the port's interrupts call them ----------------- */
 
 /* Sample-timer interrupt, with the encoder count read at the tick. */

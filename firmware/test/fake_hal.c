@@ -12,6 +12,8 @@ uint16_t fake_elapsed_us;
 uint8_t fake_wire[FAKE_WIRE_MAX];
 size_t fake_wire_len;
 unsigned fake_tx_waits;
+uint16_t fake_rx_overflows;
+uint16_t fake_quadrature_errors;
 
 void hal_pwm_set(int16_t duty) { fake_pwm = duty; }
 int16_t hal_encoder_count(void) { return fake_encoder; }
@@ -29,6 +31,8 @@ void hal_tx_wait(void)
 }
 uint8_t hal_irq_save(void) { return 0; }
 void hal_irq_restore(uint8_t state) { (void)state; }
+uint16_t hal_rx_overflows(void) { return fake_rx_overflows; }
+uint16_t hal_quadrature_errors(void) { return fake_quadrature_errors; }
 
 void fake_uart_drain(void)
 {
@@ -51,5 +55,8 @@ void fake_reset(void)
     fake_wire_len = 0;
     fake_tx_waits = 0;
     fake_encoder = 0;
+    fake_rx_overflows = 0;
+    fake_quadrature_errors = 0;
     memset(&dev_counters, 0, sizeof dev_counters);
+    memset(&dev_experiment_counters, 0, sizeof dev_experiment_counters);
 }

@@ -14,6 +14,8 @@ extern uint16_t fake_elapsed_us;       /* what hal_sample_timer_elapsed_us() ret
 extern uint8_t fake_wire[FAKE_WIRE_MAX]; /* bytes the UART sent */
 extern size_t fake_wire_len;
 extern unsigned fake_tx_waits;         /* times core waited for transmit room */
+extern uint16_t fake_rx_overflows;     /* what hal_rx_overflows() returns */
+extern uint16_t fake_quadrature_errors; /* what hal_quadrature_errors() returns */
 
 /* The UART sends everything in the transmit ring (as the transmit interrupt: dev_tx_pop). */
 void fake_uart_drain(void);

@@ -663,6 +663,79 @@ static void test_tx_overflow_and_overrun(void)
               && messages[s - 1].p[11] == DONE_FAULT, "DONE after overrun");
 }
 
+/* The port's receive-overflow and quadrature-error counters, per experiment. */
+static void test_experiment_counters(void)
+{
+    const uint8_t stop[] = {MSG_STOP};
+    const uint8_t hb[] = {MSG_HEARTBEAT};
+    run_t step = {5, 1000, 40, 8, 256, 0, EXCITATION_STEP, 0, 50, 0, 0, 0, 0, 0, 0};
+
+    /* counted from RUN on, across the 16-bit wrap of the port's counters */
+    start_device(FAULT_NONE);
+    fake_rx_overflows = 65530;
+    fake_quadrature_errors = 65534;
+    send_run(&step);
+    collect();
+    uint8_t done[12] = {0};
+    uint8_t done_len = 0;
+    for (int tick = 0; tick < 43; tick++) {
+        if (tick == 5 || tick == 20 || tick == 39) {
+            fake_quadrature_errors++; /* the encoder interrupt missed a step */
+        }
+        if (tick == 10) {
+            fake_rx_overflows = (uint16_t)(fake_rx_overflows + 10u); /* a burst the port lost */
+        }
+        fake_tick();
+        dev_poll();
+        host_send(hb, 1);
+        CHECK(tick >= 40 || (dev_experiment_counters.rx_overflows == 0
+                             && dev_experiment_counters.quadrature_errors == 0),
+              "counters set before the end, at tick %d", tick);
+        collect();
+        for (int i = 0; i < n_messages; i++) {
+            if (messages[i].p[0] == MSG_DONE) {
+                done_len = messages[i].len;
+                memcpy(done, messages[i].p, sizeof done);
+            }
+        }
+        if (tick == 41) {
+            fake_quadrature_errors++; /* after the experiment: not its own */
+            fake_rx_overflows++;
+        }
+    }
+    CHECK(dev_experiment_counters.quadrature_errors == 3, "quadrature errors %u, expected 3",
+          dev_experiment_counters.quadrature_errors);
+    CHECK(dev_experiment_counters.rx_overflows == 10, "rx overflows %u, expected 10",
+          dev_experiment_counters.rx_overflows);
+    /* protocol v1's DONE is unchanged: 12 bytes, no counters */
+    const uint8_t want_done[] = {MSG_DONE, 5, 0, 40, 0, 5, 0, 0, 0, 0, 0, DONE_COMPLETE};
+    CHECK(done_len == 12 && memcmp(done, want_done, 12) == 0, "DONE of %u bytes", done_len);
+
+    /* the next RUN starts from zero; STOP ends it with its own counts */
+    send_run(&step);
+    collect();
+    CHECK(dev_experiment_counters.rx_overflows == 0
+              && dev_experiment_counters.quadrature_errors == 0, "counters not cleared by RUN");
+    fake_tick();
+    fake_quadrature_errors = (uint16_t)(fake_quadrature_errors + 7u);
+    fake_rx_overflows = (uint16_t)(fake_rx_overflows + 2u);
+    fake_tick();
+    dev_poll();
+    host_send(stop, 1);
+    collect();
+    CHECK(n_messages >= 2 && messages[n_messages - 2].p[0] == MSG_DONE
+              && messages[n_messages - 2].len == 12, "no DONE after STOP");
+    CHECK(dev_experiment_counters.quadrature_errors == 7
+              && dev_experiment_counters.rx_overflows == 2, "after STOP: quadrature %u, rx %u",
+          dev_experiment_counters.quadrature_errors, dev_experiment_counters.rx_overflows);
+
+    /* the device is idle: counting goes on in the port, not in the last experiment */
+    fake_quadrature_errors++;
+    fake_tick();
+    dev_poll();
+    CHECK(dev_experiment_counters.quadrature_errors == 7, "idle changed the counters");
+}
+
 int main(int argc, char **argv)
 {
     if (argc != 4) {
@@ -678,6 +751,7 @@ int main(int argc, char **argv)
     test_experiments();
     test_stop_and_host_timeout();
     test_tx_overflow_and_overrun();
+    test_experiment_counters();
     printf("%d checks, %d failed\n", checks, failures);
     return failures ? 1 : 0;
 }
