@@ -101,6 +101,20 @@ def test_batched_equals_loop(method):
                                atol=1e-12)
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 17, 19, 40])
+def test_a_records_fit_does_not_depend_on_the_rest_of_its_batch(n):
+    # the runner fits experiments in batches of whatever ended in the last 0.2 s; a re-fit
+    # of the saved session fits them all at once: both must give the same bits
+    rng = np.random.default_rng(11)
+    u = np.tile(paper_step_input(), (41, 1))
+    y = paper_true_model().simulate(u) + 0.012 * rng.standard_normal(u.shape)
+    everything = fit_each(Experiment(u, y, 0.1)).theta
+    np.testing.assert_array_equal(fit_each(Experiment(u[:n], y[:n], 0.1)).theta,
+                                  everything[:n])
+    np.testing.assert_array_equal(fit_each(Experiment(u[-n:], y[-n:], 0.1)).theta,
+                                  everything[-n:])
+
+
 def test_fit_each_list_of_mixed_lengths_keeps_order():
     rng = np.random.default_rng(4)
     truth = paper_true_model()

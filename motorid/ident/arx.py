@@ -29,7 +29,13 @@ from motorid.ident.normal_equations import (
     least_squares_packed,
     solve_spd_entry_major,
 )
-from motorid.ident.regressors import arx_columns, gram_rows, lagged_products, packed_index
+from motorid.ident.regressors import (
+    ROW_BLOCK,
+    arx_columns,
+    gram_rows,
+    lagged_products,
+    packed_index,
+)
 
 __all__ = ["LinearFit", "augmented_gram", "least_squares_batch", "least_squares_pooled"]
 
@@ -135,7 +141,7 @@ def _records_task(y: np.ndarray, u: np.ndarray, orders: Orders, gram: np.ndarray
     n = y.shape[1]
     cols = arx_columns(orders, 0, 1, target=0)
     step = max(1, GRAM_BYTES // (8 * n))
-    scratch = np.empty(min(step, stop - start) * n)
+    scratch = np.empty(-(-min(step, stop - start) // ROW_BLOCK) * ROW_BLOCK * n)
     for s in range(start, stop, step):
         e = min(s + step, stop)
         gram_rows([y[s:e], u[s:e]], cols, orders.first_row, gram[:, s:e], scratch)

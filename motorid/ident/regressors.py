@@ -242,7 +242,7 @@ def gram_rows(signals: list[np.ndarray], cols: list[Column], first_row: int,
     out : ndarray, shape (entries, records)
         Each row contiguous (a column slice of a larger entry-major array is fine).
     scratch : ndarray, shape (≥ records · n,)
-        Work space for one product.
+        Work space for one product (a larger one is made when the padded rows need it).
 
     Returns
     -------
@@ -257,15 +257,29 @@ def gram_rows(signals: list[np.ndarray], cols: list[Column], first_row: int,
     size = m * n
     flat = [np.ascontiguousarray(x).reshape(size) for x in signals]
     products, weights = window_plan(tuple(cols), first_row, n)
+    # BLAS sums a row of the matrix–vector product the same way wherever the row sits only
+    # when the row count is a multiple of its kernel's block: pad with zero rows, so that a
+    # record's fit does not depend on the other records of its batch
+    rows_padded = -(-m // ROW_BLOCK) * ROW_BLOCK
+    if len(scratch) < rows_padded * n:
+        scratch = np.empty(rows_padded * n)
     prod = scratch[:size]
-    rows = prod.reshape(m, n)
+    rows = scratch[:rows_padded * n].reshape(rows_padded, n)
+    rows[m:] = 0.0
+    sums = out if rows_padded == m else np.empty((out.shape[0], rows_padded))
     for a, b, d, entries in products:
         np.multiply(flat[a][d:], flat[b][: size - d], out=prod[: size - d])
         if d:
             prod[size - d:] = 0.0
         for e in entries:
-            np.dot(rows, weights[e], out=out[e])
+            np.dot(rows, weights[e], out=sums[e])
+    if sums is not out:
+        out[...] = sums[:, :m]
     return out
+
+
+ROW_BLOCK = 16
+"""Rows of the window sums are padded to a multiple of this (see :func:`gram_rows`)."""
 
 
 def cross_sums(z_y: np.ndarray, z_u: np.ndarray, y: np.ndarray, u: np.ndarray,
