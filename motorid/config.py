@@ -24,7 +24,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from motorid.motor import LOAD_KINDS, DCMotor, LoadTorque, RigOptions
+from motorid.motor import DCMotor
+from motorid.rig import LOAD_KINDS, LoadTorque, RigOptions
 from motorid.signals import Excitation, excitation_from_dict
 
 if sys.version_info >= (3, 11):

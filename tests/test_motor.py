@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
-from motorid.motor import PAPER_MOTOR, DCMotor, LoadTorque, MotorRig, RigOptions
+from motorid.motor import PAPER_MOTOR, DCMotor
+from motorid.rig import LoadTorque, MotorRig, RigOptions
 
 PAPER_THETA = np.array([-0.92439, 0.12873, 0.05414, 0.02760])
 

@@ -37,8 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="serve as a CAN node behind an slcan adapter on a pseudo-terminal")
     dev = parser.add_argument_group("device")
     dev.add_argument("--config", default=None, metavar="NAME",
-                     help="take the motor and rig (encoder, supply, PWM) from this config's "
-                          "[sim] table (default: the paper's motor)")
+                     help="take the motor and rig (encoder, supply, PWM, friction, load, "
+                          "noise, seed) from this config's [sim] table, as `motorid run "
+                          "--sim` does (default: the paper's motor, noise-free)")
     for name in _MOTOR_PARAMS:
         dev.add_argument(f"--{name}", type=float, default=None, metavar="VALUE",
                          help=f"motor parameter {name} (SI units), overriding the config")
@@ -88,11 +89,12 @@ def device_from_args(args: argparse.Namespace) -> EmulatedDevice:
         A bad option value; the message names it.
     """
     motor, cpr, supply, pwm_max = PAPER_MOTOR, 16384, 12.0, 255
+    rig, seed = None, 0
     if args.config:
         from motorid.config import load_config
 
         sim = load_config(args.config).sim
-        motor = sim.motor
+        motor, rig, seed = sim.motor, sim.rig, sim.seed
         cpr = sim.rig.encoder_cpr or cpr
         supply = sim.rig.supply_voltage or supply
         pwm_max = sim.rig.pwm_max or pwm_max
@@ -120,7 +122,7 @@ def device_from_args(args: argparse.Namespace) -> EmulatedDevice:
     return EmulatedDevice(motor, encoder_cpr=cpr, pwm_max=pwm_max,
                           supply_mv=round(supply * 1000), min_period_us=args.min_period_us,
                           max_period_us=args.max_period_us, faults=faults,
-                          time_scale=args.time_scale)
+                          time_scale=args.time_scale, rig=rig, seed=seed)
 
 
 def _serve_serial(args: argparse.Namespace, device: EmulatedDevice) -> int:

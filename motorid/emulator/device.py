@@ -1,9 +1,10 @@
 """The device side of the motorid protocol as a pure state machine, independent of the link.
 
 :class:`EmulatedDevice` behaves as ``docs/protocol.md`` says a device does, driven by the
-same motor physics as the sim transport (:mod:`motorid.motor`, exact zero-order hold with
-the shaft angle as a state). A link layer (a pseudo-terminal with COBS frames, a CAN node)
-feeds it host messages and device time, and sends what it returns:
+same plant as the sim transport (:class:`motorid.rig.MotorRig`: exact zero-order hold with
+the shaft angle as a state, and the rig's friction, load and noise). A link layer (a
+pseudo-terminal with COBS frames, a CAN node) feeds it host messages and device time, and
+sends what it returns:
 
 - :meth:`EmulatedDevice.receive` — a host message arrived at device time ``now``; returns
   the replies, preceded by any sample blocks that fell due before it;
@@ -12,9 +13,9 @@ feeds it host messages and device time, and sends what it returns:
 
 Measurement model: the encoder count is ``floor(θ · encoder_cpr / 2π)``; at each sample
 instant the device reads the count, applies the new duty (clamped to ``±limit_duty``) and
-records ``(duty, count[k] − count[k−1])``. The motor voltage is
-``duty · supply / pwm_max`` and is held until the next instant; the last duty is held for
-one period, then the output goes to zero and DONE is sent (as the firmware does).
+records ``(duty, count[k] − count[k−1])`` (:meth:`MotorRig.measure_counts`). The motor
+voltage is ``duty · supply / pwm_max`` and is held until the next instant; the last duty is
+held for one period, then the output goes to zero and DONE is sent (as the firmware does).
 
 Faults for tests (:class:`DeviceFaults`): a lost block, a stall, a device that vanishes in
 the middle of an experiment, a wrong protocol version. Byte-level faults (corrupt bytes,
@@ -23,6 +24,7 @@ garbage between frames) belong to the link layer.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -52,6 +54,7 @@ from motorid.protocol.messages import (
     Stop,
     decode_host_message,
 )
+from motorid.rig import MotorRig, RigOptions
 
 __all__ = ["DeviceFaults", "EmulatedDevice", "run_duty", "DEFAULT_HOST_TIMEOUT_MS"]
 
@@ -111,37 +114,12 @@ def run_duty(run: Run) -> np.ndarray:
     return duty
 
 
-class _BlockPropagator:
-    """Exact ZOH propagation of the motor state over up to ``size`` samples at once."""
-
-    def __init__(self, motor: DCMotor, period: float, size: int) -> None:
-        d = motor.discretize(period)
-        ad, bu = d.Ad, d.Bd[:, 0]
-        self.apow = np.empty((size + 1, 3, 3))
-        self.apow[0] = np.eye(3)
-        for i in range(size):
-            self.apow[i + 1] = ad @ self.apow[i]
-        self.gain = np.einsum("mij,j->mi", self.apow[:size], bu)  # Ad^m · Bu
-        # angle at offset i from the inputs before it: sum_{j<i} gain[i-1-j][θ] u_j
-        self.theta_conv = np.zeros((size, size))
-        for i in range(1, size):
-            self.theta_conv[i, :i] = self.gain[i - 1::-1, 2][:i]
-
-    def advance(self, x0: np.ndarray, volts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Angles at the instants of ``volts`` (before each is applied) and the final state."""
-        n = len(volts)
-        theta = self.apow[:n, 2, :] @ x0 + self.theta_conv[:n, :n] @ volts
-        x_end = self.apow[n] @ x0 + self.gain[n - 1::-1].T @ volts
-        return theta, x_end
-
-
 @dataclass
 class _Experiment:
     run: Run
     duty: np.ndarray
     t_first_us: int
     host_timeout_us: int
-    propagator: _BlockPropagator
     next_k: int = 0
     seq: int = 0
     n_blocks: int = 0
@@ -184,6 +162,11 @@ class EmulatedDevice:
     time_scale : float
         Device seconds per host second when the link runs the device faster than real
         time; the host-silence watchdog is stretched by it so host heartbeats still count.
+    rig : RigOptions, optional
+        Friction, load torque and measurement noise of the emulated rig (as ``[sim]`` gives
+        them to ``motorid run --sim``); its encoder, supply and PWM are this device's.
+    seed : int
+        Seed of the rig's noise and random load.
 
     Notes
     -----
@@ -195,7 +178,8 @@ class EmulatedDevice:
                  pwm_max: int = 255, supply_mv: int = 12000, min_period_us: int = 100,
                  max_period_us: int = 1_000_000, max_block: int = 32,
                  clock_hz: int = 16_000_000, firmware_version: tuple[int, int, int] = (0, 1, 0),
-                 faults: DeviceFaults | None = None, time_scale: float = 1.0) -> None:
+                 faults: DeviceFaults | None = None, time_scale: float = 1.0,
+                 rig: RigOptions | None = None, seed: int = 0) -> None:
         if not 0 < encoder_cpr <= 0xFFFF:
             raise ValueError(f"encoder_cpr must be in 1..65535, got {encoder_cpr}")
         if not 0 < pwm_max <= 0x7FFF:
@@ -223,10 +207,12 @@ class EmulatedDevice:
         self.latched_fault = FaultCode.NONE
         self._exp: _Experiment | None = None
         self._last_host_us = 0
-        self._x = np.zeros(3)  # motor state [i, ω, θ] at time _x_us with zero output
+        options = dataclasses.replace(rig or RigOptions(), encoder_cpr=self.encoder_cpr,
+                                      supply_voltage=self.supply_mv / 1000.0,
+                                      pwm_max=self.pwm_max)
+        self.rig = MotorRig(motor, 1e-3, options, seed=seed)
+        """The plant; its state is the motor's at device time :attr:`_x_us`."""
         self._x_us = 0
-        self._count = 0
-        self._propagators: dict[tuple[int, int], _BlockPropagator] = {}
 
     # -- public ------------------------------------------------------------------------
     @property
@@ -237,7 +223,7 @@ class EmulatedDevice:
     @property
     def motor_state(self) -> np.ndarray:
         """Motor state ``[i, ω, θ]`` at the last sample instant or idle update."""
-        return self._x.copy()
+        return self.rig.state
 
     def info(self) -> Info:
         """The INFO this device answers HELLO with."""
@@ -352,30 +338,23 @@ class EmulatedDevice:
             return self._refuse(ErrorCode.BAD_PARAMETER)
         limit = min(run.limit_duty, self.pwm_max)
         duty = np.clip(run_duty(run), -limit, limit).astype(np.int16)
-        key = (run.sample_period_us, run.block_size)
-        if key not in self._propagators:
-            self._propagators[key] = _BlockPropagator(self.motor, run.sample_period_us * 1e-6,
-                                                      run.block_size)
         timeout_ms = run.host_timeout_ms or DEFAULT_HOST_TIMEOUT_MS
         t_first = now_us + run.sample_period_us
-        self._idle_until(now_us)
-        self._count = self._encoder_count(self._x[2])
+        # the motor coasts at zero output until sample 0, whose count difference covers the
+        # period before it
+        self.rig = self.rig.with_period(run.sample_period_us * 1e-6)
         self._idle_until(t_first)
+        peak = float(np.max(np.abs(duty))) * self.supply_mv / 1000.0 / self.pwm_max
+        self.rig.start_experiment(self.rig.noise_for_peak(peak))
         self._exp = _Experiment(run, duty, t_first,
-                                round(timeout_ms * 1000 * self.time_scale),
-                                self._propagators[key])
+                                round(timeout_ms * 1000 * self.time_scale))
         return Ack(MessageType.RUN)
-
-    def _encoder_count(self, theta: float) -> int:
-        return math.floor(theta * self.encoder_cpr / (2.0 * math.pi))
 
     def _idle_until(self, t_us: int) -> None:
         """Let the motor coast with zero output up to device time ``t_us``."""
-        dt = (t_us - self._x_us) * 1e-6
-        if dt > 0 and np.any(self._x[:2] != 0.0):
-            d = self.motor.discretize(dt)
-            self._x = d.Ad @ self._x
-        self._x_us = max(self._x_us, t_us)
+        if t_us > self._x_us:
+            self.rig.rest((t_us - self._x_us) * 1e-6)
+            self._x_us = t_us
 
     def _next_block(self, exp: _Experiment) -> Samples | None:
         run, faults = exp.run, self.faults
@@ -392,11 +371,8 @@ class EmulatedDevice:
             return None
         duty = exp.duty[k0:k0 + n]
         volts = duty * (self.supply_mv / 1000.0 / self.pwm_max)
-        theta, self._x = exp.propagator.advance(self._x, volts)
+        dcount = self.rig.measure_counts(volts)
         self._x_us = exp.due_us(k0 + n)
-        counts = np.floor(theta * (self.encoder_cpr / (2.0 * np.pi))).astype(np.int64)
-        dcount = np.diff(counts, prepend=self._count)
-        self._count = int(counts[-1])
         exp.next_k = k0 + n
         seq = exp.seq
         exp.seq += 1

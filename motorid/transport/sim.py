@@ -1,4 +1,4 @@
-"""The simulated transport: a :class:`~motorid.motor.MotorRig` behind the Transport interface.
+"""The simulated transport: a :class:`~motorid.rig.MotorRig` behind the Transport interface.
 
 It behaves like a device: it applies the excitation (clamped to the request's voltage limit,
 then saturated and quantised by the rig's supply and PWM), measures the speed the way the
@@ -19,13 +19,15 @@ from typing import Any
 
 import numpy as np
 
-from motorid.motor import PAPER_MOTOR, DCMotor, MotorRig, RigOptions
+from motorid.motor import PAPER_MOTOR, DCMotor
+from motorid.rig import MotorRig, RigOptions
 from motorid.transport.base import (
     DeviceInfo,
     ExperimentRequest,
     ExperimentStats,
     SampleBlock,
     Transport,
+    TrueModel,
 )
 
 __all__ = ["SimTransport"]
@@ -99,16 +101,15 @@ class SimTransport(Transport):
 
     def rig_for(self, sample_period: float) -> MotorRig:
         """The rig discretised at ``sample_period``; the motor's state is kept."""
-        if self.rig is None or abs(self.rig.dt - sample_period) > 1e-15:
-            rig = MotorRig(self.motor, sample_period, self.rig_options, seed=self.seed)
-            if self.rig is not None:
-                rig.x, rig.rng = self.rig.x, self.rig.rng
-            self.rig = rig
+        if self.rig is None:
+            self.rig = MotorRig(self.motor, sample_period, self.rig_options, seed=self.seed)
+        self.rig = self.rig.with_period(sample_period)
         return self.rig
 
-    def true_model(self, sample_period: float) -> tuple[np.ndarray, int, int, int]:
-        """``theta, na, nb, nk`` of the exact discrete model of what this rig measures."""
-        return self.rig_for(sample_period).true_theta()
+    def true_model(self, sample_period: float) -> TrueModel:
+        """The exact discrete model of what this rig measures, and its motor."""
+        theta, na, nb, nk = MotorRig(self.motor, sample_period, self.rig_options).true_theta()
+        return TrueModel(theta, na, nb, nk, self.motor)
 
     def _run(self, request: ExperimentRequest, stats: ExperimentStats) -> Iterator[SampleBlock]:
         dt, n = request.sample_period, request.n_samples

@@ -1,0 +1,401 @@
+"""The simulated rig: the one plant behind ``--sim``, the emulator and the tests.
+
+:class:`MotorRig` adds what a real rig has around the linear motor of :mod:`motorid.motor`:
+a supply that saturates, PWM that quantises the voltage, Coulomb friction, a load torque
+(constant, step or random), an incremental encoder that quantises the angle, and
+measurement noise; all seeded. The motor's state is carried from block to block and across
+rests, so a rig behaves like one physical motor over a whole session.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import expm
+
+from motorid.motor import DCMotor
+
+__all__ = ["LOAD_KINDS", "LoadTorque", "RigOptions", "MotorRig"]
+
+
+LOAD_KINDS = ("none", "constant", "step", "random")
+"""Load torque profiles a :class:`MotorRig` applies during an experiment."""
+
+
+@dataclass(frozen=True)
+class LoadTorque:
+    """Load torque on the shaft during an experiment (N·m, opposing positive speed).
+
+    Parameters
+    ----------
+    kind : {"none", "constant", "step", "random"}
+        ``"constant"``: ``torque`` all the time (also while resting); ``"step"``: ``torque``
+        from ``at`` seconds after the experiment's first sample on; ``"random"``: a
+        Gauss–Markov torque of standard deviation ``torque`` and correlation time
+        ``correlation_time`` (0: a new independent value every sample), held over each period.
+    torque : float
+        Level, step height or standard deviation, N·m.
+    at : float
+        Step time, s since the experiment's start.
+    correlation_time : float
+        Random load: time constant of its first-order correlation, s.
+    """
+
+    kind: str = "none"
+    torque: float = 0.0
+    at: float = 0.0
+    correlation_time: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in LOAD_KINDS:
+            raise ValueError(f"load kind {self.kind!r} is not one of {', '.join(LOAD_KINDS)}")
+        if not math.isfinite(self.torque):
+            raise ValueError(f"load torque must be finite, got {self.torque!r}")
+        if self.kind == "random" and self.torque < 0:
+            raise ValueError(f"random load torque (its σ) must be ≥ 0, got {self.torque!r}")
+        if not self.at >= 0:
+            raise ValueError(f"load step time 'at' must be ≥ 0 s, got {self.at!r}")
+        if not self.correlation_time >= 0:
+            raise ValueError(f"load correlation_time must be ≥ 0 s, got {self.correlation_time!r}")
+
+
+@dataclass(frozen=True)
+class RigOptions:
+    """What a real rig adds around the linear motor. Defaults are the ideal linear motor.
+
+    Parameters
+    ----------
+    noise_std : float
+        Standard deviation of white Gaussian noise added to the measured speed, rad/s.
+    noise_percent : float
+        The same as a percentage of the steady-state speed for the experiment's peak input
+        voltage (the paper's 3 %); used when ``noise_std`` is 0.
+    encoder_cpr : int
+        Encoder counts per revolution after ×4 decoding; 0 measures ω exactly at the sample
+        instant. With an encoder the measured speed is the mean over the period that ends at
+        the sample instant, ``(count[k] − count[k−1]) · 2π / (cpr · dt)``.
+    supply_voltage : float
+        H-bridge supply, V: the applied voltage saturates at ``±supply_voltage``; 0 means none.
+    pwm_max : int
+        Full-scale PWM duty (255 for 8-bit PWM): the applied voltage is rounded to
+        ``supply_voltage / pwm_max`` steps; 0 means a continuous voltage. Needs a supply.
+    friction : float
+        Coulomb friction torque, N·m (stiction equal to it: a stopped shaft stays stopped
+        while the motor torque is below it).
+    load : LoadTorque
+        Load torque profile.
+    substeps : int
+        Integration steps per sample period when friction is on (the linear motor is
+        integrated exactly, in one step per period).
+    """
+
+    noise_std: float = 0.0
+    noise_percent: float = 0.0
+    encoder_cpr: int = 0
+    supply_voltage: float = 0.0
+    pwm_max: int = 0
+    friction: float = 0.0
+    load: LoadTorque = field(default_factory=LoadTorque)
+    substeps: int = 20
+
+    def __post_init__(self) -> None:
+        for name in ("noise_std", "noise_percent", "supply_voltage", "friction"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
+        for name in ("encoder_cpr", "pwm_max"):
+            value = getattr(self, name)
+            if int(value) != value or value < 0:
+                raise ValueError(f"{name} must be an integer ≥ 0, got {value!r}")
+        if self.pwm_max and not self.supply_voltage:
+            raise ValueError("pwm_max needs supply_voltage (the volts of full-scale duty); "
+                             "set supply_voltage or pwm_max = 0")
+        if int(self.substeps) != self.substeps or self.substeps < 1:
+            raise ValueError(f"substeps must be an integer ≥ 1, got {self.substeps!r}")
+
+    @property
+    def measurement(self) -> str:
+        """``"mean_speed"`` with an encoder, ``"speed"`` without (see ``arx_theta``)."""
+        return "mean_speed" if self.encoder_cpr else "speed"
+
+    @property
+    def is_linear(self) -> bool:
+        """True when the rig is the linear motor of eq. (1) plus output noise only."""
+        return (not self.supply_voltage and not self.pwm_max and not self.friction
+                and not self.encoder_cpr and self.load.kind in ("none", "constant"))
+
+
+class MotorRig:
+    """A simulated rig: the motor's state carried from block to block and across rests.
+
+    Parameters
+    ----------
+    motor : DCMotor
+        Physical parameters.
+    dt : float
+        Sample period, s.
+    options : RigOptions
+        Saturation, PWM, friction, load, encoder and noise.
+    seed : int
+        Seed of the noise and random-load generator.
+
+    Notes
+    -----
+    Sample instant ``k`` of an experiment: the rig measures (``ω(t_k)``, or with an encoder
+    the count difference over the period that ends at ``t_k``), then applies ``u[k]`` until
+    ``t_{k+1}``. :meth:`measure` returns speeds in rad/s, :meth:`measure_counts` the integer
+    count differences a device reports; both advance the same state.
+
+    Examples
+    --------
+    >>> from motorid.motor import PAPER_MOTOR
+    >>> rig = MotorRig(PAPER_MOTOR, 0.1, RigOptions())
+    >>> rig.start_experiment()
+    >>> y = rig.measure(rig.applied_voltage(np.r_[0.0, np.ones(31)]))
+    >>> round(float(y[2]), 4)
+    0.0541
+    """
+
+    def __init__(self, motor: DCMotor, dt: float, options: RigOptions | None = None,
+                 seed: int = 0) -> None:
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0 s, got {dt!r}")
+        self.motor = motor
+        self.dt = float(dt)
+        self.options = options if options is not None else RigOptions()
+        self.discrete = motor.discretize(self.dt)
+        self.rng = np.random.default_rng(seed)
+        self.x = np.zeros(3)
+        self._t_exp = 0.0
+        self._tau_random = 0.0
+        self._count_prev = 0
+        self.noise_sigma = 0.0
+        self._rest_cache: dict[tuple[float, float], np.ndarray] = {}
+        sub = self.options.substeps
+        fine = motor.discretize(self.dt / sub)
+        self._fine = (fine.Ad, fine.Bd)
+        self._elec_decay = math.exp(-motor.R * self.dt / sub / motor.L)
+
+    def with_period(self, dt: float) -> MotorRig:
+        """This rig discretised at another sample period, carrying its state and generator.
+
+        Returns ``self`` when the period is the same.
+        """
+        if abs(dt - self.dt) <= 1e-15:
+            return self
+        rig = MotorRig(self.motor, dt, self.options)
+        rig.x, rig.rng, rig._tau_random = self.x.copy(), self.rng, self._tau_random
+        rig._count_prev, rig.noise_sigma = self._count_prev, self.noise_sigma
+        return rig
+
+    @property
+    def state(self) -> np.ndarray:
+        """Motor state ``[i, ω, θ]`` (A, rad/s, rad) now."""
+        return self.x.copy()
+
+    # -- input side ------------------------------------------------------------------------
+    def applied_voltage(self, u: np.ndarray) -> np.ndarray:
+        """The voltage the rig applies for the requested ``u``: supply saturation, PWM steps."""
+        u = np.asarray(u, dtype=float)
+        o = self.options
+        if o.supply_voltage:
+            u = np.clip(u, -o.supply_voltage, o.supply_voltage)
+        if o.pwm_max:
+            u = np.rint(u / o.supply_voltage * o.pwm_max) * (o.supply_voltage / o.pwm_max)
+        return u
+
+    def true_theta(self) -> tuple[np.ndarray, int, int, int]:
+        """The true ARX model of what this rig measures (``speed`` or ``mean_speed``)."""
+        return self.discrete.arx_theta(self.options.measurement)
+
+    def noise_for_peak(self, peak_voltage: float) -> float:
+        """The noise σ (rad/s) for an experiment whose largest input is ``peak_voltage``."""
+        o = self.options
+        if o.noise_std:
+            return o.noise_std
+        return o.noise_percent / 100.0 * abs(self.motor.static_gain * peak_voltage)
+
+    # -- experiment ------------------------------------------------------------------------
+    def start_experiment(self, noise_sigma: float = 0.0) -> None:
+        """Mark the next sample as sample 0 of an experiment with measurement noise σ."""
+        self._t_exp = 0.0
+        self.noise_sigma = float(noise_sigma)
+
+    def _load(self, n: int) -> np.ndarray:
+        load = self.options.load
+        if load.kind == "none":
+            return np.zeros(n)
+        if load.kind == "constant":
+            return np.full(n, load.torque)
+        t = self._t_exp + np.arange(n) * self.dt
+        if load.kind == "step":
+            return np.where(t >= load.at - 1e-12, load.torque, 0.0)
+        # random: Gauss–Markov, held over each sample period
+        phi = math.exp(-self.dt / load.correlation_time) if load.correlation_time else 0.0
+        e = self.rng.standard_normal(n) * load.torque * math.sqrt(1.0 - phi * phi)
+        out = np.empty(n)
+        tau = self._tau_random
+        for k in range(n):
+            tau = phi * tau + e[k]
+            out[k] = tau
+        self._tau_random = tau
+        return out
+
+    def _count(self, theta: float) -> int:
+        return math.floor(theta * self.options.encoder_cpr / (2 * math.pi))
+
+    def _step(self, u_applied: np.ndarray) -> np.ndarray:
+        """Advance over ``len(u)`` periods; the states at the instants before each input."""
+        u = np.asarray(u_applied, dtype=float)
+        n = len(u)
+        states = self._advance(u, self._load(n))
+        self._t_exp += n * self.dt
+        return states[:n]
+
+    def _counts(self, states: np.ndarray) -> np.ndarray:
+        counts = np.floor(states[:, 2] * (self.options.encoder_cpr / (2 * math.pi)))
+        counts = counts.astype(np.int64)
+        dcount = np.diff(counts, prepend=self._count_prev)
+        if len(counts):
+            self._count_prev = int(counts[-1])
+        return dcount
+
+    def measure(self, u_applied: np.ndarray) -> np.ndarray:
+        """Apply ``u_applied[k]`` over period k and return the measured speed ``y[k]``.
+
+        ``y[k]`` is taken at sample instant k, before ``u[k]`` acts: ω(t_k) without an
+        encoder, the mean speed over the period ending at t_k with one. Noise is added last.
+        """
+        states = self._step(u_applied)
+        n = len(states)
+        if self.options.encoder_cpr:
+            y = self._counts(states) * (2 * math.pi / (self.options.encoder_cpr * self.dt))
+        else:
+            y = states[:, 1].copy()
+        if self.noise_sigma:
+            y = y + self.rng.normal(0.0, self.noise_sigma, n)
+        return y
+
+    def measure_counts(self, u_applied: np.ndarray) -> np.ndarray:
+        """Like :meth:`measure`, as the encoder count differences a device reports (int64).
+
+        Measurement noise, when set, is rounded to whole counts (a device can only report
+        counts). Needs an encoder (``encoder_cpr > 0``).
+        """
+        if not self.options.encoder_cpr:
+            raise ValueError("measure_counts needs an encoder: set encoder_cpr > 0")
+        dcount = self._counts(self._step(u_applied))
+        if self.noise_sigma:
+            per_count = 2 * math.pi / (self.options.encoder_cpr * self.dt)
+            noise = self.rng.normal(0.0, self.noise_sigma / per_count, len(dcount))
+            dcount = dcount + np.rint(noise).astype(np.int64)
+        return dcount
+
+    def rest(self, duration: float) -> None:
+        """Let the motor run down with zero input for ``duration`` seconds.
+
+        With an encoder, the count one period before the end becomes the reference of the
+        next sample (so its count difference covers exactly the period before it).
+        """
+        if duration <= 0:
+            return
+        if self.options.encoder_cpr and duration > self.dt:
+            self._coast(duration - self.dt)
+            reference = self._count(self.x[2])
+            self._coast(self.dt)
+            self._count_prev = reference
+            return
+        self._coast(duration)
+        if self.options.encoder_cpr:
+            # shorter than a period: extrapolate the count one period back
+            self._count_prev = self._count(self.x[2] - self.x[1] * self.dt)
+
+    def _coast(self, duration: float) -> None:
+        load = self.options.load
+        tau = load.torque if load.kind == "constant" else 0.0
+        if self.options.friction == 0.0:
+            # exact: x(t + T) = e^{AT} x + ∫ e^{As} ds B τ, in one matrix exponential
+            key = (float(duration), float(tau))
+            E = self._rest_cache.get(key)
+            if E is None:
+                if len(self._rest_cache) > 64:
+                    self._rest_cache.clear()
+                A, B = self.motor.state_space()
+                M = np.zeros((4, 4))
+                M[:3, :3] = A
+                M[:3, 3] = B[:, 1] * tau
+                E = self._rest_cache[key] = expm(M * duration)
+            self.x = E[:3, :3] @ self.x + E[:3, 3]
+        else:
+            steps = max(1, min(int(round(duration / self.dt)), 400))
+            h = duration / steps
+            sub = MotorRig(self.motor, h, RigOptions(friction=self.options.friction,
+                                                     substeps=self.options.substeps))
+            sub.x = self.x
+            sub._advance(np.zeros(steps), np.full(steps, tau))
+            self.x = sub.x
+
+    # -- integration -----------------------------------------------------------------------
+    def _advance(self, u: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        n = len(u)
+        out = np.empty((n + 1, 3))
+        out[0] = self.x
+        if self.options.friction == 0.0:
+            rows = self._linear_rows(self.discrete.Ad, self.discrete.Bd, u, tau)
+        else:
+            rows = self._friction_rows(u, tau)
+        if n:
+            out[1:] = rows
+        self.x = out[n].copy()
+        return out
+
+    def _linear_rows(self, Ad: np.ndarray, Bd: np.ndarray, u: np.ndarray,
+                     tau: np.ndarray) -> list[tuple[float, float, float]]:
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = Ad.tolist()
+        (bu0, bt0), (bu1, bt1), (bu2, bt2) = Bd.tolist()
+        x0, x1, x2 = self.x.tolist()
+        rows = []
+        for uk, tk in zip(u.tolist(), tau.tolist(), strict=True):
+            x0, x1, x2 = (a00 * x0 + a01 * x1 + a02 * x2 + bu0 * uk + bt0 * tk,
+                          a10 * x0 + a11 * x1 + a12 * x2 + bu1 * uk + bt1 * tk,
+                          a20 * x0 + a21 * x1 + a22 * x2 + bu2 * uk + bt2 * tk)
+            rows.append((x0, x1, x2))
+        return rows
+
+    def _friction_rows(self, u: np.ndarray, tau: np.ndarray) -> list[tuple[float, float, float]]:
+        """Coulomb friction with stiction, integrated in ``substeps`` exact ZOH steps a period.
+
+        In each substep the friction torque is held at ``friction · sgn(ω)`` (or, at rest,
+        the shaft stays stuck while the motor torque is below it); a substep that would
+        reverse the shaft stops it instead.
+        """
+        m, tc, sub = self.motor, self.options.friction, self.options.substeps
+        Ad, Bd = self._fine
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = Ad.tolist()
+        (bu0, bt0), (bu1, bt1), (bu2, bt2) = Bd.tolist()
+        decay, k2, r = self._elec_decay, m.K2, m.R
+        x0, x1, x2 = self.x.tolist()
+        rows = []
+        for uk, tk in zip(u.tolist(), tau.tolist(), strict=True):
+            for _ in range(sub):
+                if x1 == 0.0:
+                    drive = k2 * x0 - tk
+                    if abs(drive) <= tc:
+                        # stuck: only the current moves (ω = 0, no back-EMF)
+                        i_ss = uk / r
+                        x0 = i_ss + (x0 - i_ss) * decay
+                        continue
+                    direction = 1.0 if drive > 0 else -1.0
+                else:
+                    direction = 1.0 if x1 > 0 else -1.0
+                te = tk + tc * direction
+                n0 = a00 * x0 + a01 * x1 + a02 * x2 + bu0 * uk + bt0 * te
+                n1 = a10 * x0 + a11 * x1 + a12 * x2 + bu1 * uk + bt1 * te
+                n2 = a20 * x0 + a21 * x1 + a22 * x2 + bu2 * uk + bt2 * te
+                if n1 * direction < 0.0:  # friction would reverse the shaft: it stops instead
+                    n1 = 0.0
+                x0, x1, x2 = n0, n1, n2
+            rows.append((x0, x1, x2))
+        return rows
