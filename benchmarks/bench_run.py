@@ -54,7 +54,7 @@ class Timed:
 def study(experiments: int, out: Path, sinks: bool) -> dict[str, float]:
     """Run the paper's study in-process; time the sinks when they are on."""
     from motorid.config import load_config
-    from motorid.experiment import Runner
+    from motorid.runner import Runner
     from motorid.session import SessionWriter, write_models
     from motorid.transport import create_transport
     from motorid.viz import RerunSink
@@ -68,13 +68,11 @@ def study(experiments: int, out: Path, sinks: bool) -> dict[str, float]:
         session = Timed(writer)
         rerun = Timed(RerunSink(writer.path / "recording.rrd"))
     with transport:
-        runner = Runner(transport, cfg, session=session, sinks=[rerun] if rerun else [],
-                        true_model=transport.true_model(cfg.experiment.sample_period))
+        runner = Runner(transport, cfg, sinks=[session, rerun] if sinks else [])
         result = runner.run()
     t_models = time.perf_counter()
     if sinks:
         write_models(writer.path, result.to_dict())
-        writer.finish("complete", summary=result.summary())
     t_end = time.perf_counter()
     return {"total": t_end - t0, "fit": runner.fit_seconds,
             "session": (session.seconds if session else 0.0) + (t_end - t_models),

@@ -13,10 +13,11 @@ from typing import Any
 
 import numpy as np
 
-from motorid.experiment import LABELS, PAPER_RESULTS, StudyResult
+from motorid.analysis import LABELS, PAPER_RESULTS, StudyResult
 
 __all__ = ["results_rows", "print_results", "not_at_rest_line", "markdown_table",
-           "write_report", "plot_step", "plot_estimates", "plot_experiment", "BIAS_NOTE"]
+           "write_report", "write_results", "plot_step", "plot_estimates", "plot_experiment",
+           "BIAS_NOTE"]
 
 BIAS_NOTE = (
     "Averaging per-experiment least-squares estimates (the paper's method) reduces their "
@@ -264,11 +265,26 @@ def plot_experiment(result: StudyResult, t: np.ndarray, u: np.ndarray, y: np.nda
     return path
 
 
+def write_results(folder: Path, result: StudyResult, meta: dict[str, Any],
+                  plots: bool = True) -> None:
+    """Write a study's results into its session folder: ``models.json``, ``models.mat``
+    and ``report.md`` with its plots."""
+    from motorid.export import export_mat
+    from motorid.session import write_models
+
+    write_models(folder, result.to_dict())
+    models = dict(result.models)
+    if result.true is not None:
+        models["true"] = result.true["model"]
+    export_mat(models, Path(folder) / "models.mat")
+    write_report(folder, result, meta, plots=plots)
+
+
 def write_report(folder: Path, result: StudyResult, meta: dict[str, Any],
-                 first: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                  plots: bool = True) -> Path:
     """Write ``report.md`` (and its PNGs) into a session folder."""
     folder = Path(folder)
+    first = result.example
     images = []
     if plots:
         images.append(("Unit-step response of the true and estimated models",

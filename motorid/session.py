@@ -1,9 +1,12 @@
 """Session folders: create, append samples crash-safely, finalise, load (never executes code).
 
+:class:`SessionWriter` is the runner's sink that keeps the record of a run on disk.
+
 Layout (one folder per run, ``<out>/<YYYYmmdd-HHMMSS>-<transport>/``)::
 
     session.json    status (running | complete | aborted), config snapshot, transport and
-                    device info, calibration, versions, start/end, sample and gap counts
+                    device info, calibration, versions, start/end, sample and gap counts,
+                    the true model of a simulated device (null for hardware)
     samples.csv     experiment,k,t,u,y — appended and flushed after every block
     models.json     fitted models (written by :func:`write_models`)
     recording.rrd   the Rerun recording (motorid.viz)
@@ -29,18 +32,19 @@ from typing import Any
 
 import numpy as np
 
-from motorid.transport.base import DeviceInfo, ExperimentStats, SampleBlock
+from motorid.sink import ExperimentRecord, LiveEstimate, RunContext, SinkBase, contiguous_pieces
+from motorid.transport.base import ExperimentStats, SampleBlock
 
 __all__ = [
     "SessionError",
     "SessionWriter",
     "SessionData",
     "ExperimentData",
-    "contiguous_pieces",
     "load_session",
     "list_sessions",
     "write_json_atomic",
     "write_models",
+    "update_summary",
     "versions",
     "SAMPLES_HEADER",
 ]
@@ -103,8 +107,8 @@ def write_models(folder: Path, models: dict[str, Any]) -> Path:
     return path
 
 
-class SessionWriter:
-    """Writes one session folder while a study runs (a runner sink).
+class SessionWriter(SinkBase):
+    """Writes one session folder while a study runs (a runner :class:`~motorid.sink.Sink`).
 
     Parameters
     ----------
@@ -168,6 +172,7 @@ class SessionWriter:
             "link": {},
             "error": None,
             "summary": None,
+            "true_model": None,
         }
         self._csv = open(self.path / "samples.csv", "w", encoding="utf-8", newline="\n")
         self._csv.write(SAMPLES_HEADER + "\n")
@@ -183,25 +188,28 @@ class SessionWriter:
             raise SessionError(f"cannot write {self.path / 'session.json'}: {e}") from None
         self._last_update = time.monotonic()
 
-    def start(self, info: DeviceInfo, sample_period: float, experiments: int,
-              samples: int) -> None:
-        """Record the device, its calibration and the plan; the study is starting."""
+    # -- the Sink interface ----------------------------------------------------------------
+    def start(self, ctx: RunContext) -> None:
+        """Record the device, its calibration, the plan and the true model; the run starts."""
+        info, ex = ctx.info, ctx.config.experiment
         self.meta["start"] = _now()
         self.meta["transport"]["device"] = info.to_dict()
-        cal: dict[str, Any] = {"sample_period": sample_period,
+        cal: dict[str, Any] = {"sample_period": ctx.sample_period,
                                "supply_voltage": info.supply_voltage,
                                "pwm_max": info.pwm_max, "encoder_cpr": info.encoder_cpr,
                                "u_unit": "V", "y_unit": "rad/s", "t_unit": "s"}
         if info.supply_voltage and info.pwm_max:
             cal["volts_per_duty"] = info.supply_voltage / info.pwm_max
         if info.encoder_cpr:
-            cal["rad_s_per_count"] = 2 * np.pi / (info.encoder_cpr * sample_period)
+            cal["rad_s_per_count"] = 2 * np.pi / (info.encoder_cpr * ctx.sample_period)
         self.meta["calibration"] = cal
-        self.meta["samples"]["planned"] = experiments * samples
-        self.meta["samples"]["experiments_planned"] = experiments
+        self.meta["samples"]["planned"] = ex.experiments * ex.samples
+        self.meta["samples"]["experiments_planned"] = ex.experiments
+        if ctx.true_model is not None:
+            self.meta["true_model"] = ctx.true_model.to_dict()
         self._write_meta()
 
-    def append(self, block: SampleBlock) -> None:
+    def block(self, block: SampleBlock) -> None:
         """Append one block to ``samples.csv`` and flush it to the operating system."""
         e = block.experiment_id
         ks = range(block.k0, block.k0 + len(block))
@@ -215,8 +223,25 @@ class SessionWriter:
             raise SessionError(f"cannot append to {self.path / 'samples.csv'}: {e_}") from None
         self.meta["samples"]["received"] += len(block)
 
-    def experiment_end(self, stats: ExperimentStats) -> None:
-        """Count one finished (or stopped) experiment's samples and gaps."""
+    def experiment_end(self, record: ExperimentRecord, live: LiveEstimate) -> None:
+        """Count one finished experiment's samples and gaps."""
+        if record.stats is not None:
+            self._count(record.stats)
+        if time.monotonic() - self._last_update >= _UPDATE_SECONDS:
+            self._write_meta()
+
+    def abort(self, reason: str, partial: ExperimentStats | None) -> None:
+        """Count the experiment in progress and mark the session ``aborted`` with ``reason``."""
+        if partial is not None and self.meta["status"] == "running":
+            self._count(partial)
+        self.end("aborted", reason)
+
+    def finish(self, result: Any) -> None:
+        """Mark the session ``complete`` with the headline results of ``result``."""
+        self.end("complete", summary=result.summary())
+
+    # -- the rest ---------------------------------------------------------------------------
+    def _count(self, stats: ExperimentStats) -> None:
         g = self.meta["gaps"]
         g["total"] += stats.gaps
         g["missing_samples"] += stats.missing_samples
@@ -231,12 +256,11 @@ class SessionWriter:
                 link[key] = link.get(key, 0) + value
         for key, value in stats.link.items():
             link[key] = link.get(key, 0) + int(value)
-        if time.monotonic() - self._last_update >= _UPDATE_SECONDS:
-            self._write_meta()
 
-    def finish(self, status: str, error: str | None = None,
-               summary: dict[str, Any] | None = None) -> None:
-        """Close ``samples.csv`` and write the final ``session.json``.
+    def end(self, status: str, error: str | None = None,
+            summary: dict[str, Any] | None = None) -> None:
+        """Close ``samples.csv`` and write the final ``session.json`` (once; later calls
+        do nothing).
 
         Parameters
         ----------
@@ -246,6 +270,8 @@ class SessionWriter:
         summary : dict, optional
             Headline results for ``motorid sessions`` (gain, time constants, method).
         """
+        if self.meta["status"] != "running":
+            return
         if not self._csv.closed:
             try:
                 self._csv.flush()
@@ -260,27 +286,18 @@ class SessionWriter:
             self.meta["summary"] = summary
         self._write_meta()
 
-    def set_summary(self, summary: dict[str, Any]) -> None:
-        """Replace the headline results and rewrite ``session.json``."""
-        self.meta["summary"] = summary
-        self._write_meta()
+
+
+def update_summary(folder: str | Path, meta: dict[str, Any], summary: dict[str, Any]) -> None:
+    """Replace a saved session's headline results (after a re-fit) in its ``session.json``."""
+    meta = dict(meta)
+    meta["summary"] = summary
+    write_json_atomic(Path(folder) / "session.json", meta)
 
 
 # -- reading -----------------------------------------------------------------------------
 
 
-def contiguous_pieces(k: np.ndarray, t: np.ndarray, u: np.ndarray,
-                      y: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-    """Split one experiment's samples into runs of consecutive sample indices ``k``.
-
-    Returns ``(k, t, u, y)`` per run: what is fitted when a gap lost samples, so that no
-    regressor ever spans the gap.
-    """
-    if len(k) == 0:
-        return []
-    cuts = np.flatnonzero(np.diff(k) != 1) + 1
-    bounds = [0, *cuts.tolist(), len(k)]
-    return [(k[a:b], t[a:b], u[a:b], y[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
 @dataclass
 class ExperimentData:

@@ -33,6 +33,8 @@ from urllib.parse import urlparse
 
 import numpy as np
 
+from motorid.sink import SinkBase
+
 __all__ = ["RerunSink", "default_blueprint", "OVERLAY_LIMIT", "ViewerUnreachable",
            "has_display", "probe_viewer", "rerun_executable"]
 
@@ -141,8 +143,8 @@ def default_blueprint(param_names: list[str], methods: list[str]) -> Any:
     )
 
 
-class RerunSink:
-    """Runner sink writing the session's Rerun recording.
+class RerunSink(SinkBase):
+    """Runner :class:`~motorid.sink.Sink` writing the session's Rerun recording.
 
     Parameters
     ----------

@@ -19,6 +19,7 @@ from motorid.protocol.can import CanCommand, unpack_frame
 from motorid.protocol.can import CanFrame as Frame
 from motorid.session import SessionWriter, load_session
 from motorid.signals import PRBS, Step
+from motorid.sink import SinkBase
 from motorid.transport import (
     DeviceNotFound,
     ExperimentRequest,
@@ -68,14 +69,13 @@ def _config(experiments: int, samples: int) -> object:
 
 
 def test_study_on_the_virtual_bus_records_a_session_and_recovers_the_motor(channel, tmp_path):
-    from motorid.experiment import Runner
+    from motorid.runner import Runner
 
     cfg = _config(experiments=2, samples=500)
     with _node(channel, 3), CanTransport(f"virtual:{channel}", node=3) as transport:
         session = SessionWriter(tmp_path, "can", cfg.to_dict())
-        runner = Runner(transport, cfg, session=session)
+        runner = Runner(transport, cfg, sinks=[session])
         runner.run()
-        session.finish("complete")
     data = load_session(session.path)
     assert data.status == "complete"
     assert data.meta["samples"]["received"] == 1000
@@ -163,22 +163,22 @@ def test_a_lost_sample_frame_is_a_counted_gap(channel):
 
 
 def test_a_silent_node_aborts_the_session_within_a_second_with_its_samples(channel, tmp_path):
-    from motorid.experiment import Runner
+    from motorid.runner import Runner
 
     cfg = _config(experiments=1, samples=400)
     faults = DeviceFaults(disconnect_after=0)  # vanishes halfway through the experiment
     seen: list[float] = []
 
-    class Clock:
+    class Clock(SinkBase):
         def block(self, block) -> None:
             seen.append(time.monotonic())
 
     with _node(channel, 6, faults=faults), CanTransport(f"virtual:{channel}", node=6) as tr:
         session = SessionWriter(tmp_path, "can", cfg.to_dict())
         with pytest.raises(LinkLost, match="CAN node 6 .* went silent") as err:
-            Runner(tr, cfg, session=session, sinks=[Clock()]).run()
+            Runner(tr, cfg, sinks=[session, Clock()]).run()
         reported = time.monotonic()
-        session.finish("aborted", str(err.value))
+    assert session.meta["error"] == str(err.value)  # the session sink marked it aborted
     assert reported - seen[-1] < 1.0
     data = load_session(session.path)
     assert data.status == "aborted" and "went silent" in data.meta["error"]

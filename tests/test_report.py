@@ -7,9 +7,9 @@ import pytest
 from scipy.io import loadmat
 
 from motorid.config import load_config
-from motorid.experiment import Runner
 from motorid.export import export_mat
 from motorid.report import markdown_table, print_results, results_rows, write_report
+from motorid.runner import Runner
 from motorid.transport.sim import SimTransport
 
 
@@ -18,7 +18,7 @@ def paper_result():
     cfg = load_config("paper").with_overrides(experiments=5)
     transport = SimTransport(config=cfg)
     with transport:
-        runner = Runner(transport, cfg, true_model=transport.true_model(0.1))
+        runner = Runner(transport, cfg)
         result = runner.run()
     return result, runner.records[0]
 
@@ -53,7 +53,9 @@ def test_report_md_with_plots(paper_result, tmp_path):
     meta = {"id": "x", "status": "complete", "transport": {"name": "sim", "device": {}},
             "samples": {"received": 160, "planned": 160, "experiments_planned": 5},
             "gaps": {"total": 0}}
-    path = write_report(tmp_path, result, meta, first=(first.t, first.u, first.y))
+    assert result.example is not None  # the analysis keeps the first recorded experiment
+    np.testing.assert_array_equal(result.example[1], first.u)
+    path = write_report(tmp_path, result, meta)
     text = path.read_text()
     assert "status: **complete**" in text and "| output error (OE) |" in text
     for png in ("step_response.png", "estimates.png", "experiment.png"):

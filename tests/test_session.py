@@ -7,11 +7,24 @@ import json
 import numpy as np
 import pytest
 
+from motorid.config import load_config
 from motorid.session import SessionError, SessionWriter, list_sessions, load_session
+from motorid.sink import ExperimentRecord, LiveEstimate, RunContext
 from motorid.transport.base import DeviceInfo, ExperimentStats, SampleBlock
 
 INFO = DeviceInfo("sim", "test rig", 1e-5, 10.0, encoder_cpr=4000, pwm_max=255,
                   supply_voltage=12.0)
+
+
+def _ctx(experiments: int, samples: int, dt: float = 1e-3) -> RunContext:
+    cfg = load_config("uno").with_overrides(experiments=experiments, samples=samples)
+    return RunContext(INFO, cfg, dt, ["a1", "b1"], ["arx"], 1)
+
+
+def _ended(stats: ExperimentStats) -> tuple[ExperimentRecord, LiveEstimate]:
+    empty = np.zeros(0)
+    return (ExperimentRecord(stats.experiment_id, stats, empty, empty, empty, empty),
+            LiveEstimate(0, np.zeros(2), np.zeros(2)))
 
 
 def _block(e, k0, n, rng):
@@ -22,14 +35,15 @@ def _block(e, k0, n, rng):
 def test_samples_round_trip_bit_for_bit(tmp_path):
     rng = np.random.default_rng(1)
     w = SessionWriter(tmp_path, "sim", {"name": "x"})
-    w.start(INFO, 1e-3, experiments=2, samples=64)
+    w.start(_ctx(experiments=2, samples=64))
     blocks = [_block(e, k0, 32, rng) for e in range(2) for k0 in (0, 32)]
     for b in blocks:
-        w.append(b)
+        w.block(b)
     for e in range(2):
-        w.experiment_end(ExperimentStats(e, 64, n_received=64, n_blocks=2,
-                                         done_reason="complete"))
-    w.finish("complete", summary={"static_gain": 1.5})
+        w.experiment_end(*_ended(ExperimentStats(e, 64, n_received=64, n_blocks=2,
+                                                 done_reason="complete")))
+    w.end("complete", summary={"static_gain": 1.5})
+    w.abort("too late", None)  # the record is final: a later abort changes nothing
     data = load_session(w.path)
     assert data.status == "complete"
     assert data.sample_period == 1e-3
@@ -54,8 +68,8 @@ def test_samples_round_trip_bit_for_bit(tmp_path):
 def test_running_session_is_readable_and_a_torn_line_is_ignored(tmp_path):
     rng = np.random.default_rng(2)
     w = SessionWriter(tmp_path, "serial", {})
-    w.start(INFO, 1e-3, experiments=1, samples=100)
-    w.append(_block(0, 0, 10, rng))
+    w.start(_ctx(experiments=1, samples=100))
+    w.block(_block(0, 0, 10, rng))
     # samples are on disk before the session ends; a crash can tear the last line
     with open(w.path / "samples.csv", "a") as f:
         f.write("0,10,100.01,0.5")
@@ -81,8 +95,8 @@ def test_list_sessions_and_unique_names(tmp_path):
     a = SessionWriter(tmp_path, "sim", {})
     b = SessionWriter(tmp_path, "sim", {})
     assert a.path != b.path and a.path.name.endswith("-sim")
-    a.finish("complete")
-    b.finish("aborted", "interrupted")
+    a.end("complete")
+    b.abort("interrupted", None)
     rows = list_sessions(tmp_path)
     assert sorted(r["status"] for r in rows) == ["aborted", "complete"]
     assert list_sessions(tmp_path / "missing") == []

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from motorid.config import load_config
-from motorid.experiment import Runner
+from motorid.runner import Runner
 from motorid.transport.sim import SimTransport
 from motorid.viz import RerunSink, ViewerUnreachable, default_blueprint, probe_viewer
 
@@ -30,7 +30,7 @@ def test_sink_overlays_the_first_experiments_and_keeps_every_sample(tmp_path, mo
     sink = RerunSink(tmp_path / "r.rrd", viewer=True, overlay_limit=2)
     transport = SimTransport(config=cfg)
     with transport:
-        Runner(transport, cfg, sinks=[sink], true_model=transport.true_model(0.1)).run()
+        Runner(transport, cfg, sinks=[sink]).run()
     assert any("no display" in n for n in sink.notes)
     reader = rr.chunk.RrdReader(tmp_path / "r.rrd")
     paths = set(reader.store().schema().entity_paths())

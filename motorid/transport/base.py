@@ -29,10 +29,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from motorid.motor import DCMotor
 from motorid.signals import Excitation
 
 __all__ = [
     "DeviceInfo",
+    "TrueModel",
     "ExperimentRequest",
     "SampleBlock",
     "ExperimentStats",
@@ -103,6 +105,49 @@ class DeviceInfo:
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict."""
         return asdict(self)
+
+
+@dataclass(frozen=True)
+class TrueModel:
+    """What a simulated device knows of itself: the exact model of what it measures.
+
+    ``theta, na, nb, nk`` in motorid's ARX convention at one sample period; ``motor`` the
+    continuous physics behind it (its step response joins the comparison), when known.
+    A real device has none (:meth:`Transport.true_model` returns ``None``).
+    """
+
+    theta: np.ndarray
+    na: int
+    nb: int
+    nk: int
+    motor: DCMotor | None = None
+
+    @property
+    def orders(self) -> tuple[int, int, int]:
+        """``(na, nb, nk)``."""
+        return (self.na, self.nb, self.nk)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict (written into ``session.json``)."""
+        return {"theta": np.asarray(self.theta, dtype=float).tolist(), "na": self.na,
+                "nb": self.nb, "nk": self.nk,
+                "motor": None if self.motor is None else self.motor.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrueModel:
+        """Inverse of :meth:`to_dict`.
+
+        Raises
+        ------
+        ValueError
+            A field is missing or not of the right kind.
+        """
+        try:
+            motor = DCMotor(**d["motor"]) if d.get("motor") else None
+            return cls(np.asarray(d["theta"], dtype=float), int(d["na"]), int(d["nb"]),
+                       int(d["nk"]), motor)
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise ValueError(f"not a true model record: {e}") from None
 
 
 @dataclass(frozen=True)
@@ -269,6 +314,13 @@ class Transport(ABC):
         if expected_k < request.n_samples and stats.done_reason in (None, "complete"):
             stats.gaps += 1
             stats.missing_samples += request.n_samples - expected_k
+
+    def true_model(self, sample_period: float) -> TrueModel | None:
+        """The exact model of what the device measures at ``sample_period``, if it knows it.
+
+        Only a simulated device does; the default is ``None``.
+        """
+        return None
 
     def zero_output(self) -> None:
         """Set the motor voltage to zero (safe to call at any time)."""

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
 from motorid import ident
+from motorid.analysis import analyse
 from motorid.config import load_config
-from motorid.experiment import Runner, analyse
+from motorid.runner import Runner, VoltageLimitExceeded
 from motorid.session import SessionWriter, load_session
+from motorid.sink import SinkBase
 from motorid.transport.base import LinkLost
 from motorid.transport.sim import SimTransport
 
@@ -35,7 +38,7 @@ class LossySim(SimTransport):
             yield block
 
 
-class Recorder:
+class Recorder(SinkBase):
     def __init__(self, interrupt_after: int | None = None):
         self.events: list[str] = []
         self.blocks = 0
@@ -70,8 +73,7 @@ def test_runner_fits_each_experiment_and_keeps_the_running_mean(tmp_path):
     rec = Recorder()
     session = SessionWriter(tmp_path, "sim", cfg.to_dict())
     with transport:
-        runner = Runner(transport, cfg, session=session, sinks=[rec],
-                        true_model=transport.true_model(0.1))
+        runner = Runner(transport, cfg, sinks=[session, rec])
         result = runner.run()
     assert rec.events == ["start", *[f"end{i}" for i in range(6)], "finish"]
     assert [len(r.k) for r in runner.records] == [32] * 6
@@ -91,15 +93,12 @@ def test_runner_fits_each_experiment_and_keeps_the_running_mean(tmp_path):
 def test_a_lost_block_is_counted_and_never_spliced(tmp_path):
     cfg = load_config("paper")
     cfg = cfg.with_overrides(experiments=3)
-    import dataclasses
-
     cfg = dataclasses.replace(cfg, experiment=dataclasses.replace(cfg.experiment, block_size=5))
     transport = LossySim(config=cfg, lose={1: {10}})  # samples 10..14 of experiment 1 lost
     session = SessionWriter(tmp_path, "sim", cfg.to_dict())
     with transport:
-        runner = Runner(transport, cfg, session=session)
+        runner = Runner(transport, cfg, sinks=[session])
         result = runner.run()
-    session.finish("complete")
     rec = runner.records[1]
     assert rec.stats.gaps == 1 and rec.stats.missing_samples == 5
     assert rec.k.tolist() == [*range(10), *range(15, 32)]
@@ -124,19 +123,17 @@ def test_a_lost_block_is_counted_and_never_spliced(tmp_path):
 
 def test_ctrl_c_zeroes_output_and_keeps_every_sample(tmp_path):
     cfg = _cfg(5)
-    import dataclasses
-
     cfg = dataclasses.replace(cfg, experiment=dataclasses.replace(cfg.experiment, block_size=8))
     transport = SimTransport(config=cfg)
     rec = Recorder(interrupt_after=10)  # block 10: experiment 2, samples 8..15
     session = SessionWriter(tmp_path, "sim", cfg.to_dict())
     with pytest.raises(KeyboardInterrupt), transport:
-        Runner(transport, cfg, session=session, sinks=[rec]).run()
+        Runner(transport, cfg, sinks=[session, rec]).run()
     assert transport.output_zeroed
     assert rec.events[-1] == "abort:interrupted (Ctrl+C)"
-    session.finish("aborted", "interrupted (Ctrl+C)")
-    data = load_session(session.path)
+    data = load_session(session.path)  # the session sink marked it aborted itself
     assert data.status == "aborted"
+    assert data.meta["error"] == "interrupted (Ctrl+C)"
     assert len(data.samples) == 2 * 32 + 16  # the interrupted block was written first
     assert data.meta["samples"]["received"] == 80
 
@@ -147,24 +144,36 @@ def test_transport_error_aborts_with_the_samples_so_far(tmp_path):
     rec = Recorder()
     session = SessionWriter(tmp_path, "sim", cfg.to_dict())
     with pytest.raises(LinkLost, match="experiment 1"), transport:
-        Runner(transport, cfg, session=session, sinks=[rec]).run()
+        Runner(transport, cfg, sinks=[session, rec]).run()
     assert rec.events[-1].startswith("abort:device vanished")
     assert session.meta["samples"]["received"] == 32
+    assert session.meta["status"] == "aborted"
+    assert session.meta["error"] == "device vanished in experiment 1 at sample 0"
+    # experiment 0 ended before the loss: it is counted and fitted
+    assert session.meta["gaps"]["per_experiment"] == [0, 0]
+    assert rec.events[:2] == ["start", "end0"]
 
 
 def test_analyse_pools_pieces_and_oe_beats_the_mean_of_ls():
     cfg = _cfg(40, excitation="prbs")
     transport = SimTransport(config=cfg)
     with transport:
-        runner = Runner(transport, cfg, true_model=transport.true_model(0.1))
+        runner = Runner(transport, cfg)
         result = runner.run()
     err = {k: result.metrics[k]["theta_error"] for k in ("mean", "arx", "iv", "sriv", "oe")}
     assert err["oe"] < 0.01 and err["sriv"] < 0.01 and err["iv"] < 0.01
     assert err["mean"] > 10 * err["oe"]  # the paper's mean of LS stays biased
-    again = analyse([(r.experiment_id, r.pieces_kt, r.stats.gaps) for r in runner.records],
-                    cfg.fit, 0.1, true_model=transport.true_model(0.1), paper=True)
-    assert json.dumps(again.to_dict(), sort_keys=True) == json.dumps(result.to_dict(),
-                                                                      sort_keys=True)
+    # analysing the same records again reuses their per-experiment fits and gives the
+    # same result; so does a fresh analysis that fits every experiment itself
+    models = [r.model for r in runner.records]
+    again = analyse(runner.records, cfg.fit, 0.1, true_model=transport.true_model(0.1),
+                    paper=True)
+    assert [r.model for r in runner.records] == models  # the very same objects
+    fresh = [dataclasses.replace(r, model=None) for r in runner.records]
+    anew = analyse(fresh, cfg.fit, 0.1, true_model=transport.true_model(0.1), paper=True)
+    for other in (again, anew):
+        assert json.dumps(other.to_dict(), sort_keys=True) == json.dumps(result.to_dict(),
+                                                                         sort_keys=True)
 
 
 class OverdrivingSim(SimTransport):
@@ -177,11 +186,7 @@ class OverdrivingSim(SimTransport):
 
 
 def test_a_device_above_the_voltage_limit_stops_the_study(tmp_path):
-    from motorid.experiment import VoltageLimitExceeded
-
     cfg = load_config("paper").with_overrides(experiments=3)
-    import dataclasses
-
     cfg = dataclasses.replace(cfg, experiment=dataclasses.replace(cfg.experiment,
                                                                  voltage_limit=1.5))
     transport = OverdrivingSim(config=cfg)
@@ -196,7 +201,7 @@ def test_every_excitation_drives_the_rig_and_oe_beats_the_mean_of_ls(kind):
     cfg = _cfg(10, excitation=kind)
     transport = SimTransport(config=cfg)
     with transport:
-        runner = Runner(transport, cfg, true_model=transport.true_model(0.1))
+        runner = Runner(transport, cfg)
         result = runner.run()
     expected_u = cfg.excitation.generate(32, 0.1)
     for record in runner.records:
@@ -207,8 +212,6 @@ def test_every_excitation_drives_the_rig_and_oe_beats_the_mean_of_ls(kind):
 
 @pytest.mark.parametrize("rest, flagged", [(0.05, [1, 2]), (0.5, [])])
 def test_experiments_that_start_before_the_motor_stopped_are_named(rest, flagged):
-    import dataclasses
-
     # the uno rig's mechanical time constant is about 60 ms: a 50 ms rest leaves it turning
     cfg = load_config("uno").with_overrides(experiments=3)
     cfg = dataclasses.replace(cfg, experiment=dataclasses.replace(cfg.experiment, rest=rest))

@@ -1,0 +1,599 @@
+"""After the run: per-experiment and pooled fits, metrics, the Cramér–Rao bound, re-fits.
+
+:func:`fit_records` is the one per-experiment fit path (least squares per experiment,
+batched; pooled over the contiguous pieces when a gap split an experiment). The runner
+calls it as experiments end, and :func:`analyse` calls it only for records that have no
+fit yet, so nothing is fitted twice. :func:`analyse` then fits the pooled estimators of
+the config (LS, IV, SRIV, OE) on every piece of every experiment, with metrics against the
+data (and against the true model of a simulated rig) and the Cramér–Rao bound.
+
+The same functions re-fit a saved session (:func:`refit_session`, what ``motorid fit
+SESSION`` runs: re-fitting reproduces the session's ``models.json``) and fit someone
+else's data from a CSV file (:func:`read_csv_columns`, :func:`fit_csv`). Nothing here
+prints or writes files; :mod:`motorid.report` presents and writes the results.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from motorid import ident
+from motorid.config import Config, FitConfig, config_from_dict
+from motorid.ident import metrics
+from motorid.session import SessionData, load_session
+from motorid.sink import ExperimentRecord
+from motorid.transport.base import TrueModel
+
+__all__ = [
+    "StudyResult",
+    "DataError",
+    "analyse",
+    "fit_records",
+    "refit_session",
+    "session_config",
+    "session_records",
+    "with_orders",
+    "read_csv_columns",
+    "fit_csv",
+    "param_names",
+    "pieces_to_experiments",
+    "min_fit_length",
+    "PAPER_RESULTS",
+    "LABELS",
+]
+
+PAPER_RESULTS: dict[str, dict[str, Any]] = {
+    "noise_free": {"P": [0.9199, -0.1287, 0.05400, 0.0276], "rmse": 3.9426e-17,
+                   "label": "paper eq. (14): noise-free, one experiment"},
+    "single": {"P": [0.8569, -0.0771, 0.0347, 0.0504], "rmse": 3.35e-2,
+               "label": "paper eq. (15): noisy, one experiment"},
+    "mean": {"P": [0.8616, -0.0967, 0.0476, 0.0462], "rmse": 3.15e-2,
+             "label": "paper eq. (16): mean of 200 experiments"},
+}
+"""The paper's printed estimates ``P = [−a1, −a2, b1, b2]`` and RMSE of prediction."""
+
+LABELS = {
+    "true": "true model",
+    "continuous": "continuous model (eq. 2)",
+    "noise_free": "noise-free data, one experiment (LS)",
+    "first": "one noisy experiment (LS)",
+    "mean": "mean of per-experiment LS (the paper)",
+    "arx": "pooled least squares (ARX)",
+    "iv": "instrumental variables (IV)",
+    "sriv": "simplified refined IV (SRIV)",
+    "oe": "output error (OE)",
+    "rls": "recursive least squares (live)",
+}
+
+PREFERENCE = ("oe", "sriv", "iv", "arx", "mean")
+"""Which estimate a summary quotes first, when present."""
+
+
+class DataError(ValueError):
+    """Data that cannot be fitted or read (a file, its columns, its times); one line."""
+
+
+def param_names(na: int, nb: int) -> list[str]:
+    """``["a1", …, "a_na", "b1", …, "b_nb"]``."""
+    return [f"a{i}" for i in range(1, na + 1)] + [f"b{j}" for j in range(1, nb + 1)]
+
+
+def min_fit_length(fit: FitConfig) -> int:
+    """Samples a contiguous piece needs beyond which it is fitted (``> min_fit_length``)."""
+    return max(fit.na, fit.nb + fit.nk - 1) + fit.na + fit.nb
+
+
+def pieces_to_experiments(pieces: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+                          dt: float, min_len: int) -> list[ident.Experiment]:
+    """``ident.Experiment`` per contiguous piece long enough to fit (``> min_len`` samples)."""
+    return [ident.Experiment(u, y, dt, t=t) for _, t, u, y in pieces if len(u) > min_len]
+
+
+def fit_records(records: Sequence[ExperimentRecord], fit: FitConfig, dt: float) -> None:
+    """Fit each record's own least-squares model, in place (``record.model`` / ``.error``).
+
+    Records with one contiguous piece are fitted together in one batched call; a record
+    that a gap split is pooled over its pieces (samples are never spliced across a gap).
+    Records that already hold a model or an error are left as they are.
+    """
+    todo = [r for r in records if r.model is None and r.error is None]
+    if not todo:
+        return
+    min_len = min_fit_length(fit)
+    pieces = [pieces_to_experiments(r.pieces_kt, dt, min_len) for r in todo]
+    single = [i for i, ps in enumerate(pieces) if len(ps) == 1]
+    if single:
+        batch = ident.fit_each([pieces[i][0] for i in single], method="arx", na=fit.na,
+                               nb=fit.nb, nk=fit.nk)
+        for j, i in enumerate(single):
+            if batch.ok[j]:
+                todo[i].model = batch[j]
+            else:
+                todo[i].error = batch.failures.get(j, "fit failed")
+    for record, ps in zip(todo, pieces, strict=True):
+        if not ps:
+            record.error = "too few contiguous samples to fit"
+        elif len(ps) > 1:
+            try:
+                record.model = ident.fit(ps, method="arx", na=fit.na, nb=fit.nb, nk=fit.nk)
+            except (ValueError, RuntimeError, np.linalg.LinAlgError) as err:
+                record.error = str(err)
+
+
+
+@dataclass
+class StudyResult:
+    """Every fit of a study, ready for ``models.json``, the report and the viewer."""
+
+    dt: float
+    na: int
+    nb: int
+    nk: int
+    methods: list[str]
+    experiment_ids: list[int]
+    thetas: np.ndarray
+    ok: np.ndarray
+    gaps: list[int]
+    n_samples: list[int]
+    models: dict[str, Any] = field(default_factory=dict)
+    metrics: dict[str, dict[str, float]] = field(default_factory=dict)
+    failures: dict[str, str] = field(default_factory=dict)
+    true: dict[str, Any] | None = None
+    crb: dict[str, Any] | None = None
+    paper: bool = False
+    transport: str | None = None
+    step_samples: int = 32
+    continuous_step: tuple[np.ndarray, np.ndarray] | None = None
+    """Step response of the continuous motor (eq. 1) when the motor is known: (t, ω)."""
+    example: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    """``(t, u, y)`` of one recorded experiment, for the report's plot of one experiment."""
+    not_at_rest: list[dict[str, Any]] = field(default_factory=list)
+    """Experiments whose first sample shows the motor still turning (see :data:`REST_TOLERANCE`)."""
+
+    @property
+    def param_names(self) -> list[str]:
+        """Names of the parameters, ``a1 … b_nb``."""
+        return param_names(self.na, self.nb)
+
+    def label(self, name: str) -> str:
+        """Human name of a model key."""
+        return LABELS.get(name, name)
+
+    def preferred(self) -> str | None:
+        """The key of the estimate a summary quotes (OE, else SRIV, IV, LS, mean)."""
+        for name in PREFERENCE:
+            if name in self.models:
+                return name
+        return None
+
+    def summary(self) -> dict[str, Any]:
+        """Headline numbers for ``session.json``: gain and time constants of the preferred fit."""
+        name = self.preferred()
+        if name is None:
+            return {"method": None, "experiments": len(self.experiment_ids)}
+        m = self.models[name]
+        tc = np.asarray(m.time_constants, dtype=float)
+        return {"method": name, "experiments": len(self.experiment_ids),
+                "static_gain": _num(m.static_gain),
+                "time_constants": [_num(x) for x in np.sort(tc[np.isfinite(tc)])[::-1]],
+                "theta": np.asarray(m.theta).tolist()}
+
+    def step_responses(self, n: int | None = None) -> dict[str, np.ndarray]:
+        """Unit-step responses (step at t = 0) of the true model and every estimate."""
+        n = int(n or max(self.step_samples, 2))
+        out: dict[str, np.ndarray] = {"t": np.arange(n) * self.dt}
+        if self.true is not None:
+            out["true"] = self.true["model"].step_response(n)
+        for name, m in self.models.items():
+            out[name] = m.step_response(n)
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-JSON ``models.json`` content."""
+        per = []
+        for i, e in enumerate(self.experiment_ids):
+            per.append({"experiment": e, "ok": bool(self.ok[i]),
+                        "theta": self.thetas[i].tolist() if self.ok[i] else None,
+                        "n_samples": self.n_samples[i], "gaps": self.gaps[i]})
+        models = {}
+        for name, m in self.models.items():
+            d = m.to_dict()
+            d["label"] = self.label(name)
+            models[name] = d
+        out: dict[str, Any] = {
+            "format": 1,
+            "orders": {"na": self.na, "nb": self.nb, "nk": self.nk},
+            "dt": self.dt,
+            "param_names": self.param_names,
+            "methods": list(self.methods),
+            "experiments": per,
+            "models": models,
+            "metrics": self.metrics,
+            "failures": self.failures,
+            "true": None,
+            "crb": self.crb,
+            "summary": self.summary(),
+            "paper": PAPER_RESULTS if self.paper else None,
+            "not_at_rest": self.not_at_rest,
+        }
+        if self.true is not None:
+            out["true"] = {k: v for k, v in self.true.items() if k != "model"}
+        return out
+
+
+def _num(x: float) -> float | None:
+    x = float(x)
+    return None if math.isnan(x) else x
+
+
+REST_TOLERANCE = 0.02
+"""An experiment whose first speed sample exceeds this share of its peak speed, and five
+times the measurement noise, did not start from rest; IV, SRIV and OE simulate every record
+from rest, so such records bias them."""
+
+
+def _start_speeds(records: Sequence[ExperimentRecord],
+                  noise_std: float) -> list[dict[str, Any]]:
+    out = []
+    for rec in records:
+        e, pieces = rec.experiment_id, rec.pieces_kt
+        if not pieces or len(pieces[0][0]) == 0 or pieces[0][0][0] != 0:
+            continue
+        peak = max(float(np.max(np.abs(p[3]))) for p in pieces if len(p[3]))
+        y0 = float(pieces[0][3][0])
+        if peak > 0 and abs(y0) > max(REST_TOLERANCE * peak, 5.0 * noise_std):
+            out.append({"experiment": int(e), "start_speed": y0, "share_of_peak": abs(y0) / peak})
+    return out
+
+
+def analyse(records: Sequence[ExperimentRecord], fit: FitConfig, dt: float,
+            true_model: TrueModel | None = None, paper: bool = False) -> StudyResult:
+    """Fit a study from its recorded experiments.
+
+    Parameters
+    ----------
+    records : sequence of ExperimentRecord
+        The experiments; those without a per-experiment fit are fitted here
+        (:func:`fit_records`), the others keep theirs.
+    fit : FitConfig
+        Orders and pooled methods.
+    dt : float
+        Sample period, s.
+    true_model : TrueModel, optional
+        The true model (simulated rigs): adds ``true`` and errors against it, and with its
+        ``motor`` the continuous step response (the paper's Figure 4).
+    paper : bool
+        Also fit noise-free data of the true model (the paper's eq. 14).
+
+    Returns
+    -------
+    StudyResult
+    """
+    na, nb, nk = fit.na, fit.nb, fit.nk
+    fit_records(records, fit, dt)
+    min_len = min_fit_length(fit)
+    ids = [int(r.experiment_id) for r in records]
+    per_exp = [pieces_to_experiments(r.pieces_kt, dt, min_len) for r in records]
+    gaps = [int(r.n_gaps) for r in records]
+    n_samples = [len(r.k) for r in records]
+    thetas = np.full((len(records), na + nb), np.nan)
+    ok = np.zeros(len(records), dtype=bool)
+    failures: dict[str, str] = {}
+    for i, r in enumerate(records):
+        if r.model is not None:
+            thetas[i] = r.model.theta
+            ok[i] = True
+        else:
+            failures[f"experiment {ids[i]}"] = r.error or "fit failed"
+    result = StudyResult(dt, na, nb, nk, list(fit.methods), ids, thetas, ok, gaps, n_samples,
+                         failures=failures, paper=paper)
+    result.example = next(((r.t, r.u, r.y) for r in records if len(r.k) > 1), None)
+    all_pieces = [x for ps in per_exp for x in ps]
+    if len(all_pieces):
+        result.step_samples = max(len(all_pieces[0].u), 2)
+    true = None
+    if true_model is not None:
+        theta0 = np.asarray(true_model.theta, dtype=float)
+        tna, tnb, tnk = true_model.orders
+        true = ident.Model(theta0, tna, tnb, tnk, dt, method="true")
+        result.true = {"theta": theta0.tolist(), "na": tna, "nb": tnb, "nk": tnk,
+                       "model": true, "static_gain": _num(true.static_gain),
+                       "time_constants": [_num(x) for x in np.asarray(true.time_constants)]}
+        if paper and all_pieces and (tna, tnb, tnk) == (na, nb, nk):
+            u0 = np.asarray(all_pieces[0].u)
+            clean = ident.Experiment(u0, true.simulate(u0), dt)
+            try:
+                result.models["noise_free"] = ident.fit([clean], method="arx", na=na, nb=nb,
+                                                        nk=nk)
+            except (ValueError, np.linalg.LinAlgError) as err:
+                failures["noise_free"] = str(err)
+    if ok.any() and len(ids) > 1:  # one record: "first" and "mean" are just pooled LS
+        first = int(np.flatnonzero(ok)[0])
+        result.models["first"] = ident.Model(thetas[first], na, nb, nk, dt, method="arx")
+        result.models["mean"] = ident.average([ident.Model(th, na, nb, nk, dt, method="arx")
+                                               for th in thetas[ok]])
+    for method in fit.methods:
+        if not all_pieces:
+            break
+        try:
+            result.models[method] = ident.fit(all_pieces, method=method, na=na, nb=nb, nk=nk)
+        except (ValueError, np.linalg.LinAlgError, RuntimeError) as err:
+            failures[method] = str(err)
+    if true_model is not None and true_model.motor is not None:
+        n = result.step_samples
+        result.continuous_step = true_model.motor.step_response((n - 1) * dt,
+                                                                points=20 * (n - 1) + 1)
+    if all_pieces:
+        result.metrics = _metrics(result, all_pieces, true)
+        result.crb = _crb(result, all_pieces, true)
+    result.not_at_rest = _start_speeds(records, _noise_std(result))
+    return result
+
+
+# -- saved sessions and files -------------------------------------------------------------
+
+def session_config(meta: dict[str, Any]) -> Config:
+    """The study config of a saved session, rebuilt from its snapshot in ``session.json``.
+
+    Raises
+    ------
+    ConfigError
+        The snapshot is missing or does not check.
+    """
+    from motorid.config import ConfigError
+
+    snap = meta.get("config")
+    if not isinstance(snap, dict):
+        raise ConfigError("session.json has no config snapshot (key 'config')")
+    data = {k: v for k, v in snap.items() if k not in ("name", "source")}
+    return config_from_dict(data, name=str(snap.get("name", "session")))
+
+
+def session_records(data: SessionData) -> list[ExperimentRecord]:
+    """The experiments of a loaded session as records, with the gaps the run counted."""
+    gaps_meta = (data.meta.get("gaps") or {}).get("per_experiment") or []
+    records = []
+    for i, ex in enumerate(data.experiments()):
+        g = gaps_meta[i] if i < len(gaps_meta) else ex.gaps
+        records.append(ExperimentRecord(ex.experiment_id, None, ex.k, ex.t, ex.u, ex.y,
+                                        gaps=int(g)))
+    return records
+
+
+def refit_session(session: str | Path | SessionData, fit: FitConfig | None = None,
+                  config: Config | None = None) -> StudyResult:
+    """Fit a saved session again from its ``samples.csv`` (nothing is written).
+
+    Parameters
+    ----------
+    session : path or SessionData
+        The session folder, or the session already loaded with
+        :func:`motorid.session.load_session`.
+    fit : FitConfig, optional
+        Orders and methods; default the session's own ``[fit]``.
+    config : Config, optional
+        The session's config when the caller already rebuilt it (:func:`session_config`).
+
+    Raises
+    ------
+    DataError
+        The session has no samples.
+    """
+    data = session if isinstance(session, SessionData) else load_session(session)
+    cfg = config if config is not None else session_config(data.meta)
+    records = session_records(data)
+    if not records:
+        raise DataError(f"session {data.path} has no samples to fit")
+    true_model = None
+    if data.meta.get("true_model"):
+        true_model = TrueModel.from_dict(data.meta["true_model"])
+    result = analyse(records, fit or cfg.fit, data.sample_period, true_model=true_model,
+                     paper=cfg.report.paper)
+    result.transport = (data.meta.get("transport") or {}).get("name")
+    return result
+
+
+def _column(header: list[str], spec: str, what: str, path: str) -> int:
+    if spec in header:
+        return header.index(spec)
+    try:
+        i = int(spec)
+    except ValueError:
+        raise DataError(f"{path}: no column {spec!r} for {what}; columns are "
+                        f"{', '.join(header)}") from None
+    if not 0 <= i < len(header):
+        raise DataError(f"{path}: column index {i} for {what} is out of range "
+                        f"0..{len(header) - 1}")
+    return i
+
+
+def read_csv_columns(path: str | Path, cols: list[tuple[str, str]]) -> tuple[list[str], np.ndarray]:
+    """Read chosen columns of a numeric CSV (``#`` comment lines allowed).
+
+    Parameters
+    ----------
+    path : path
+        The file.
+    cols : list of (column, what)
+        Column names or 0-based indices, with how the error lines name them (``"--u"``).
+
+    Returns
+    -------
+    header, values
+        The header line's names and a float array (rows × chosen columns).
+
+    Raises
+    ------
+    DataError
+        Missing file, no data rows, an unknown column, non-numeric values.
+    """
+    path = str(path)
+    try:
+        with open(path, encoding="utf-8", newline="") as fh:
+            lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
+    except FileNotFoundError:
+        raise DataError(f"CSV file {path!r} not found") from None
+    except OSError as e:
+        raise DataError(f"cannot read {path!r}: {e.strerror or e}") from None
+    if len(lines) < 2:
+        raise DataError(f"{path}: needs a header line and data rows")
+    header = [h.strip() for h in next(csv.reader([lines[0]]))]
+    idx = [_column(header, c, what, path) for c, what in cols]
+    try:
+        arr = np.loadtxt(lines[1:], delimiter=",", usecols=idx, ndmin=2)
+    except ValueError as e:
+        raise DataError(f"{path}: not numeric CSV in the chosen columns ({e})") from None
+    return header, arr
+
+
+def fit_csv(path: str | Path, u: str, y: str, fit: FitConfig, *, dt: float | None = None,
+            t: str | None = None, derivative: bool = False) -> StudyResult:
+    """Fit the columns of someone else's CSV file.
+
+    Parameters
+    ----------
+    path : path
+        The file.
+    u, y : str
+        Input and output columns (names or 0-based indices).
+    fit : FitConfig
+        Orders and methods.
+    dt : float, optional
+        Sample period, s (give exactly one of ``dt`` and ``t``).
+    t : str, optional
+        Time column, s; the sample period is its median step, and where the time jumps
+        (samples missing) the data is split into contiguous pieces.
+    derivative : bool
+        Fit the time derivative of ``y`` (for example velocity from a position column).
+
+    Raises
+    ------
+    DataError
+        Bad columns or times.
+    """
+    if (dt is None) == (t is None):
+        raise DataError("give exactly one of a sample period (dt) or a time column (t)")
+    cols = [(u, "--u"), (y, "--y")] + ([(t, "--t")] if t else [])
+    _, arr = read_csv_columns(path, cols)
+    uu, yy = arr[:, 0], arr[:, 1]
+    if t:
+        tt = arr[:, 2]
+        steps = np.diff(tt)
+        if len(steps) == 0 or not np.all(steps > 0):
+            raise DataError(f"{path}: the --t column must increase strictly")
+        dt = float(np.median(steps))
+    else:
+        dt = float(dt)
+        tt = np.arange(len(uu)) * dt
+    if derivative:
+        yy = np.gradient(yy, tt)
+    k = np.rint((tt - tt[0]) / dt).astype(np.int64)
+    if np.any(np.diff(k) < 1):
+        raise DataError(f"{path}: times are not on a grid of dt = {dt:g} s")
+    record = ExperimentRecord(0, None, k, tt, uu, yy)
+    return analyse([record], fit, dt)
+
+
+def with_orders(fit: FitConfig, orders: Sequence[int] | None = None,
+                methods: Sequence[str] | None = None) -> FitConfig:
+    """``fit`` with other orders and/or methods, checked.
+
+    Raises
+    ------
+    ConfigError
+        Orders out of range or an unknown method; one line naming it.
+    """
+    from motorid.config import ConfigError
+
+    if orders:
+        na, nb, nk = orders
+        if na < 0 or nb < 1 or nk < 0:
+            raise ConfigError(f"--orders {na} {nb} {nk}: need NA ≥ 0, NB ≥ 1, NK ≥ 0")
+        fit = dataclasses.replace(fit, na=na, nb=nb, nk=nk)
+    if methods:
+        for m in methods:
+            if m not in ident.METHODS:
+                raise ConfigError(f"--method {m!r} is not one of {', '.join(ident.METHODS)}")
+        fit = dataclasses.replace(fit, methods=tuple(dict.fromkeys(methods)))
+    return fit
+
+
+def _noise_std(result: StudyResult) -> float:
+    """Measurement noise of the study: the residual spread of its best pooled fit (0 if none)."""
+    for name in ("oe", "sriv", "iv", "arx"):
+        m = result.models.get(name)
+        if m is not None and np.isfinite(m.noise_variance):
+            return math.sqrt(max(float(m.noise_variance), 0.0))
+    return 0.0
+
+
+def _by_length(data: list) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Pieces grouped by length as 2-D (pieces × samples) ``u`` and ``y``, for batched filters."""
+    groups: dict[int, list] = {}
+    for e in data:
+        groups.setdefault(len(e.u), []).append(e)
+    return [(np.array([e.u for e in g]), np.array([e.y for e in g])) for g in groups.values()]
+
+
+def _metrics(result: StudyResult, data: list, true: Any) -> dict[str, dict[str, float]]:
+    out: dict[str, dict[str, float]] = {}
+    models = dict(result.models)
+    if true is not None:
+        models = {"true": true, **models}
+    groups = [ident.Experiment(u, y, data[0].dt) for u, y in _by_length(data)]
+    y_all = np.concatenate([g.y.ravel() for g in groups])
+    n_step = result.step_samples
+    y_true_step = true.step_response(n_step) if true is not None else None
+    for name, m in models.items():
+        if name == "noise_free":
+            continue
+        row: dict[str, Any] = {}
+        try:
+            row["rmse_prediction"] = _num(metrics.rmse_prediction(m, groups))
+            row["rmse_simulation"] = _num(metrics.rmse_simulation(m, groups))
+            y_sim = np.concatenate([m.simulate(g.u).ravel() for g in groups])
+            row["fit_percent"] = _num(metrics.fit_percent(y_all, y_sim))
+        except (ValueError, np.linalg.LinAlgError) as err:
+            row["error"] = str(err)
+        row["static_gain"] = _num(m.static_gain)
+        if true is not None and name != "true":
+            if (m.na, m.nb, m.nk) == (true.na, true.nb, true.nk):
+                row["theta_error"] = _num(np.linalg.norm(np.asarray(m.theta) - true.theta))
+            step = m.step_response(n_step)
+            row["rmse_step_vs_true"] = _num(np.sqrt(np.mean((step - y_true_step) ** 2)))
+        out[name] = row
+    return out
+
+
+def _crb(result: StudyResult, data: list, true: Any) -> dict[str, Any] | None:
+    """Cramér–Rao bound of the OE parameters at the true model (or the OE fit)."""
+    try:
+        from motorid.ident import crb
+    except ImportError:
+        return None
+    ref = true if true is not None and (true.na, true.nb, true.nk) == (
+        result.na, result.nb, result.nk) else result.models.get("oe")
+    if ref is None:
+        return None
+    oe = result.models.get("oe")
+    if oe is None or not np.isfinite(oe.noise_variance):
+        return None
+    sigma2 = float(oe.noise_variance)  # output-error residuals: the measurement noise
+    try:
+        cov = crb.cramer_rao_bound(ref, [np.asarray(e.u) for e in data], math.sqrt(sigma2))
+    except (ValueError, np.linalg.LinAlgError) as err:
+        return {"error": str(err)}
+    cov = np.asarray(cov, dtype=float)
+    return {"at": "true" if ref is true else "oe", "noise_variance": sigma2,
+            "theta_std": np.sqrt(np.clip(np.diag(cov), 0, None)).tolist(),
+            "covariance": cov.tolist(), "n_experiments": len(result.experiment_ids),
+            "note": "bound on the covariance of the pooled OE estimate; the OE row's "
+                    "covariance should be close to it"}

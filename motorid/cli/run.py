@@ -1,0 +1,173 @@
+"""``motorid run``: run a study on a transport and keep it as a session."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from motorid.argtypes import count, positive_int
+from motorid.cli.common import (
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_USAGE,
+    err,
+    load_study_config,
+)
+
+__all__ = ["add_parser", "cmd", "make_transport", "EXCITATIONS"]
+
+EXCITATIONS = ("step", "prbs", "multisine", "chirp")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Add ``run`` and its options."""
+    r = sub.add_parser(
+        "run", help="run a study and keep it as a session",
+        description="Run the configured experiments, stream samples to the session folder and "
+                    "the Rerun recording, fit as it goes, and print the identified models. "
+                    "With no transport option the simulated motor is used (--sim).")
+    src = r.add_mutually_exclusive_group()
+    src.add_argument("--sim", action="store_true",
+                     help="simulated motor from the config's [sim] table (the default)")
+    src.add_argument("--port", metavar="URL",
+                     help="serial device running motorid's firmware, e.g. /dev/ttyACM0, COM3, "
+                          "or a pyserial URL such as socket://host:port")
+    src.add_argument("--can", metavar="SPEC",
+                     help="CAN node through python-can: a channel such as can0, or "
+                          "interface:channel such as virtual:bus0 or slcan:/dev/ttyACM0")
+    r.add_argument("--baud", type=positive_int, default=1_000_000,
+                   help="serial baud rate (default 1000000; the firmware also speaks 115200)")
+    r.add_argument("--node", type=count, default=0, help="CAN node id, 0..63 (default 0)")
+    r.add_argument("--bitrate", type=positive_int, default=None,
+                   help="CAN bit rate in bit/s (default: the interface's own)")
+    r.add_argument("--config", metavar="FILE", default=None,
+                   help="study config: a TOML file or the name of a shipped config "
+                        "(paper, uno, can); default paper (the paper's study)")
+    r.add_argument("--experiments", type=positive_int, metavar="N",
+                   help="number of experiments (overrides [experiment] experiments)")
+    r.add_argument("--samples", type=positive_int, metavar="N",
+                   help="samples per experiment (overrides [experiment] samples)")
+    r.add_argument("--excitation", choices=EXCITATIONS,
+                   help="excitation kind; its parameters come from the config's "
+                        "[excitation.<kind>] table, else the kind's defaults")
+    r.add_argument("--seed", type=count, metavar="S",
+                   help="seed of the simulated noise and load (overrides [sim] seed)")
+    r.add_argument("--out", metavar="DIR", default="sessions",
+                   help="parent folder of session folders (default ./sessions)")
+    r.add_argument("--realtime", action="store_true",
+                   help="simulation: pace samples to the wall clock (demos, the live viewer); "
+                        "by default it runs as fast as it can")
+    view = r.add_mutually_exclusive_group()
+    view.add_argument("--viewer", action="store_true",
+                      help="also open the Rerun viewer (only where there is a display)")
+    view.add_argument("--no-viewer", dest="viewer", action="store_false",
+                      help="do not open a viewer (the default; recording.rrd is always written)")
+    r.add_argument("--connect", metavar="URL",
+                   help="also stream to a running Rerun viewer, e.g. "
+                        "rerun+http://127.0.0.1:9876/proxy")
+    r.add_argument("--no-plots", action="store_true",
+                   help="write report.md without its PNG plots (faster)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar and no table")
+    r.set_defaults(func=cmd)
+
+
+def make_transport(args: argparse.Namespace, cfg: Any) -> tuple[str, Any]:
+    """The transport the options name, and its scheme (part of the session's name).
+
+    Raises
+    ------
+    ValueError
+        An option value the transport refuses (an empty port, an unknown CAN interface).
+    """
+    from motorid.transport import create_transport
+
+    if args.port is not None:
+        return "serial", create_transport("serial", port=args.port, baud=args.baud)
+    if args.can is not None:
+        if not args.can.strip():
+            raise ValueError("--can is empty; give a channel such as can0 or INTERFACE:CHANNEL "
+                             "such as socketcan:can0 or slcan:/dev/ttyACM0")
+        return "can", create_transport("can", channel=args.can, node=args.node,
+                                       bitrate=args.bitrate)
+    return "sim", create_transport("sim", config=cfg, realtime=args.realtime)
+
+
+def cmd(args: argparse.Namespace) -> int:
+    """``motorid run``."""
+    from motorid.config import ConfigError
+    from motorid.progress import ProgressBar
+    from motorid.runner import Runner, VoltageLimitExceeded
+    from motorid.session import SessionError, SessionWriter
+    from motorid.transport import TransportError
+    from motorid.viz import RerunSink, ViewerUnreachable, probe_viewer
+
+    try:
+        cfg = load_study_config(args.config, args)
+    except ConfigError as e:
+        err(str(e))
+        return EXIT_USAGE
+    if args.realtime and (args.port is not None or args.can is not None):
+        err("--realtime paces the simulation; a device already runs in real time (drop it)")
+        return EXIT_USAGE
+    try:
+        scheme, transport = make_transport(args, cfg)
+    except (ValueError, TypeError) as e:
+        err(str(e))
+        return EXIT_USAGE
+    except ImportError as e:
+        err(f"the {('serial' if args.port is not None else 'CAN')} transport cannot be loaded "
+            f"({e})")
+        return EXIT_USAGE
+    if args.connect:
+        try:
+            probe_viewer(args.connect)
+        except ViewerUnreachable as e:
+            err(str(e))
+            return EXIT_USAGE
+    # reach the device before a session folder exists: a wrong port or a silent node is one
+    # line and no empty session
+    try:
+        transport.open()
+    except TransportError as e:
+        transport.close()
+        err(f"{e} (nothing was recorded)")
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        transport.close()
+        return EXIT_INTERRUPTED
+    try:
+        session = SessionWriter(args.out, scheme, cfg.to_dict(), command=sys.argv)
+    except SessionError as e:
+        transport.close()
+        err(str(e))
+        return EXIT_USAGE
+    rerun = RerunSink(session.path / "recording.rrd", viewer=args.viewer, connect=args.connect)
+    show = not args.quiet
+    sinks: list[Any] = [session, rerun] + ([ProgressBar()] if show else [])
+    runner = Runner(transport, cfg, sinks=sinks)
+    print(f"session {session.path}", file=sys.stderr)
+    try:
+        with transport:
+            result = runner.run()
+    except KeyboardInterrupt:
+        n = session.meta["samples"]["received"]
+        print(f"interrupted: output zeroed, {n} samples kept in {session.path}; "
+              f"fit them with `motorid fit {session.path}`", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (TransportError, VoltageLimitExceeded, SessionError) as e:
+        err(f"{e} (session {session.path} kept, marked aborted)")
+        return EXIT_FAILED
+    except ValueError as e:  # a request the config let through but the runner refused
+        err(str(e))
+        return EXIT_USAGE
+    for note in rerun.notes:
+        print(f"note: {note}", file=sys.stderr)
+    from motorid.report import print_results, write_results
+
+    write_results(session.path, result, session.meta, plots=not args.no_plots)
+    if show:
+        print_results(result)
+    print(f"session complete: {session.path}")
+    return EXIT_OK

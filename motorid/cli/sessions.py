@@ -1,0 +1,53 @@
+"""``motorid sessions``: a table of the sessions in a folder."""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+
+from motorid.cli.common import EXIT_OK
+
+__all__ = ["add_parser", "cmd"]
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Add ``sessions`` and its options."""
+    s = sub.add_parser("sessions", help="list sessions",
+                       description="A table of sessions: status, transport, experiments and the "
+                                   "fitted gain and time constants.")
+    s.add_argument("--out", metavar="DIR", default="sessions",
+                   help="parent folder of session folders (default ./sessions)")
+    s.set_defaults(func=cmd)
+
+
+def cmd(args: argparse.Namespace) -> int:
+    """``motorid sessions``."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from motorid.session import list_sessions
+
+    rows = list_sessions(args.out)
+    if not rows:
+        print(f"no sessions in {args.out}")
+        return EXIT_OK
+    table = Table(title=f"sessions in {args.out}")
+    for col in ("session", "status", "transport", "experiments", "samples", "gaps", "method",
+                "gain", "time constants (s)"):
+        table.add_column(col, justify="right" if col in ("experiments", "samples", "gaps",
+                                                         "gain") else "left")
+    for m in rows:
+        s = m.get("samples") or {}
+        summ = m.get("summary") or {}
+        gain = summ.get("static_gain")
+        tcs = summ.get("time_constants") or []
+        table.add_row(
+            m.get("id", Path(m["path"]).name), str(m.get("status")),
+            str((m.get("transport") or {}).get("name", "?")),
+            f"{s.get('experiments_complete', '?')}/{s.get('experiments_planned', '?')}",
+            str(s.get("received", "?")), str((m.get("gaps") or {}).get("total", "?")),
+            str(summ.get("method") or "—"), "—" if gain is None else f"{gain:.4g}",
+            ", ".join(f"{x:.3g}" for x in tcs if x is not None) or "—")
+    Console(width=max(100, shutil.get_terminal_size((120, 20)).columns)).print(table)
+    return EXIT_OK
