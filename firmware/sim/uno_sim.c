@@ -37,6 +37,7 @@
 #include <unistd.h>
 
 #include <avr_ioport.h>
+#include <avr_timer.h>
 #include <avr_uart.h>
 #include <parts/uart_pty.h>
 #include <sim_avr.h>
@@ -55,6 +56,10 @@
 #define UCSR0B_ADDR 0xC1 /* data-space address */
 #define RXEN0_BIT (1u << 4)
 #define WDTCSR_ADDR 0x60
+#define PORTD_ADDR 0x2B
+#define PWM_PORT_BIT (1u << 6) /* PD6 */
+#define TCCR0A_ADDR 0x44
+#define COM0A1_BIT (1u << 7)
 
 typedef struct {
     avr_cycle_count_t start, min, max, total, count;
@@ -71,7 +76,7 @@ typedef struct {
     int trace;
 
     /* bridge inputs */
-    int pwm_level, dir1, dir2;
+    int pwm_level, oc0a_level, dir1, dir2;
     avr_cycle_count_t pwm_since, high_cycles;
 
     /* encoder outputs */
@@ -137,11 +142,14 @@ static void on_sleep(avr_t *avr, avr_cycle_count_t how_long)
     pace();
 }
 
-static void on_pwm_pin(avr_irq_t *irq, uint32_t value, void *param)
+/* The level on D6 as the chip drives it: Timer0's compare output while it owns the pin
+ * (COM0A1 set), else PORTD6. simavr 1.6 drives the pin from PORTD on every write to PORTD,
+ * also while the compare output owns it, so the firmware's direction writes at each tick
+ * would cut a PWM pulse short (by up to 1 % of the duty over a 1 ms window). */
+static void update_pwm_level(void)
 {
-    (void)irq;
-    (void)param;
-    int level = value != 0;
+    int level = (sim.avr->data[TCCR0A_ADDR] & COM0A1_BIT) ? sim.oc0a_level
+                                                          : (sim.avr->data[PORTD_ADDR] & PWM_PORT_BIT) != 0;
     if (level == sim.pwm_level) {
         return;
     }
@@ -151,6 +159,22 @@ static void on_pwm_pin(avr_irq_t *irq, uint32_t value, void *param)
     }
     sim.pwm_since = now;
     sim.pwm_level = level;
+}
+
+static void on_pwm_pin(avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq;
+    (void)value;
+    (void)param;
+    update_pwm_level();
+}
+
+static void on_oc0a(avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq;
+    (void)param;
+    sim.oc0a_level = value != 0;
+    update_pwm_level();
 }
 
 static void on_dir1(avr_irq_t *irq, uint32_t value, void *param)
@@ -421,6 +445,8 @@ int main(int argc, char **argv)
     avr->sleep = on_sleep;
 
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 6), on_pwm_pin, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_TIMER_GETIRQ('0'), TIMER_IRQ_OUT_COMP),
+                            on_oc0a, NULL);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 7), on_dir1, NULL);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 0), on_dir2, NULL);
     sim.enc_a = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 2);
