@@ -5,7 +5,8 @@ Used by ``tests/test_firmware*.py`` and ``benchmarks/bench_firmware.py``::
     elf, uno_sim = build(Path("/tmp/fw"), baud=1_000_000)
     with UnoSim(elf, uno_sim, Path("/tmp/fw/run1")) as rig:
         subprocess.run(["motorid", "run", "--port", rig.port, ...])
-    rig.stats["isr_sample"]          # cycles of the sample interrupt, measured by simavr
+    rig.stats["isr_sample_max"]      # cycles of the sample interrupt, measured by simavr
+    rig.stats["quadrature_errors"]   # the firmware's own counter, read from its RAM
 
 The plant is :data:`PLANT` (the harness's default motor, passed on its command line), so a
 test can compare what the firmware measured with ``PLANT.discretize(dt)``.
@@ -111,6 +112,8 @@ class UnoSim:
     encoder_cpr: int = ENCODER_CPR
     supply_voltage: float = SUPPLY_VOLTAGE
     trace: bool = False
+    encoder_jump_s: float | None = None
+    """Simulated time at which the encoder jumps two states at once (an illegal transition)."""
     stats: dict[str, float] = field(default_factory=dict)
     _proc: subprocess.Popen | None = None
     port: str = ""
@@ -132,6 +135,8 @@ class UnoSim:
                "--supply", repr(self.supply_voltage), "--cpr", str(self.encoder_cpr)]
         if self.trace:
             cmd.append("--trace")
+        if self.encoder_jump_s is not None:
+            cmd += ["--encoder-jump", repr(self.encoder_jump_s)]
         self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         deadline = time.monotonic() + timeout
         while not pty_file.exists():
@@ -215,6 +220,10 @@ def _closing_stats(log: str) -> dict[str, float]:
             stats["rx_bytes"], stats["tx_bytes"] = int(f[1]), int(f[2])
         elif f[:1] == ["encoder"]:
             stats["encoder_counts"] = int(f[1])
+        elif f[:1] == ["quadrature"]:  # the firmware's counters are -1 if the ELF lacks them
+            stats["encoder_jumps"], stats["quadrature_errors"] = int(f[1]), int(f[2])
+        elif f[:1] == ["rx_overflows"]:
+            stats["rx_overflows"] = int(f[1])
         elif f[:1] == ["watchdog"]:
             stats["wdtcsr"] = int(f[1], 16)
     return stats

@@ -24,7 +24,17 @@
  *   time <sim_s> <wall_s> <lag_dropped_s>
  *   uart <rx_bytes> <tx_bytes>
  *   encoder <counts>
+ *   quadrature <jumps> <firmware_errors>   (jumps made by --encoder-jump; the firmware's count)
+ *   rx_overflows <firmware_count>          (received bytes the firmware's receive ring dropped)
  *   watchdog <WDTCSR>                                          (the watchdog as left armed)
+ * The firmware's counts are read from its RAM, at the addresses its ELF gives the variables
+ * quadrature_errors and rx_overflows (avr/hal_avr.c); -1 where the ELF has no such symbol.
+ *
+ * --encoder-jump <s> moves the encoder pins two states at once at simulated time s (both
+ * change in the same cycle), once, as a glitch on both lines would: an illegal quadrature
+ * transition. The firmware counts it and leaves its count as it was, so its count stays the
+ * shaft's while the pins run two states ahead of the shaft (at rest both pins are then low:
+ * after a watchdog reset simavr would slow down, see drive_encoder()).
  */
 #define _GNU_SOURCE
 #include <getopt.h>
@@ -81,7 +91,13 @@ typedef struct {
 
     /* encoder outputs */
     avr_irq_t *enc_a, *enc_b;
-    long long encoder_count;
+    long long encoder_count;  /* the shaft's count */
+    long long encoder_offset; /* pins minus shaft: 2 per --encoder-jump made */
+    avr_cycle_count_t jump_cycle; /* 0: no jump */
+    unsigned jumps;
+
+    /* firmware counters, data-space addresses (0: not in the ELF) */
+    uint16_t fw_quadrature_errors, fw_rx_overflows;
 
     /* applied-duty log */
     double window_signed_high;
@@ -308,11 +324,17 @@ static avr_cycle_count_t on_step(avr_t *avr, avr_cycle_count_t when, void *param
     int direction = (sim.dir1 && !sim.dir2) ? 1 : ((sim.dir2 && !sim.dir1) ? -1 : 0);
     motor_plant_step(&sim.plant, sim.supply * direction * high);
 
-    /* one encoder transition per sub-step at most, as a real encoder's edges are spaced */
+    /* one encoder transition per sub-step at most, as a real encoder's edges are spaced;
+     * the sub-step of a jump has the jump only */
     long long target = (long long)floor(sim.plant.x[2] * sim.counts_per_rad);
-    if (target != sim.encoder_count) {
+    if (sim.jump_cycle && now >= sim.jump_cycle) {
+        sim.jump_cycle = 0;
+        sim.jumps++;
+        sim.encoder_offset += 2;
+        drive_encoder(sim.encoder_count + sim.encoder_offset);
+    } else if (target != sim.encoder_count) {
         sim.encoder_count += target > sim.encoder_count ? 1 : -1;
-        drive_encoder(sim.encoder_count);
+        drive_encoder(sim.encoder_count + sim.encoder_offset);
     }
 
     /* simavr 1.6 tells uart_pty that the UART has room only when the firmware reads UCSR0A
@@ -341,6 +363,29 @@ static void on_signal(int sig)
     stop_requested = 1;
 }
 
+/* Data-space address of a variable of the firmware, or 0. LTO may add a ".lto_priv.N"
+ * suffix to a static's name. */
+static uint16_t firmware_variable(const elf_firmware_t *fw, const char *name)
+{
+    size_t n = strlen(name);
+    for (uint32_t i = 0; i < fw->symbolcount; i++) {
+        const avr_symbol_t *sym = fw->symbol[i];
+        if (sym->addr >= 0x800000u && sym->addr < 0x810000u && strncmp(sym->symbol, name, n) == 0
+            && (sym->symbol[n] == '\0' || sym->symbol[n] == '.')) {
+            return (uint16_t)(sym->addr - 0x800000u);
+        }
+    }
+    return 0;
+}
+
+static long firmware_u16(uint16_t addr)
+{
+    if (addr == 0) {
+        return -1;
+    }
+    return (long)(sim.avr->data[addr] | (sim.avr->data[addr + 1] << 8));
+}
+
 static void finish(void)
 {
     double sim_s = (double)sim.avr->cycle / FREQUENCY;
@@ -353,6 +398,8 @@ static void finish(void)
     fprintf(sim.log, "time %.6f %.6f %.6f\n", sim_s, wall_s, (double)sim.lag_dropped_ns / 1e9);
     fprintf(sim.log, "uart %lu %lu\n", sim.rx_bytes, sim.tx_bytes);
     fprintf(sim.log, "encoder %lld\n", sim.encoder_count);
+    fprintf(sim.log, "quadrature %u %ld\n", sim.jumps, firmware_u16(sim.fw_quadrature_errors));
+    fprintf(sim.log, "rx_overflows %ld\n", firmware_u16(sim.fw_rx_overflows));
     fprintf(sim.log, "watchdog 0x%02x\n", sim.avr->data[WDTCSR_ADDR]);
     fflush(sim.log);
     fflush(stdout);
@@ -365,7 +412,7 @@ static void usage(const char *prog)
     fprintf(stderr,
             "usage: %s --elf FILE [--pty-file FILE] [--log FILE] [--J kg*m^2] [--b N*m*s]\n"
             "       [--R ohm] [--L H] [--K1 V*s] [--K2 N*m/A] [--supply V] [--cpr counts]\n"
-            "       [--step-us us] [--duration s] [--trace]\n",
+            "       [--step-us us] [--duration s] [--encoder-jump s] [--trace]\n",
             prog);
     exit(2);
 }
@@ -375,7 +422,7 @@ int main(int argc, char **argv)
     /* a small geared hobby motor; the paper's motor is far too slow for kHz sampling */
     motor_params_t p = {.J = 2e-5, .b = 1e-5, .R = 2.0, .L = 2e-3, .K1 = 0.05, .K2 = 0.05};
     const char *elf = NULL, *pty_file = NULL, *log_path = NULL;
-    double cpr = 1200, step_us = 4, duration = 0;
+    double cpr = 1200, step_us = 4, duration = 0, jump_s = -1;
     sim.supply = 12.0;
     static const struct option options[] = {
         {"elf", required_argument, 0, 'e'}, {"pty-file", required_argument, 0, 'p'},
@@ -385,6 +432,7 @@ int main(int argc, char **argv)
         {"K2", required_argument, 0, '2'}, {"supply", required_argument, 0, 's'},
         {"cpr", required_argument, 0, 'c'}, {"step-us", required_argument, 0, 'h'},
         {"duration", required_argument, 0, 'd'}, {"trace", no_argument, 0, 't'},
+        {"encoder-jump", required_argument, 0, 'j'},
         {0, 0, 0, 0},
     };
     int opt;
@@ -404,6 +452,7 @@ int main(int argc, char **argv)
         case 'h': step_us = atof(optarg); break;
         case 'd': duration = atof(optarg); break;
         case 't': sim.trace = 1; break;
+        case 'j': jump_s = atof(optarg); break;
         default: usage(argv[0]);
         }
     }
@@ -418,6 +467,13 @@ int main(int argc, char **argv)
         return 2;
     }
     sim.counts_per_rad = cpr / (2.0 * M_PI);
+    if (jump_s >= 0) {
+        /* at least one sub-step in: cycle 0 means no jump */
+        sim.jump_cycle = (avr_cycle_count_t)llround(jump_s * FREQUENCY);
+        if (sim.jump_cycle < sim.step_cycles) {
+            sim.jump_cycle = sim.step_cycles;
+        }
+    }
     sim.log = log_path ? fopen(log_path, "w") : stderr;
     if (!sim.log) {
         perror(log_path);
@@ -432,6 +488,8 @@ int main(int argc, char **argv)
         return 2;
     }
     strcpy(fw.mmcu, "atmega328p");
+    sim.fw_quadrature_errors = firmware_variable(&fw, "quadrature_errors");
+    sim.fw_rx_overflows = firmware_variable(&fw, "rx_overflows");
     fw.frequency = FREQUENCY;
     avr_t *avr = avr_make_mcu_by_name(fw.mmcu);
     if (!avr) {
