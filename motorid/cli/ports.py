@@ -18,10 +18,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def cmd(args: argparse.Namespace) -> int:
     """``motorid ports``."""
+    from motorid.transport import ports_table
+
     try:
-        from motorid.transport.serial_ports import format_ports_table
+        table = ports_table()
     except ImportError as e:
         err(f"serial port listing is unavailable ({e})")
         return EXIT_USAGE
-    print(format_ports_table())
+    print(table)
     return EXIT_OK

@@ -24,6 +24,7 @@ from motorid.transport.base import (
     StallTimeout,
     Transport,
     TransportError,
+    TrueModel,
     UnsupportedRequest,
 )
 
@@ -31,6 +32,8 @@ __all__ = [
     "TRANSPORTS",
     "create_transport",
     "get_transport_class",
+    "ports_table",
+    "TrueModel",
     "DeviceFault",
     "DeviceInfo",
     "DeviceNotFound",
@@ -74,3 +77,14 @@ def get_transport_class(scheme: str) -> type[Transport]:
 def create_transport(scheme: str, **options: Any) -> Transport:
     """Instantiate the transport for ``scheme`` with backend-specific keyword options."""
     return get_transport_class(scheme)(**options)
+
+
+def ports_table() -> str:
+    """A table of this machine's serial ports, marking the ones that look like an Arduino.
+
+    Raises
+    ------
+    ImportError
+        pyserial is not installed.
+    """
+    return import_module("motorid.transport.serial_ports").format_ports_table()

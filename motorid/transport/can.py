@@ -37,6 +37,7 @@ from motorid.protocol.can import (
 )
 from motorid.protocol.messages import Hello, Message, Run
 from motorid.transport.base import DeviceInfo, DeviceNotFound, LinkLost
+from motorid.transport.deadline import Deadline
 from motorid.transport.device import DeviceProtocolTransport
 
 __all__ = ["CanTransport", "parse_channel", "SILENCE_TIMEOUT"]
@@ -183,7 +184,6 @@ class CanTransport(DeviceProtocolTransport):
         self._requested = config
         self._bus: can.BusABC | None = None
         self._reader: _BusReader | None = None
-        self._link_error: LinkLost | None = None
         self._bus_config: dict[str, Any] = {}
         self._software_filter = False
         self._assembler = DeviceMessageAssembler(node)
@@ -257,7 +257,6 @@ class CanTransport(DeviceProtocolTransport):
                         "(socketcan) that the interface is up: ip link set can0 up type can "
                         "bitrate 1000000")
             raise DeviceNotFound(f"cannot open CAN channel {where}: {text}; {hint}") from None
-        self._link_error = None
         self._reader = _BusReader(self._bus, self.node, self._software_filter,
                                   self._assembler.counters)
         self._reader.start()
@@ -275,8 +274,6 @@ class CanTransport(DeviceProtocolTransport):
 
     def _send_message(self, msg: Message) -> None:
         bus = self._bus
-        if bus is None:
-            raise LinkLost(f"{self._link_name()} is closed")
         if isinstance(msg, Hello):
             self._assembler.reset()
         elif isinstance(msg, Run):
@@ -294,16 +291,13 @@ class CanTransport(DeviceProtocolTransport):
                 ) from None
 
     def _recv_message(self, timeout: float) -> Message | None:
-        if self._bus is None:
-            raise LinkLost(f"{self._link_name()} is closed")
-        deadline = time.monotonic() + max(timeout, 0.0)
+        deadline = Deadline(timeout)
         while not self._pending:
-            now = time.monotonic()
-            self._check_silence(now)
-            left = deadline - now
-            msg = self._recv_frame(min(max(left, 0.0), 0.05))
+            self._check_silence(time.monotonic())
+            expired = deadline.expired()
+            msg = self._recv_frame(deadline.time_left(0.05))
             if msg is None:
-                if left <= 0:
+                if expired:
                     return None
                 continue
             self._pending.extend(self._assembler.feed(msg))
@@ -329,25 +323,20 @@ class CanTransport(DeviceProtocolTransport):
         return self._reader.cpu_seconds if self._reader is not None else 0.0
 
     def _recv_frame(self, timeout: float) -> CanFrame | None:
-        if self._link_error is not None:
-            raise self._link_error
         reader = self._reader
-        if reader is None:
-            raise LinkLost(f"{self._link_name()} is closed")
         try:
             msg = reader.queue.get(timeout=timeout) if timeout > 0 else reader.queue.get_nowait()
         except queue.Empty:
             return None
         if isinstance(msg, BaseException):
-            self._link_error = self._lost(msg)
-            raise self._link_error
+            raise self._lost_error(msg)
         if msg.is_error_frame:
             self._error_frame(msg)
             return None
         self._error_run = 0
         return CanFrame(msg.arbitration_id, bytes(msg.data))
 
-    def _lost(self, exc: BaseException) -> LinkLost:
+    def _lost_error(self, exc: BaseException) -> LinkLost:
         if isinstance(exc, can.CanError):
             return LinkLost(f"{self._link_name()}: CAN bus error ({_one_line(exc)}); check "
                             "the adapter, its cable and the bus wiring")

@@ -19,6 +19,12 @@ A link (serial with COBS frames, CAN ids) subclasses it and fills four hooks:
 - :meth:`~DeviceProtocolTransport._link_counters` returns link counters (CRC errors...)
   that end up in :attr:`ExperimentStats.link`.
 
+This layer owns the link's state: a send or receive on a closed link is
+:class:`~motorid.transport.base.LinkLost` ("is closed"), and once a hook has reported the
+link lost, every later send raises that same error, while a receive first hands over what
+the link still holds and then raises it (so every sample that arrived reaches the caller).
+Every wait is a :class:`~motorid.transport.deadline.Deadline`.
+
 :meth:`~DeviceProtocolTransport._link_name` and
 :meth:`~DeviceProtocolTransport._no_answer_hint` shape the error lines.
 """
@@ -27,7 +33,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 import warnings
 from abc import abstractmethod
 from collections.abc import Iterator
@@ -61,6 +66,7 @@ from motorid.transport.base import (
     ExperimentRequest,
     ExperimentStats,
     HandshakeTimeout,
+    LinkLost,
     ProtocolMismatch,
     SampleBlock,
     StallTimeout,
@@ -68,6 +74,7 @@ from motorid.transport.base import (
     TransportError,
     UnsupportedRequest,
 )
+from motorid.transport.deadline import Deadline
 
 __all__ = ["DeviceProtocolTransport", "ForeignInfo", "build_run", "fault_name",
            "HEARTBEAT_INTERVAL"]
@@ -237,6 +244,8 @@ class DeviceProtocolTransport(Transport):
         self.device_info_message: Info | None = None
         self._send_lock = threading.Lock()
         self._clock_last: int | None = None
+        self._connected = False
+        self._lost: LinkLost | None = None
 
     # -- link hooks ----------------------------------------------------------------------
     @abstractmethod
@@ -272,9 +281,35 @@ class DeviceProtocolTransport(Transport):
         return "check that the device is connected, powered and running motorid firmware"
 
     # -- helpers -------------------------------------------------------------------------
+    def _closed_error(self) -> LinkLost:
+        return LinkLost(f"{self._link_name()} is closed")
+
     def _send(self, msg: Message) -> None:
         with self._send_lock:
-            self._send_message(msg)
+            if self._lost is not None:
+                raise self._lost
+            if not self._connected:
+                raise self._closed_error()
+            try:
+                self._send_message(msg)
+            except LinkLost as lost:
+                self._lost = lost
+                raise
+
+    def _recv(self, timeout: float) -> Message | ForeignInfo | None:
+        """Next device message within ``timeout`` s (``None`` if none), or :class:`LinkLost`."""
+        if not self._connected:
+            raise self._closed_error()
+        if self._lost is not None:
+            msg = self._recv_message(0.0)  # what arrived before the loss comes first
+            if msg is None:
+                raise self._lost
+            return msg
+        try:
+            return self._recv_message(timeout)
+        except LinkLost as lost:
+            self._lost = lost
+            raise
 
     def _send_quietly(self, msg: Message) -> None:
         try:
@@ -298,30 +333,35 @@ class DeviceProtocolTransport(Transport):
 
     # -- Transport hooks -----------------------------------------------------------------
     def _open(self) -> DeviceInfo:
+        self._lost = None
         self._connect()
+        self._connected = True
         try:
             return self._handshake()
         except BaseException:
-            self._disconnect()
+            self._release()
             raise
+
+    def _release(self) -> None:
+        with self._send_lock:  # a heartbeat in flight finishes first; none starts after
+            self._connected = False
+        self._disconnect()
 
     def _handshake(self) -> DeviceInfo:
         name = self._link_name()
-        start = time.monotonic()
-        deadline = start + self.handshake_timeout
-        next_hello = start
+        deadline = Deadline(self.handshake_timeout)
+        next_hello = Deadline(0.0)
         info: Info | ForeignInfo | None = None
         while info is None:
-            now = time.monotonic()
-            if now >= deadline:
+            if deadline.expired():
                 raise HandshakeTimeout(
                     f"no answer from {name} within {self.handshake_timeout:g} s; "
                     f"{self._no_answer_hint()}"
                 )
-            if now >= next_hello:
+            if next_hello.expired():
                 self._send(Hello(PROTOCOL_VERSION))
-                next_hello = now + self.hello_interval
-            msg = self._recv_message(max(min(next_hello, deadline) - now, 0.0))
+                next_hello.restart(self.hello_interval)
+            msg = self._recv(next_hello.sooner(deadline).time_left())
             if isinstance(msg, (Info, ForeignInfo)):
                 info = msg
         if info.protocol_version != PROTOCOL_VERSION or isinstance(info, ForeignInfo):
@@ -336,9 +376,9 @@ class DeviceProtocolTransport(Transport):
         return device_info_from(info, self.scheme, name)
 
     def _collect_latched_fault(self, code: int) -> None:
-        deadline = time.monotonic() + 0.5
-        while (left := deadline - time.monotonic()) > 0:
-            msg = self._recv_message(left)
+        deadline = Deadline(0.5)
+        while not deadline.expired():
+            msg = self._recv(deadline.time_left())
             if isinstance(msg, Fault):
                 break
         warnings.warn(
@@ -351,7 +391,7 @@ class DeviceProtocolTransport(Transport):
         self._send_quietly(Stop())
 
     def _close(self) -> None:
-        self._disconnect()
+        self._release()
 
     def _run(self, request: ExperimentRequest, stats: ExperimentStats) -> Iterator[SampleBlock]:
         info = self.info
@@ -373,22 +413,20 @@ class DeviceProtocolTransport(Transport):
             self._await_ack(run)
             heartbeat.start()
             # the first block completes one period after RUN plus one block duration
-            last_progress = time.monotonic() + period
+            stalled = Deadline(stall + period)
+            done_grace = Deadline(None)
             while True:
-                left = last_progress + stall - time.monotonic()
-                if next_k >= request.n_samples:
-                    # every sample is in: wait a little for DONE, which may have been lost
-                    left = min(left, last_progress + DONE_GRACE - time.monotonic())
-                    if left <= 0:
-                        stats.link["done_lost"] = 1
-                        return
-                if left <= 0:
+                if done_grace.expired():
+                    # every sample is in, and DONE did not follow: it was lost
+                    stats.link["done_lost"] = 1
+                    return
+                if stalled.expired():
                     raise StallTimeout(
                         f"experiment {request.experiment_id}: no samples from {self._link_name()}"
                         f" for {stall:.3g} s while waiting for sample {next_k} of "
                         f"{request.n_samples}; the device stalled (stop it and run again)"
                     )
-                msg = self._recv_message(min(left, 0.1))
+                msg = self._recv(stalled.sooner(done_grace).time_left(0.1))
                 if msg is None:
                     continue
                 if isinstance(msg, Samples):
@@ -399,11 +437,12 @@ class DeviceProtocolTransport(Transport):
                     t = (t0 + np.arange(n, dtype=np.int64) * period_us) / 1e6
                     u = msg.u.astype(np.float64) * volts_per_count
                     y = msg.dcount.astype(np.float64) * speed_per_count
-                    last_progress = time.monotonic()
                     next_k = max(next_k, msg.k0 + n)
                     yield SampleBlock(request.experiment_id, msg.seq, msg.k0, t, u, y)
                     # time the consumer spends on a block is not the device's silence
-                    last_progress = time.monotonic()
+                    stalled.restart(stall)
+                    if next_k >= request.n_samples:
+                        done_grace.restart(DONE_GRACE)
                 elif isinstance(msg, Done):
                     if msg.experiment_id != exp:
                         continue
@@ -429,9 +468,9 @@ class DeviceProtocolTransport(Transport):
                 stats.link[key] = value - counters_at_start.get(key, 0)
 
     def _await_ack(self, run: Run) -> None:
-        deadline = time.monotonic() + self.ack_timeout
-        while (left := deadline - time.monotonic()) > 0:
-            msg = self._recv_message(left)
+        deadline = Deadline(self.ack_timeout)
+        while not deadline.expired():
+            msg = self._recv(deadline.time_left())
             if isinstance(msg, Ack) and msg.acked == MessageType.RUN:
                 return
             if isinstance(msg, Nack) and msg.rejected == MessageType.RUN:

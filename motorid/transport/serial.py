@@ -82,7 +82,6 @@ class SerialTransport(DeviceProtocolTransport):
         self._queue: queue.Queue[Message | ForeignInfo | BaseException] = queue.Queue()
         self._reader: threading.Thread | None = None
         self._stopping = threading.Event()
-        self._lost: LinkLost | None = None
 
     # -- link hooks ----------------------------------------------------------------------
     def _link_name(self) -> str:
@@ -131,26 +130,18 @@ class SerialTransport(DeviceProtocolTransport):
         self._serial = None
 
     def _send_message(self, msg: Message) -> None:
-        if self._lost is not None:
-            raise self._lost
-        ser = self._serial
-        if ser is None:
-            raise LinkLost(f"{self._link_name()} is closed")
         try:
-            ser.write(encode_message(msg))
+            self._serial.write(encode_message(msg))
         except (serial.SerialException, OSError) as err:
             raise self._link_lost(err) from None
 
     def _recv_message(self, timeout: float) -> Message | ForeignInfo | None:
-        if self._lost is not None and self._queue.empty():
-            raise self._lost
         try:
-            item = self._queue.get(timeout=max(timeout, 0.0))
+            item = self._queue.get(timeout=timeout) if timeout > 0 else self._queue.get_nowait()
         except queue.Empty:
             return None
         if isinstance(item, BaseException):
-            self._lost = item if isinstance(item, LinkLost) else self._link_lost(item)
-            raise self._lost
+            raise item if isinstance(item, LinkLost) else self._link_lost(item)
         return item
 
     def _link_counters(self) -> dict[str, int]:
