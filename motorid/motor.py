@@ -41,6 +41,19 @@ class DCMotor:
         Back-EMF constant, V·s/rad.
     K2 : float
         Torque constant, N·m/A.
+
+    Examples
+    --------
+    The paper's motor gives its eq. (2) and, sampled at 0.1 s, its eq. (3):
+
+    >>> num, den = PAPER_MOTOR.tf_coefficients()
+    >>> num.tolist(), den.round(6).tolist()
+    ([20.0], [1.0, 20.5, 50.0])
+    >>> round(PAPER_MOTOR.static_gain, 6)
+    0.4
+    >>> theta, na, nb, nk = PAPER_MOTOR.discretize(0.1).arx_theta("speed")
+    >>> theta.round(4).tolist(), (na, nb, nk)
+    ([-0.9244, 0.1287, 0.0541, 0.0276], (2, 2, 1))
     """
 
     J: float

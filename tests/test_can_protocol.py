@@ -36,6 +36,8 @@ from motorid.protocol.messages import (
     Stop,
 )
 
+pytestmark = pytest.mark.can
+
 DBC_PATH = Path(__file__).resolve().parent.parent / "docs" / "motorid.dbc"
 
 INFO = Info(1, 0, 1, 0, 16_000_000, 100, 1_000_000, 16384, 255, 12000, 32, 0)
@@ -92,7 +94,7 @@ def test_samples_become_a_header_and_one_frame_per_sample_with_time_low_bits():
 
 def test_every_frame_fits_classic_can_and_the_two_directions_never_share_an_id():
     assert pcan.HOST_COMMANDS.isdisjoint(pcan.DEVICE_COMMANDS)
-    assert all(lay.size <= 8 for lay in pcan.LAYOUTS.values())
+    assert pcan.LAYOUTS and all(lay.size <= 8 for lay in pcan.LAYOUTS.values())
     messages = [INFO, DeviceHeartbeat(123, 1), Ack(3), Nack(3, 4), _samples(0, 32),
                 Done(7, 100, 4, 0, 0, 0), Fault(1, 99)]
     for m in messages:

@@ -26,6 +26,8 @@ from motorid.signals import PRBS
 from motorid.transport import ExperimentRequest, HandshakeTimeout, LinkLost
 from motorid.transport.can import CanTransport
 
+pytestmark = pytest.mark.can
+
 NO_SLEEP = {"sleep_after_open": 0}  # the emulated adapter does not reset when opened
 
 
@@ -147,6 +149,7 @@ def test_killing_the_adapter_mid_run_is_link_lost_within_a_second(emulator):
     assert tr.last_stats.n_received == received >= 300
 
 
+@pytest.mark.slow
 def test_motorid_run_over_slcan_from_the_readme(emulator, tmp_path):
     _, pty = emulator("--config", "can", cli=True)
     env = {**os.environ, "CAN_CONFIG": json.dumps(NO_SLEEP)}

@@ -29,6 +29,8 @@ from motorid.transport import (
 )
 from motorid.transport.can import CanTransport
 
+pytestmark = pytest.mark.can
+
 MOTOR = DCMotor(J=1e-4, b=5e-5, R=1.0, L=1e-3, K1=0.05, K2=0.05)
 DT = 0.002
 _channels = itertools.count()
@@ -68,6 +70,7 @@ def _config(experiments: int, samples: int) -> object:
     }, name="can-test")
 
 
+@pytest.mark.slow
 def test_study_on_the_virtual_bus_records_a_session_and_recovers_the_motor(channel, tmp_path):
     from motorid.runner import Runner
 

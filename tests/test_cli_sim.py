@@ -177,6 +177,7 @@ def test_sessions_table_lists_the_run(paper_session, capsys):
     assert gain == pytest.approx(0.4, rel=0.02)  # the fitted static gain, rad/s per V
 
 
+@pytest.mark.slow
 def test_prbs_run_on_the_uno_rig_fits_the_mean_speed_model(tmp_path):
     r = motorid("run", "--sim", "--config", "uno", "--experiments", "2", "--quiet",
                 "--no-plots", "--out", "out", cwd=tmp_path)
@@ -208,6 +209,7 @@ def test_prbs_run_on_the_uno_rig_fits_the_mean_speed_model(tmp_path):
         assert max(model.time_constants) == pytest.approx(tau_true, rel=tau_tol), name
 
 
+@pytest.mark.slow
 def test_prbs_excitation_on_the_paper_motor(tmp_path):
     cfg = tmp_path / "prbs.toml"
     cfg.write_text(
@@ -227,6 +229,7 @@ def test_prbs_excitation_on_the_paper_motor(tmp_path):
     assert m["metrics"]["oe"]["theta_error"] < 0.03 < m["metrics"]["mean"]["theta_error"]
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_a_realtime_run(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     proc = subprocess.Popen([sys.executable, "-m", "motorid", "run", "--sim", "--realtime",
@@ -352,4 +355,5 @@ def test_view_web_serves_the_recording_on_localhost(paper_session):
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+        proc.stdout.close()
     assert proc.returncode in (0, 130, -signal.SIGINT)

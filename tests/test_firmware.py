@@ -36,7 +36,7 @@ from motorid.protocol.messages import (
     Stop,
 )
 
-pytestmark = pytest.mark.firmware
+pytestmark = [pytest.mark.serial, pytest.mark.firmware]
 
 _spec = importlib.util.spec_from_file_location("motorid_firmware_harness",
                                                REPO / "firmware" / "sim" / "harness.py")
@@ -200,6 +200,7 @@ def test_transmit_overflow_is_counted_in_done_never_silent(build_115k, tmp_path)
     assert 0 < done.tx_dropped < n_blocks
     assert len(samples) + done.tx_dropped == n_blocks
     # what arrives is intact and in place: the gaps are whole, numbered blocks
+    assert samples
     assert all(s.k0 == 32 * s.seq for s in samples)
     assert all(np.array_equal(s.u, np.full(len(s.u), -64)) for s in samples)
     assert len({s.seq for s in samples}) == len(samples)

@@ -21,7 +21,7 @@ from test_firmware import harness, require_firmware_toolchain
 
 from motorid.signals import PRBS
 
-pytestmark = pytest.mark.firmware
+pytestmark = [pytest.mark.serial, pytest.mark.firmware]
 
 EXCITATION = {"high": 4.0, "low": -4.0, "order": 7, "seed": 1}
 
@@ -75,7 +75,8 @@ def run_on_harness(build: tuple[Path, Path], baud: int, config: Path, workdir: P
 
 
 def read_samples(session: Path) -> dict[int, dict[str, np.ndarray]]:
-    rows = list(csv.DictReader((session / "samples.csv").open()))
+    with (session / "samples.csv").open() as f:
+        rows = list(csv.DictReader(f))
     out: dict[int, dict[str, np.ndarray]] = {}
     for e in sorted({int(r["experiment"]) for r in rows}):
         mine = [r for r in rows if int(r["experiment"]) == e]
@@ -117,6 +118,7 @@ def static_gain(theta) -> float:
     return float(theta[2:].sum() / (1.0 + theta[:2].sum()))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("baud", [1_000_000, 115_200])
 def test_1khz_prbs_on_the_firmware_identifies_the_harness_plant(builds, tmp_path, baud):
     config = write_config(tmp_path / "fw.toml", 0.001, 1000, 3, clock_period=5)
@@ -144,6 +146,7 @@ def test_1khz_prbs_on_the_firmware_identifies_the_harness_plant(builds, tmp_path
     assert np.sqrt(np.mean((respond(oe) - y_true) ** 2)) < 0.02 * np.sqrt(np.mean(y_true**2))
 
 
+@pytest.mark.slow
 def test_5khz_at_1mbaud_streams_without_gaps(builds, tmp_path):
     config = write_config(tmp_path / "fw.toml", 0.0002, 2500, 2, clock_period=25)
     session = run_on_harness(builds[1_000_000], 1_000_000, config, tmp_path)

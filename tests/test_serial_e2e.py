@@ -21,6 +21,8 @@ from scipy.signal import lfilter
 
 from motorid.config import load_config
 
+pytestmark = pytest.mark.serial
+
 REPO = Path(__file__).resolve().parent.parent
 MOTORID = [sys.executable, "-m", "motorid"]
 
@@ -124,6 +126,7 @@ def uno_once(tmp_path_factory) -> Path:
     return study_config(tmp_path_factory.mktemp("cfg"), "uno", experiments="1", rest="0.1")
 
 
+@pytest.mark.slow
 def test_paper_study_over_the_emulator_matches_a_sim_session(tmp_path, emulator, paper_toml):
     emu = emulator("--time-scale", "8")
     done = motorid_run("--port", emu.path, "--config", str(paper_toml), out=tmp_path / "serial")
@@ -157,6 +160,7 @@ def test_paper_study_over_the_emulator_matches_a_sim_session(tmp_path, emulator,
     assert list(csv_rows(sim_path)[0]) == list(rows[0]) == ["experiment", "k", "t", "u", "y"]
 
 
+@pytest.mark.slow
 def test_prbs_at_1khz_has_no_gaps_and_finds_the_motor(tmp_path, emulator, uno_toml):
     emu = emulator("--config", "uno")
     done = motorid_run("--port", emu.path, "--config", str(uno_toml), out=tmp_path)
@@ -172,6 +176,7 @@ def test_prbs_at_1khz_has_no_gaps_and_finds_the_motor(tmp_path, emulator, uno_to
     assert_models_match(path, session, load_config("uno").sim.motor, 0.001, 1000)
 
 
+@pytest.mark.slow
 def test_lost_corrupted_and_garbage_frames_are_counted_and_the_run_goes_on(
         tmp_path, emulator, uno_once):
     # device side: block seq 2 lost; link: every 10th block sent corrupted (seq 10, 20, 30),
@@ -194,6 +199,7 @@ def test_lost_corrupted_and_garbage_frames_are_counted_and_the_run_goes_on(
     assert "gaps: 4 (128 samples missing)" in report
 
 
+@pytest.mark.slow
 def test_device_that_vanishes_aborts_with_every_sample_on_disk(tmp_path, emulator, uno_once):
     emu = emulator("--config", "uno", "--disconnect-after", "0")
     done = motorid_run("--port", emu.path, "--config", str(uno_once), out=tmp_path)
@@ -206,6 +212,7 @@ def test_device_that_vanishes_aborts_with_every_sample_on_disk(tmp_path, emulato
     assert [int(r["k"]) for r in csv_rows(path)] == list(range(480))
 
 
+@pytest.mark.slow
 def test_stalled_device_times_out_naming_experiment_and_sample(tmp_path, emulator, uno_once):
     emu = emulator("--config", "uno", "--stall-at", "100")
     done = motorid_run("--port", emu.path, "--config", str(uno_once), out=tmp_path)
@@ -216,6 +223,7 @@ def test_stalled_device_times_out_naming_experiment_and_sample(tmp_path, emulato
     assert session["status"] == "aborted" and len(csv_rows(path)) == 96
 
 
+@pytest.mark.slow
 def test_wrong_protocol_version_is_refused_naming_both(tmp_path, emulator, uno_once):
     emu = emulator("--protocol-version", "2")
     done = motorid_run("--port", emu.path, "--config", str(uno_once), out=tmp_path)

@@ -55,6 +55,14 @@ def test_no_ports_says_what_to_do():
     assert format_ports_table([]).startswith("no serial ports found; plug the board in")
 
 
-def test_listing_this_machine_does_not_fail():
+def test_listing_this_machine_shows_each_of_its_ports():
+    from serial.tools.list_ports import comports
+
+    ports = sorted(p.device for p in comports())
     text = format_ports_table()
-    assert text.startswith(("PORT", "no serial ports found"))
+    if not ports:
+        assert text.startswith("no serial ports found")
+        return
+    lines = text.splitlines()
+    assert lines[0].split()[0] == "PORT"
+    assert [line.split()[0] for line in lines[1:1 + len(ports)]] == ports

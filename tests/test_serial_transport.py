@@ -33,6 +33,8 @@ from motorid.transport import (
 )
 from motorid.transport.serial import SerialTransport, open_error_line
 
+pytestmark = pytest.mark.serial
+
 UNO_MOTOR = DCMotor(J=2e-5, b=1e-5, R=3.0, L=1.5e-3, K1=0.03, K2=0.03)
 PRBS_1K = PRBS(high=9.0, low=3.0, order=7, clock_period=10, seed=1)
 

@@ -77,6 +77,7 @@ def test_running_session_is_readable_and_a_torn_line_is_ignored(tmp_path):
     assert data.status == "running"
     assert len(data.samples) == 10
     assert json.loads((w.path / "session.json").read_text())["status"] == "running"
+    w.abort("test over", None)
 
 
 def test_unwritable_out_is_one_clear_error(tmp_path):

@@ -137,12 +137,14 @@ class UnoSim:
             cmd.append("--trace")
         if self.encoder_jump_s is not None:
             cmd += ["--encoder-jump", repr(self.encoder_jump_s)]
-        self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        stderr_path = self.workdir / "stderr.txt"
+        with open(stderr_path, "wb") as stderr:  # the child keeps its own descriptor
+            self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=stderr)
         deadline = time.monotonic() + timeout
         while not pty_file.exists():
             if self._proc.poll() is not None:
                 raise RuntimeError(f"uno-sim exited with {self._proc.returncode}: "
-                                   f"{self._proc.stderr.read().decode(errors='replace')}")
+                                   f"{stderr_path.read_text(errors='replace')}")
             if time.monotonic() > deadline:
                 self.stop()
                 raise RuntimeError(f"uno-sim gave no pty within {timeout} s")

@@ -1,4 +1,4 @@
-"""The examples in the identification docstrings run and print what they say."""
+"""The examples in the docstrings run and print what they say."""
 
 from __future__ import annotations
 
@@ -8,10 +8,13 @@ import importlib
 import pytest
 
 MODULES = ["motorid.ident.experiment", "motorid.ident.estimate", "motorid.ident.rls",
-           "motorid.ident.crb", "motorid.ident.study"]
+           "motorid.ident.crb", "motorid.ident.study", "motorid.motor", "motorid.rig",
+           "motorid.sink", "motorid.transport.deadline", "motorid.protocol.frames",
+           "motorid.emulator.can_node"]
 
 
 @pytest.mark.parametrize("name", MODULES)
 def test_docstring_examples(name):
     result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0, f"{name} has no docstring examples to run"
     assert result.failed == 0
