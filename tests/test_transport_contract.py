@@ -238,19 +238,8 @@ def test_a_stalled_device_raises_stall_timeout(backend, stall_at):
 
 
 # -- 4 ---------------------------------------------------------------------------------------
-CAN_SILENCE_BUG = (
-    "CanTransport._recv_message calls _check_silence (its receive thread's last_frame older "
-    "than silence_timeout: LinkLost) before it takes the frames that thread already queued, "
-    "so when the node vanishes while the consumer is busy for more than silence_timeout "
-    "(0.5 s), LinkLost comes at once and the blocks the node sent before vanishing are never "
-    "yielded"
-)
-
-
 @pytest.mark.parametrize("consumer", ["prompt", "slow"])
-def test_a_vanished_device_raises_link_lost_within_a_second(backend, consumer, request):
-    if consumer == "slow" and backend.scheme == "can":
-        request.applymarker(pytest.mark.xfail(strict=True, reason=CAN_SILENCE_BUG))
+def test_a_vanished_device_raises_link_lost_within_a_second(backend, consumer):
     with backend.rig(Faults(vanish=True)) as rig, rig.transport() as tr:
         experiment = plan(tr.info)
         rig.arm_vanish(experiment)

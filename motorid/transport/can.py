@@ -293,13 +293,17 @@ class CanTransport(DeviceProtocolTransport):
     def _recv_message(self, timeout: float) -> Message | None:
         deadline = Deadline(timeout)
         while not self._pending:
-            self._check_silence(time.monotonic())
-            expired = deadline.expired()
-            msg = self._recv_frame(deadline.time_left(0.05))
+            # frames the receive thread queued before the node fell silent come first: the
+            # silence counts only once they are taken
+            msg = self._recv_frame(0.0)
             if msg is None:
-                if expired:
-                    return None
-                continue
+                self._check_silence(time.monotonic())
+                expired = deadline.expired()
+                msg = self._recv_frame(deadline.time_left(0.05))
+                if msg is None:
+                    if expired:
+                        return None
+                    continue
             self._pending.extend(self._assembler.feed(msg))
         return self._pending.popleft()
 
