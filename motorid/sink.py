@@ -17,15 +17,12 @@ needs. Sinks only consume: none of them feeds anything back into the runner.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from motorid.config import Config
 from motorid.transport.base import DeviceInfo, ExperimentStats, SampleBlock, TrueModel
-
-if TYPE_CHECKING:  # pragma: no cover
-    from motorid.analysis import StudyResult
-    from motorid.config import Config
 
 __all__ = ["RunContext", "ExperimentRecord", "LiveEstimate", "Sink", "SinkBase",
            "contiguous_pieces"]
@@ -167,8 +164,9 @@ class Sink(Protocol):
     def experiment_end(self, record: ExperimentRecord, live: LiveEstimate) -> None:
         """An experiment ended and was fitted; ``live`` holds the estimates so far."""
 
-    def finish(self, result: StudyResult) -> None:
-        """The run completed; ``result`` is its analysis."""
+    def finish(self, result: Any) -> None:
+        """The run completed; ``result`` is its analysis
+        (:class:`motorid.analysis.StudyResult`)."""
 
     def abort(self, reason: str, partial: ExperimentStats | None) -> None:
         """The run stopped early (``reason`` is one line); ``partial`` counts the
@@ -187,7 +185,7 @@ class SinkBase:
     def experiment_end(self, record: ExperimentRecord, live: LiveEstimate) -> None:
         """Do nothing."""
 
-    def finish(self, result: StudyResult) -> None:
+    def finish(self, result: Any) -> None:
         """Do nothing."""
 
     def abort(self, reason: str, partial: ExperimentStats | None) -> None:

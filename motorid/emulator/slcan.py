@@ -205,7 +205,7 @@ def serve(args: argparse.Namespace) -> int:
     (default 1,000,000) and ``lose_sample`` (sample indices whose SAMPLE frame is lost).
     Prints the pty path as the first line of stdout.
     """
-    from motorid.emulator.cli import device_from_args
+    from motorid.emulator.options import device_from_args
 
     node_id = getattr(args, "node", None) or 0
     bitrate = getattr(args, "bitrate", None) or 1_000_000
@@ -275,7 +275,7 @@ def add_can_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m motorid.emulator.slcan [--node N] [--bitrate B] [emulate options]``."""
-    from motorid.emulator.cli import add_arguments
+    from motorid.emulator.options import add_arguments
 
     parser = argparse.ArgumentParser(
         prog="python -m motorid.emulator.slcan",
