@@ -17,7 +17,7 @@ from scipy.linalg import expm
 
 from motorid.motor import DCMotor
 
-__all__ = ["LOAD_KINDS", "LoadTorque", "RigOptions", "MotorRig"]
+__all__ = ["LOAD_KINDS", "LoadTorque", "RigOptions", "MotorRig", "RigSample", "CurrentSensor"]
 
 
 LOAD_KINDS = ("none", "constant", "step", "random")
@@ -125,6 +125,100 @@ class RigOptions:
         """True when the rig is the linear motor of eq. (1) plus output noise only."""
         return (not self.supply_voltage and not self.pwm_max and not self.friction
                 and not self.encoder_cpr and self.load.kind in ("none", "constant"))
+
+
+@dataclass(frozen=True)
+class CurrentSensor:
+    """A current sensor read by an ADC (a shunt amplifier such as an INA169, or a Hall
+    sensor such as an ACS712): how a device turns the armature current into counts.
+
+    Parameters
+    ----------
+    mv_per_a : float
+        Sensitivity, mV per A.
+    zero_mv : float
+        Output at 0 A, mV (mid-supply for a bidirectional Hall sensor, 0 for a shunt amplifier).
+    ref_mv : float
+        ADC reference, mV.
+    bits : int
+        ADC resolution.
+    noise_std : float
+        Sensor noise, A (Gaussian, before quantisation).
+    bidirectional : bool
+        The output follows the sign of the current; ``False``: the sensor sees the
+        magnitude only (the host signs it by the applied voltage).
+
+    Examples
+    --------
+    >>> s = CurrentSensor(mv_per_a=185.0, zero_mv=2500.0)
+    >>> counts = s.adc(np.array([0.0, 1.0, -1.0]))
+    >>> counts.tolist(), s.amps(counts).round(3).tolist()
+    ([512, 549, 474], [0.013, 0.99, -0.99])
+    """
+
+    mv_per_a: float = 1000.0
+    zero_mv: float = 0.0
+    ref_mv: float = 5000.0
+    bits: int = 10
+    noise_std: float = 0.0
+    bidirectional: bool = True
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.mv_per_a) and self.mv_per_a > 0):
+            raise ValueError(f"current sensor mv_per_a must be > 0, got {self.mv_per_a!r}")
+        if not (math.isfinite(self.ref_mv) and self.ref_mv > 0):
+            raise ValueError(f"current sensor ref_mv must be > 0, got {self.ref_mv!r}")
+        if int(self.bits) != self.bits or not 1 <= self.bits <= 16:
+            raise ValueError(f"current sensor bits must be 1..16, got {self.bits!r}")
+        if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
+            raise ValueError(f"current sensor noise_std must be ≥ 0, got {self.noise_std!r}")
+
+    @property
+    def amps_per_count(self) -> float:
+        """Current per ADC count, A."""
+        return self.ref_mv / 2**self.bits / self.mv_per_a
+
+    def adc(self, current: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """ADC counts (int64, clipped to the ADC's range) for the armature ``current`` (A)."""
+        i = np.asarray(current, dtype=float)
+        if self.noise_std and rng is not None:
+            i = i + rng.normal(0.0, self.noise_std, i.shape)
+        if not self.bidirectional:
+            i = np.abs(i)
+        mv = self.zero_mv + i * self.mv_per_a
+        counts = np.floor(mv / self.ref_mv * 2**self.bits)
+        return np.clip(counts, 0, 2**self.bits - 1).astype(np.int64)
+
+    def amps(self, counts: np.ndarray, sign: np.ndarray | None = None) -> np.ndarray:
+        """The current (A) that ``counts`` stand for, at the middle of each count.
+
+        ``sign``: for a magnitude-only sensor, the sign of the applied voltage.
+        """
+        mv = (np.asarray(counts, dtype=float) + 0.5) * (self.ref_mv / 2**self.bits)
+        i = (mv - self.zero_mv) / self.mv_per_a
+        if not self.bidirectional and sign is not None:
+            i = i * np.sign(sign)
+        return i
+
+
+@dataclass(frozen=True)
+class RigSample:
+    """What one call of :meth:`MotorRig.sample` measured, one entry per sample instant.
+
+    Attributes
+    ----------
+    y : ndarray
+        Measured speed, rad/s (noise included).
+    dcount : ndarray or None
+        Encoder count differences (int64) with an encoder, else ``None``.
+    i : ndarray
+        Armature current at the instants, A (the true state; a sensor adds its own noise
+        and quantisation, :class:`CurrentSensor`).
+    """
+
+    y: np.ndarray
+    dcount: np.ndarray | None
+    i: np.ndarray
 
 
 class MotorRig:
@@ -286,7 +380,23 @@ class MotorRig:
         """
         if not self.options.encoder_cpr:
             raise ValueError("measure_counts needs an encoder: set encoder_cpr > 0")
-        dcount = self._counts(self._step(u_applied))
+        return self._noisy_counts(self._counts(self._step(u_applied)))
+
+    def sample(self, u_applied: np.ndarray) -> RigSample:
+        """Apply ``u_applied`` like :meth:`measure` and return everything a device measures:
+        the speed, the encoder counts (with an encoder) and the armature current."""
+        states = self._step(u_applied)
+        i = states[:, 0].copy()
+        if self.options.encoder_cpr:
+            dcount = self._noisy_counts(self._counts(states))
+            y = dcount * (2 * math.pi / (self.options.encoder_cpr * self.dt))
+            return RigSample(y, dcount, i)
+        y = states[:, 1].copy()
+        if self.noise_sigma:
+            y = y + self.rng.normal(0.0, self.noise_sigma, len(y))
+        return RigSample(y, None, i)
+
+    def _noisy_counts(self, dcount: np.ndarray) -> np.ndarray:
         if self.noise_sigma:
             per_count = 2 * math.pi / (self.options.encoder_cpr * self.dt)
             noise = self.rng.normal(0.0, self.noise_sigma / per_count, len(dcount))

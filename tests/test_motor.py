@@ -181,3 +181,25 @@ def test_continuous_step_response_is_eq2_and_meets_the_discrete_model_at_samples
     theta, na, _, nk = PAPER_MOTOR.discretize(0.1).arx_theta("speed")
     discrete = _arx_simulate(theta, na, nk, np.ones(31))
     np.testing.assert_allclose(w[::10], discrete, atol=1e-12)  # ZOH is step-invariant
+
+
+def test_sample_returns_speed_counts_and_the_current_of_one_state():
+    from motorid.rig import CurrentSensor
+
+    motor = DCMotor(J=2e-4, b=1e-5, R=3.0, L=1.5e-3, K1=0.1, K2=0.1)
+    u = np.r_[0.0, np.full(199, 6.0)]
+    a = MotorRig(motor, 1e-3, RigOptions(encoder_cpr=4000))
+    b = MotorRig(motor, 1e-3, RigOptions(encoder_cpr=4000))
+    a.start_experiment()
+    b.start_experiment()
+    got = a.sample(u)
+    np.testing.assert_array_equal(got.dcount, b.measure_counts(u))  # the same state advance
+    np.testing.assert_allclose(got.y, got.dcount * 2 * math.pi / (4000 * 1e-3), rtol=0)
+    x, _ = motor.discretize(1e-3).simulate(u)
+    np.testing.assert_allclose(got.i, x[:200, 0], rtol=0, atol=1e-12)  # the state's current
+    # u[0] = 0, then 6 V from instant 1: after one period (two electrical τ) the current
+    assert got.i[1] == 0.0 and got.i[2] == pytest.approx(6.0 / 3.0 * (1 - math.exp(-2)), rel=0.05)
+    # a bidirectional Hall sensor at 185 mV/A: half a count of error after quantisation
+    sensor = CurrentSensor(mv_per_a=185.0, zero_mv=2500.0)
+    counts = sensor.adc(got.i)
+    assert np.abs(sensor.amps(counts) - got.i).max() <= 0.5 * sensor.amps_per_count + 1e-12
