@@ -109,7 +109,7 @@ run_strategy = st.builds(
     n_samples=st.integers(1, 0xFFFF), block_size=st.integers(1, 32),
     limit_duty=st.integers(0, 0xFFFF), host_timeout_ms=st.integers(0, 0xFFFF),
     kind=st.integers(0, 255), delay=st.integers(0, 0xFFFF),
-    level=st.integers(-32768, 32767), order=st.integers(0, 255), taps=st.integers(0, 0xFFFF),
+    order=st.integers(0, 255), taps=st.integers(0, 0xFFFF),
     seed=st.integers(0, 0xFFFF), clock_period=st.integers(0, 0xFFFF),
     low=st.integers(-32768, 32767), high=st.integers(-32768, 32767))
 

@@ -71,7 +71,7 @@ def _write(tmp_path, text):
     ("[experiment]\nsamples = 70000\n", ["samples", "70000", "1 to 65535"]),
     ("[experiment]\nexperiments = 2.5\n", ["experiments", "2.5", "whole number"]),
     ("[experiment]\nvoltage_limit = 0.5\n", ["peak 1 V", "voltage_limit = 0.5"]),
-    ("[excitation]\nkind = \"square\"\n", ["square", "chirp", "prbs"]),
+    ("[excitation]\nkind = \"sawtooth\"\n", ["sawtooth", "chirp", "prbs"]),
     ("[excitation]\nkind = \"prbs\"\nordr = 7\n", ["ordr", "allowed"]),
     ("[excitation]\nkind = \"prbs\"\norder = 40\n", ["order", "40"]),
     ("[fit]\nmethods = [\"magic\"]\n", ["magic", "oe"]),

@@ -1,20 +1,18 @@
-"""COBS + CRC-16 framing and the stream decoder: round trips, bad input, resynchronisation."""
+"""COBS + CRC-16 framing and the stream decoder: round trips, bad input, resynchronisation.
+
+The properties are checked on version 2's framing (CRC init 0xFFFF), the one a v2 link uses;
+version 1's weakness (a frame of zeros corrupted into a valid one) is shown as such."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from cobs import cobs
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from motorid.protocol.frames import (
-    MAX_FRAME,
-    FrameError,
-    StreamDecoder,
-    decode_frame,
-    encode_frame,
-    encode_message,
-)
+from motorid.protocol import frames
+from motorid.protocol.frames import MAX_FRAME, FrameError
 from motorid.protocol.messages import (
     MAX_PAYLOAD,
     ProtocolError,
@@ -25,6 +23,23 @@ from motorid.protocol.messages import (
 SETTINGS = settings(derandomize=True, max_examples=300, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])
 payloads = st.binary(min_size=1, max_size=MAX_PAYLOAD)
+V = 2
+
+
+def encode_frame(payload: bytes) -> bytes:
+    return frames.encode_frame(payload, V)
+
+
+def decode_frame(frame: bytes) -> bytes:
+    return frames.decode_frame(frame, V)
+
+
+def encode_message(msg) -> bytes:
+    return frames.encode_message(msg, V)
+
+
+def StreamDecoder() -> frames.StreamDecoder:  # noqa: N802 - stands for the class
+    return frames.StreamDecoder(versions=V)
 
 
 @SETTINGS
@@ -147,6 +162,8 @@ def test_decode_frame_names_the_failure():
     frame[2] ^= 0x10
     with pytest.raises(FrameError, match="CRC mismatch"):
         decode_frame(bytes(frame))
+    with pytest.raises(FrameError, match=r"CRC mismatch \(protocol v1 framing\)"):
+        frames.decode_frame(frames.encode_frame(b"\x04", 2)[:-1], 1)
     with pytest.raises(FrameError, match="fewer than 3"):
         decode_frame(b"\x02\x07")
 
@@ -156,7 +173,7 @@ def test_samples_block_round_trip_through_the_decoder():
     msg = Samples(9, 4, 123456, 128, rng.integers(-255, 256, 32).astype(np.int16),
                   rng.integers(-32768, 32768, 32).astype(np.int16))
     out = StreamDecoder().feed(encode_message(msg))
-    assert decode_device_message(out[0]) == msg
+    assert decode_device_message(out[0], V) == msg
 
 
 @SETTINGS
@@ -166,3 +183,33 @@ def test_decoding_an_arbitrary_payload_raises_only_protocol_error(payload):
         decode_device_message(payload)
     except ProtocolError:
         pass
+
+
+def test_v1_framing_takes_a_frame_of_zeros_with_one_bit_flipped():
+    # the defect of CRC-16/XMODEM's zero start (issue 12, item 13), the very case a random
+    # search finds: payload 00 00 has CRC 0000, its frame is 01 01 01 01 01 00; one flipped
+    # bit turns the first code byte into a delimiter, and what follows is a "valid" frame
+    frame = bytearray(frames.encode_frame(b"\x00\x00", 1))
+    assert bytes(frame) == bytes.fromhex("010101010100")
+    frame[0] ^= 0x01
+    assert frames.StreamDecoder(versions=1).feed(bytes(frame)) == [b"\x00"]
+    # in version 2 the same corruption is a CRC error
+    frame2 = bytearray(frames.encode_frame(b"\x00\x00", 2))
+    frame2[0] ^= 0x01
+    decoder = frames.StreamDecoder(versions=2)
+    assert decoder.feed(bytes(frame2)) == [] and decoder.counters.crc_errors == 1
+
+
+@SETTINGS
+@given(st.binary(min_size=1, max_size=MAX_PAYLOAD - 8), st.integers(1, 8))
+def test_v2_framing_rejects_zeros_prepended_to_any_payload(payload, zeros):
+    body = b"\x00" * zeros + payload
+    crc = frames.frame_crc(payload, 2)
+    frame = cobs.encode(body + bytes((crc & 0xFF, crc >> 8))) + b"\x00"
+    decoder = frames.StreamDecoder(versions=2)
+    assert decoder.feed(frame) == []
+    assert decoder.counters.crc_errors == 1
+    # where version 1 takes it whenever the payload's own CRC is reused
+    crc1 = frames.frame_crc(payload, 1)
+    frame1 = cobs.encode(body + bytes((crc1 & 0xFF, crc1 >> 8))) + b"\x00"
+    assert frames.StreamDecoder(versions=1).feed(frame1) == [body]

@@ -29,12 +29,43 @@ u8, u16, u32 = st.integers(0, 255), st.integers(0, 0xFFFF), st.integers(0, 0xFFF
 i16 = st.integers(-32768, 32767)
 
 
+_RUN_V1 = ("experiment_id sample_period_us n_samples block_size limit_duty host_timeout_ms "
+           "kind delay high order taps seed clock_period low").split()
+
+
 @settings(derandomize=True, max_examples=100, deadline=None)
-@given(st.tuples(u16, u32, u16, u8, u16, u16, u8, u16, i16, u8, u16, u16, u16, i16, i16))
-def test_run_round_trips(values):
-    run = Run(*values)
-    assert len(run.pack()) == 30
-    assert decode_host_message(run.pack()) == run
+@given(st.tuples(u16, u32, st.integers(1, 0xFFFF), u8, u16, u16, u8, u16, i16, u8, u16, u16,
+                 u16, i16))
+def test_run_round_trips_in_v1(values):
+    fields = dict(zip(_RUN_V1, values, strict=True))
+    if fields["kind"] == 1:
+        fields["low"] = 0  # a v1 STEP has only its level
+    run = Run(**fields)
+    assert len(run.pack(1)) == 30
+    assert decode_host_message(run.pack(1), 1) == run
+
+
+@settings(derandomize=True, max_examples=100, deadline=None)
+@given(st.tuples(u16, u32, u32, u8, u16, u16, u8, u8, u8, u32, u16, i16, i16, u8, u16, u16,
+                 u16, i16))
+def test_run_round_trips_in_v2(values):
+    names = ("experiment_id sample_period_us n_samples block_size limit_duty host_timeout_ms "
+             "mode channels kind repeat delay low high order taps seed clock_period "
+             "underrun_duty").split()
+    run = Run(**dict(zip(names, values, strict=True)))
+    assert len(run.pack(2)) == 38
+    assert decode_host_message(run.pack(2), 2) == run
+
+
+def test_a_v2_run_is_refused_in_v1_naming_the_field():
+    run = Run(1, 1000, 100, 10, 255, 0, kind=1, high=5, channels=1)
+    with pytest.raises(ProtocolError, match="field channels = 1 does not exist in protocol v1"):
+        run.pack(1)
+    with pytest.raises(ProtocolError, match="continuous"):
+        Run(1, 1000, 0, 10, 255, 0, kind=1, high=5).pack(1)
+    # v1's STEP level is v2's high
+    assert Run(1, 1000, 5, 1, 255, 0, kind=1, level=7) == Run(1, 1000, 5, 1, 255, 0, kind=1,
+                                                                high=7)
 
 
 @settings(derandomize=True, max_examples=100, deadline=None)
@@ -86,7 +117,7 @@ def test_prbs_carries_the_lfsr_definition():
 def test_a_signal_at_the_limit_is_never_clamped():
     for volts in np.linspace(0.01, 12.0, 300):
         run = build_run(ExperimentRequest(1, 0.001, 10, Step(volts), volts), UNO)
-        assert abs(run.level) <= run.limit_duty
+        assert abs(run.high) <= run.limit_duty
 
 
 @pytest.mark.parametrize(("period", "blocks"), [(1e-4, 32), (1e-3, 20), (0.01, 2), (0.1, 1)])

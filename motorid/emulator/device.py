@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from motorid.motor import PAPER_MOTOR, DCMotor
+from motorid.protocol.messages import LEGACY_VERSION as PROTOCOL_VERSION
 from motorid.protocol.messages import (
-    PROTOCOL_VERSION,
     Ack,
     DeviceHeartbeat,
     DeviceState,
@@ -99,7 +99,7 @@ def run_duty(run: Run) -> np.ndarray:
     n, delay = run.n_samples, run.delay
     duty = np.zeros(n, dtype=np.int16)
     if run.kind == ExcitationKind.STEP:
-        duty[min(delay, n):] = run.level
+        duty[min(delay, n):] = run.high
         return duty
     if run.kind != ExcitationKind.PRBS:
         raise ValueError(f"unknown excitation kind {run.kind}")

@@ -266,7 +266,9 @@ def encode_host_message(msg: Message, node: int) -> list[CanFrame]:
                        msg.host_timeout_ms, msg.kind, msg.delay),
             pack_frame(node, CanCommand.RUN_PRBS, msg.order, msg.taps, msg.seed,
                        msg.clock_period),
-            pack_frame(node, CanCommand.RUN, msg.experiment_id, msg.level, msg.low, msg.high),
+            pack_frame(node, CanCommand.RUN, msg.experiment_id,
+                       msg.high if msg.kind == ExcitationKind.STEP else 0, msg.low,
+                       0 if msg.kind == ExcitationKind.STEP else msg.high),
         ]
     if isinstance(msg, Stop):
         return [pack_frame(node, CanCommand.STOP)]

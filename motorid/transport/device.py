@@ -40,8 +40,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from motorid.protocol.messages import LEGACY_VERSION as PROTOCOL_VERSION
 from motorid.protocol.messages import (
-    PROTOCOL_VERSION,
     Ack,
     Done,
     DoneReason,
