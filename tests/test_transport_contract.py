@@ -271,7 +271,7 @@ def test_a_vanished_device_raises_link_lost_within_a_second(backend, consumer):
 
 
 # -- 5 ---------------------------------------------------------------------------------------
-@pytest.mark.parametrize("version", [0, 2])
+@pytest.mark.parametrize("version", [0, 3])
 def test_a_protocol_version_mismatch_is_refused_at_open_naming_both(backend, version):
     with backend.rig(Faults(protocol_version=version)) as rig:
         tr = rig.transport()

@@ -77,7 +77,7 @@ class CanNode:
         self.lose_samples = frozenset(lose_samples)
         self.heartbeat_interval = float(heartbeat_interval)
         self.counters = {"messages_in": 0, "frames_out": 0, "nacked": 0, "lost_on_purpose": 0}
-        self._assembler = HostMessageAssembler(node)
+        self._assembler = HostMessageAssembler(node, 1)
         self._period_us = 0
         self._next_heartbeat = 0.0
 
@@ -141,7 +141,7 @@ class CanNode:
                 self._period_us = run_period_us
             if isinstance(msg, DeviceHeartbeat):
                 self._next_heartbeat = now + self.heartbeat_interval
-            encoded = encode_device_message(msg, self.node, self._period_us)
+            encoded = encode_device_message(msg, self.node, self._period_us, version=1)
             if self.lose_samples and encoded and encoded[0].command == CanCommand.SAMPLES:
                 kept = [encoded[0]]
                 for f in encoded[1:]:

@@ -241,8 +241,9 @@ class _Message:
                 continue
             value, default = getattr(self, f.name), f.default
             if value != default:
+                shown = int(value) if isinstance(value, int) else value
                 raise ProtocolError(
-                    f"{self.TYPE.name} field {f.name} = {value!r} does not exist in protocol "
+                    f"{self.TYPE.name} field {f.name} = {shown!r} does not exist in protocol "
                     f"v{version}; the device needs protocol v{PROTOCOL_VERSION}")
 
     def pack(self, version: int = LEGACY_VERSION) -> bytes:

@@ -558,6 +558,7 @@ FILES: dict[str, Callable[[], str]] = {
     "framing-v2-rejects.txt": rejects_v2_text,
     "excitation-v2.txt": excitation_text,
     "speed-loop-v2.txt": speed_loop_text,
+    "can-v2.txt": can_v2_text,
 }
 """Every vector file, by name, and the function that writes it."""
 

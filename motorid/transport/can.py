@@ -186,7 +186,7 @@ class CanTransport(DeviceProtocolTransport):
         self._reader: _BusReader | None = None
         self._bus_config: dict[str, Any] = {}
         self._software_filter = False
-        self._assembler = DeviceMessageAssembler(node)
+        self._assembler = DeviceMessageAssembler(node, 1)
         self._pending: deque[Message] = deque()
         self._error_frames = 0
         self._error_run = 0
@@ -278,7 +278,7 @@ class CanTransport(DeviceProtocolTransport):
             self._assembler.reset()
         elif isinstance(msg, Run):
             self._assembler.expect(msg)
-        for frame in encode_host_message(msg, self.node):
+        for frame in encode_host_message(msg, self.node, 1):
             message = can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
                                   is_extended_id=False)
             try:

@@ -36,7 +36,6 @@ import threading
 import warnings
 from abc import abstractmethod
 from collections.abc import Iterator
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -49,6 +48,7 @@ from motorid.protocol.messages import (
     ExcitationKind,
     Fault,
     FaultCode,
+    ForeignInfo,
     Heartbeat,
     Hello,
     Info,
@@ -90,25 +90,6 @@ DONE_GRACE = 0.5
 
 _U16 = 0xFFFF
 _U32 = 1 << 32
-
-
-@dataclass(frozen=True)
-class ForeignInfo:
-    """An INFO that does not decode as protocol v1 but names its ``protocol_version``.
-
-    Every version keeps that byte first in INFO, so a link that cannot decode an INFO
-    hands this to the handshake, which refuses the device naming both versions.
-    """
-
-    protocol_version: int
-
-    @classmethod
-    def from_payload(cls, payload: bytes) -> ForeignInfo | None:
-        """The foreign INFO in ``payload``, or ``None`` if it is not one."""
-        if len(payload) >= 2 and payload[0] == MessageType.INFO \
-                and payload[1] != PROTOCOL_VERSION:
-            return cls(payload[1])
-        return None
 
 
 def fault_name(code: int) -> str:
