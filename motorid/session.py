@@ -250,8 +250,8 @@ class SessionWriter(SinkBase):
         if stats.done_reason == "complete" and stats.gaps == 0:
             self.meta["samples"]["experiments_complete"] += 1
         link = self.meta["link"]
-        for key in ("overruns", "tx_dropped"):
-            value = getattr(stats, key)
+        for key in ("overruns", "tx_dropped", "rx_overflows", "quadrature_errors", "underruns"):
+            value = getattr(stats, key, None)
             if value:
                 link[key] = link.get(key, 0) + value
         for key, value in stats.link.items():

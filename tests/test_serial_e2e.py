@@ -225,11 +225,11 @@ def test_stalled_device_times_out_naming_experiment_and_sample(tmp_path, emulato
 
 @pytest.mark.slow
 def test_wrong_protocol_version_is_refused_naming_both(tmp_path, emulator, uno_once):
-    emu = emulator("--protocol-version", "2")
+    emu = emulator("--protocol-version", "3")
     done = motorid_run("--port", emu.path, "--config", str(uno_once), out=tmp_path)
     assert done.returncode != 0
     line = done.stderr.strip().splitlines()[-1]
-    assert "speaks protocol version 2" in line and "speaks version 1" in line
+    assert "speaks protocol version 3" in line and "speaks versions 1 and 2" in line
 
 
 def test_ports_lists_without_error():

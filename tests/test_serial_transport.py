@@ -112,9 +112,9 @@ def test_two_experiments_in_a_row_share_the_device_clock():
 
 
 def test_device_clock_wrap_is_unwrapped():
-    start = (2**32 - 60_000) / 1e6  # 60 ms before the 32-bit microsecond counter wraps
+    start = (2**32 - 500_000) / 1e6  # 0.5 s before the 32-bit microsecond counter wraps
     with served(start_time=start) as server, SerialTransport(server.path) as tr:
-        _, s, stats = collect(tr, ExperimentRequest(1, 0.001, 200, Step(3.0), 10.0,
+        _, s, stats = collect(tr, ExperimentRequest(1, 0.001, 1000, Step(3.0), 10.0,
                                                     block_size=8))
     assert stats.gaps == 0
     np.testing.assert_allclose(np.diff(s["t"]), 0.001, atol=1e-9)
@@ -194,10 +194,10 @@ def test_device_that_vanishes_mid_experiment_is_a_clear_error_within_a_second():
 
 
 def test_wrong_protocol_version_is_refused_naming_both():
-    device = EmulatedDevice(faults=DeviceFaults(protocol_version=2))
+    device = EmulatedDevice(faults=DeviceFaults(protocol_version=3))
     with served(device) as server, pytest.raises(ProtocolMismatch) as err:
         SerialTransport(server.path).open()
-    assert "protocol version 2" in str(err.value) and "version 1" in str(err.value)
+    assert "protocol version 3" in str(err.value) and "versions 1 and 2" in str(err.value)
     assert "make -C firmware flash" in str(err.value)
 
 
@@ -216,7 +216,7 @@ def test_device_of_a_later_protocol_with_another_info_layout_is_refused():
     thread.start()
     try:
         with pytest.raises(ProtocolMismatch, match="protocol version 3, this motorid speaks "
-                                                   "version 1"):
+                                                   "versions 1 and 2"):
             SerialTransport(path, handshake_timeout=2.0).open()
     finally:
         thread.join(timeout=2)

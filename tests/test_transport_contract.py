@@ -281,7 +281,7 @@ def test_a_protocol_version_mismatch_is_refused_at_open_naming_both(backend, ver
             tr.info  # noqa: B018 - refused at open: no device information
         message = str(err.value)
         assert re.search(rf"\bversion {version}\b", message), message
-        assert re.search(r"\bversion 1\b", message), message
+        assert re.search(r"\bversions 1 and 2\b", message), message
         # the refused transport let go of the link: a second host gets the same answer
         with pytest.raises(ProtocolMismatch):
             rig.transport().open()

@@ -1,4 +1,4 @@
-"""CAN transport: protocol v1 on a CAN bus through python-can (``docs/protocol-can.md``).
+"""CAN transport: the motorid protocol (v2, or v1) on a CAN bus, through python-can.
 
 ``create_transport("can", channel="socketcan:can0", node=3, bitrate=1_000_000)``. The
 channel is ``INTERFACE:CHANNEL`` in python-can's terms (``socketcan:can0``,
@@ -20,15 +20,19 @@ stops (reported after :attr:`CanTransport.silence_timeout`, 0.5 s by default).
 from __future__ import annotations
 
 import queue
+import struct
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
 import can
 
 from motorid.protocol.can import (
+    LAYOUTS_V2,
+    CanCommand,
     CanFrame,
     DeviceMessageAssembler,
     arbitration_id,
@@ -95,13 +99,17 @@ class _BusReader(threading.Thread):
 
     Only standard data frames of ``node`` (when filtering in software) and error frames are
     queued; an exception that ends the thread is queued too, for the consumer to raise.
+    ``observe`` sees every data frame of the node as it arrives (the pacing of a streamed
+    experiment must not wait for the consumer).
     """
 
     def __init__(self, bus: can.BusABC, node: int, software_filter: bool,
-                 counters: dict[str, int]) -> None:
+                 counters: dict[str, int],
+                 observe: Callable[[can.Message], None] | None = None) -> None:
         super().__init__(name=f"motorid-can-rx-{node}", daemon=True)
         self.bus, self.node, self.software_filter = bus, node, software_filter
         self.counters = counters
+        self.observe = observe
         self.queue: queue.SimpleQueue[can.Message | BaseException] = queue.SimpleQueue()
         self.cpu_seconds = 0.0
         """CPU time this thread has used (updated as it runs)."""
@@ -127,6 +135,8 @@ class _BusReader(threading.Thread):
                     continue
                 if not msg.is_error_frame:
                     self.last_frame = time.monotonic()
+                    if self.observe is not None:
+                        self.observe(msg)
                 put(msg)
         except BaseException as exc:  # handed to the consumer, which raises LinkLost
             if not self._stopping.is_set():
@@ -138,6 +148,11 @@ class _BusReader(threading.Thread):
         self._stopping.set()
         if self.is_alive() and threading.current_thread() is not self:
             self.join(timeout=1.0)
+
+
+_HEADER = LAYOUTS_V2[CanCommand.SAMPLES].struct
+_STREAM = LAYOUTS_V2[CanCommand.HEARTBEAT_STREAM].struct
+_TIME = struct.Struct("<I")
 
 
 class CanTransport(DeviceProtocolTransport):
@@ -165,6 +180,7 @@ class CanTransport(DeviceProtocolTransport):
     """
 
     scheme = "can"
+    handshake_versions = (2,)  # no framing to tell versions apart: INFO names the node's
 
     def __init__(self, channel: str | None = None, node: int | None = 0,
                  bitrate: int | None = None, *, bus_options: dict[str, Any] | None = None,
@@ -186,11 +202,12 @@ class CanTransport(DeviceProtocolTransport):
         self._reader: _BusReader | None = None
         self._bus_config: dict[str, Any] = {}
         self._software_filter = False
-        self._assembler = DeviceMessageAssembler(node, 1)
+        self._assembler = DeviceMessageAssembler(node)
         self._pending: deque[Message] = deque()
         self._error_frames = 0
         self._error_run = 0
         self._last_error = ""
+        self._stream_level = 0
 
     # -- naming --------------------------------------------------------------------------
     def _link_name(self) -> str:
@@ -258,7 +275,7 @@ class CanTransport(DeviceProtocolTransport):
                         "bitrate 1000000")
             raise DeviceNotFound(f"cannot open CAN channel {where}: {text}; {hint}") from None
         self._reader = _BusReader(self._bus, self.node, self._software_filter,
-                                  self._assembler.counters)
+                                  self._assembler.counters, self._observe_frame)
         self._reader.start()
 
     def _disconnect(self) -> None:
@@ -272,13 +289,30 @@ class CanTransport(DeviceProtocolTransport):
             except Exception:  # shutting down a bus that already failed
                 pass
 
-    def _send_message(self, msg: Message) -> None:
+    def _set_version(self, version: int) -> None:
+        self._assembler.set_version(version)
+
+    def _observe_frame(self, msg: can.Message) -> None:
+        """Reader thread: what a frame says about a streamed experiment's progress."""
+        pacer = self._pacer
+        if pacer is None or self.protocol_version != 2:
+            return
+        command, data = msg.arbitration_id & 0x1F, msg.data
+        if command == CanCommand.SAMPLES and len(data) == 8:
+            k0, t0 = _HEADER.unpack(data)
+            pacer.note_block(k0, 0, t0)
+        elif command == CanCommand.HEARTBEAT_STREAM and len(data) == 4:
+            self._stream_level = _STREAM.unpack(data)[0]
+        elif command == CanCommand.HEARTBEAT and len(data) == 5:
+            pacer.note_heartbeat(_TIME.unpack_from(data)[0], self._stream_level)
+
+    def _send_message(self, msg: Message, version: int) -> None:
         bus = self._bus
         if isinstance(msg, Hello):
             self._assembler.reset()
         elif isinstance(msg, Run):
             self._assembler.expect(msg)
-        for frame in encode_host_message(msg, self.node, 1):
+        for frame in encode_host_message(msg, self.node, version):
             message = can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
                                   is_extended_id=False)
             try:

@@ -17,9 +17,19 @@ import threading
 import serial
 
 from motorid.protocol.frames import StreamDecoder, encode_message
-from motorid.protocol.messages import Message, ProtocolError, decode_device_message
+from motorid.protocol.messages import (
+    PROTOCOL_VERSION,
+    PROTOCOL_VERSIONS,
+    SAMPLES_HEADER_BYTES,
+    ForeignInfo,
+    Message,
+    MessageType,
+    ProtocolError,
+    decode_device_message,
+    row_bytes,
+)
 from motorid.transport.base import DeviceNotFound, ExperimentRequest, LinkLost, UnsupportedRequest
-from motorid.transport.device import DeviceProtocolTransport, ForeignInfo, build_run
+from motorid.transport.device import DeviceProtocolTransport, build_run
 
 __all__ = ["SerialTransport", "DEFAULT_BAUD", "open_error_line"]
 
@@ -76,8 +86,9 @@ class SerialTransport(DeviceProtocolTransport):
                              f"got {baud!r}")
         self.port = str(port)
         self.baud = int(baud)
-        self.decoder = StreamDecoder()
+        self.decoder = StreamDecoder(versions=(2, 1))
         self.bad_messages = 0
+        self._version: int | None = None
         self._serial: serial.SerialBase | None = None
         self._queue: queue.Queue[Message | ForeignInfo | BaseException] = queue.Queue()
         self._reader: threading.Thread | None = None
@@ -100,6 +111,9 @@ class SerialTransport(DeviceProtocolTransport):
             raise DeviceNotFound(open_error_line(self.port, err)) from None
         except ValueError as err:
             raise DeviceNotFound(f"cannot open serial port {self.port}: {err}") from None
+        self._version = None
+        self.decoder.accept((2, 1))
+        self.decoder.reset()
         try:
             ser.reset_input_buffer()
             # a lone delimiter ends any partial frame the device holds from an earlier host
@@ -129,9 +143,13 @@ class SerialTransport(DeviceProtocolTransport):
                 pass
         self._serial = None
 
-    def _send_message(self, msg: Message) -> None:
+    def _set_version(self, version: int) -> None:
+        self._version = version
+        self.decoder.accept(version)
+
+    def _send_message(self, msg: Message, version: int) -> None:
         try:
-            self._serial.write(encode_message(msg))
+            self._serial.write(encode_message(msg, version))
         except (serial.SerialException, OSError) as err:
             raise self._link_lost(err) from None
 
@@ -162,15 +180,27 @@ class SerialTransport(DeviceProtocolTransport):
                 data = ser.read(min(ser.in_waiting or 1, _READ_CHUNK))
                 if not data:
                     continue
-                for payload in decoder.feed(data):
+                version = self._version
+                if version is not None:
+                    tagged = [(version, p) for p in decoder.feed(data)]
+                else:
+                    tagged = decoder.feed_versioned(data)
+                for framing, payload in tagged:
+                    if (payload[0] == MessageType.INFO and len(payload) > 1
+                            and payload[1] in PROTOCOL_VERSIONS and payload[1] != framing):
+                        self.bad_messages += 1  # an INFO must come in its own framing
+                        continue
                     try:
-                        put(decode_device_message(payload))
+                        msg = decode_device_message(payload, framing)
                     except ProtocolError:
                         foreign = ForeignInfo.from_payload(payload)
                         if foreign is None:
                             self.bad_messages += 1
                         else:
                             put(foreign)
+                        continue
+                    self._observe(msg)
+                    put(msg)
         except (serial.SerialException, OSError, TypeError) as err:
             # TypeError: pyserial reading a descriptor closed under it
             if not self._stopping.is_set():
@@ -180,8 +210,10 @@ class SerialTransport(DeviceProtocolTransport):
     def check_request(self, request: ExperimentRequest) -> None:
         """Also refuse an experiment whose sample stream would not fit the baud rate."""
         super().check_request(request)
-        run = build_run(request, self.info)
-        frame_bytes = 1 + 11 + 4 * run.block_size + 2 + 2  # type, header, samples, CRC, COBS+0
+        version = self.protocol_version or PROTOCOL_VERSION
+        run = build_run(request, self.info, version)
+        body = 1 + SAMPLES_HEADER_BYTES[version] + row_bytes(run.channels) * run.block_size + 2
+        frame_bytes = body + 1 + body // 254 + 1  # type, header, rows, CRC; COBS codes, 0x00
         bits_per_s = 10 * frame_bytes * (1.0 / (run.sample_period_us / 1e6)) / run.block_size
         if bits_per_s > 0.9 * self.baud:
             raise UnsupportedRequest(
