@@ -7,7 +7,9 @@ A config has four tables (``[report]`` is optional)::
                   parameters used when another kind is chosen (``--excitation prbs``)
     [fit]         na nb nk methods
     [sim]         motor parameters J b R L K1 K2, seed, and rig options: noise_std
-                  noise_percent encoder_cpr supply_voltage pwm_max friction, [sim.load]
+                  noise_percent encoder_cpr supply_voltage pwm_max friction, [sim.load],
+                  [sim.current] (the current sensor: mv_per_a zero_mv ref_mv bits
+                  noise_std bidirectional)
 
 Every error is a :class:`ConfigError` whose message is one line naming the file, the key,
 the value and what is allowed. Configs shipped with motorid (``configs/*.toml``, installed as
@@ -25,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from motorid.motor import DCMotor
-from motorid.rig import LOAD_KINDS, LoadTorque, RigOptions
+from motorid.rig import LOAD_KINDS, CurrentSensor, LoadTorque, RigOptions
 from motorid.signals import Excitation, excitation_from_dict
 
 if sys.version_info >= (3, 11):
@@ -94,11 +96,13 @@ class FitConfig:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """The simulated rig: motor physics, rig options and the noise seed."""
+    """The simulated rig: motor physics, rig options, the noise seed, and the current
+    sensor (``None``: the sim reports the exact armature current)."""
 
     motor: DCMotor
     rig: RigOptions = field(default_factory=RigOptions)
     seed: int = 0
+    current: CurrentSensor | None = None
 
 
 @dataclass(frozen=True)
@@ -136,6 +140,8 @@ class Config:
             if f.name != "load":
                 sim[f.name] = getattr(rig, f.name)
         sim["load"] = dataclasses.asdict(rig.load)
+        if self.sim.current is not None:
+            sim["current"] = dataclasses.asdict(self.sim.current)
         return {
             "name": self.name,
             "source": self.source,
@@ -223,8 +229,9 @@ _FIT_KEYS = {"na", "nb", "nk", "methods"}
 _MOTOR_KEYS = ("J", "b", "R", "L", "K1", "K2")
 _RIG_KEYS = ("noise_std", "noise_percent", "encoder_cpr", "supply_voltage", "pwm_max",
              "friction", "substeps")
-_SIM_KEYS = {*_MOTOR_KEYS, *_RIG_KEYS, "seed", "load"}
+_SIM_KEYS = {*_MOTOR_KEYS, *_RIG_KEYS, "seed", "load", "current"}
 _LOAD_KEYS = {f.name for f in dataclasses.fields(LoadTorque)}
+_CURRENT_KEYS = {f.name for f in dataclasses.fields(CurrentSensor)}
 
 
 def config_from_dict(data: dict[str, Any], name: str = "config",
@@ -349,7 +356,33 @@ def _sim(s: dict[str, Any], where: str) -> SimConfig:
                           f"(got {rig_kw['noise_std']!r} and {rig_kw['noise_percent']!r})")
     rig = RigOptions(load=load, **rig_kw)
     seed = _check_int(f"{where}: [sim] seed", s.get("seed", 0), 0, None)
-    return SimConfig(motor=motor, rig=rig, seed=seed)
+    return SimConfig(motor=motor, rig=rig, seed=seed, current=_current(s, where))
+
+
+def _current(s: dict[str, Any], where: str) -> CurrentSensor | None:
+    if "current" not in s:
+        return None
+    c = s["current"]
+    if not isinstance(c, dict):
+        raise ConfigError(f"{where}: [sim.current] must be a table, got {c!r}")
+    _check_keys(where, "sim.current", c, _CURRENT_KEYS)
+    d = CurrentSensor()
+    bidirectional = c.get("bidirectional", d.bidirectional)
+    if not isinstance(bidirectional, bool):
+        raise ConfigError(f"{where}: [sim.current] bidirectional must be true or false, got "
+                          f"{bidirectional!r}")
+    return CurrentSensor(
+        mv_per_a=_check_float(f"{where}: [sim.current] mv_per_a",
+                              c.get("mv_per_a", d.mv_per_a), 0.0, 65535.0, low_open=True),
+        zero_mv=_check_float(f"{where}: [sim.current] zero_mv", c.get("zero_mv", d.zero_mv),
+                             -32768.0, 32767.0),
+        ref_mv=_check_float(f"{where}: [sim.current] ref_mv", c.get("ref_mv", d.ref_mv), 0.0,
+                            65535.0, low_open=True),
+        bits=_check_int(f"{where}: [sim.current] bits", c.get("bits", d.bits), 1, 16),
+        noise_std=_check_float(f"{where}: [sim.current] noise_std",
+                               c.get("noise_std", d.noise_std), 0.0, None),
+        bidirectional=bidirectional,
+    )
 
 
 def _excitation(table: dict[str, Any], where: str) -> Excitation:

@@ -46,6 +46,7 @@ __all__ = [
     "SpeedLoop",
     "LoopTrace",
     "run_loop",
+    "RigLoop",
     "setpoint_from_speed",
     "speed_from_setpoint",
     "sat16",
@@ -205,3 +206,59 @@ def speed_from_setpoint(r: Any, encoder_cpr: int, period: float) -> np.ndarray:
     """Speeds (rad/s) that setpoints ``r`` stand for."""
     scale = 2 * math.pi / (encoder_cpr * period * (1 << SPEED_SHIFT))
     return np.asarray(r, dtype=float) * scale
+
+
+class RigLoop:
+    """The loop closed around a simulated rig (:class:`motorid.rig.MotorRig` with an
+    encoder), one sample instant at a time, as the emulated device and the sim run it.
+
+    At each instant the encoder is read first (the count change over the period that ends
+    now, with the rig's measurement noise in whole counts), the loop computes ``u`` from
+    it, and the rig then applies ``u`` over the period; the armature current of the row is
+    the one at the instant.
+
+    ``MotorRig`` measures and advances in one call (:meth:`~motorid.rig.MotorRig.sample`),
+    while the loop needs the measurement before it can choose the input; so this reads the
+    instant's encoder count from the rig's state and its count reference. That reference is
+    the rig's own (``MotorRig._count_prev``): a public "measure now" on the rig would
+    replace the one private read here.
+
+    Parameters
+    ----------
+    rig : MotorRig
+        The plant, at the experiment's period, after its rest.
+    volts_per_duty : float
+        Supply voltage / pwm_max.
+    encoder_sign : {1, -1}
+        −1: the encoder's A and B are swapped (the device counts the other way).
+    """
+
+    def __init__(self, rig: Any, volts_per_duty: float, encoder_sign: int = 1) -> None:
+        if not rig.options.encoder_cpr:
+            raise ValueError("a closed loop needs an encoder on the rig (encoder_cpr > 0)")
+        self.rig = rig
+        self.volts_per_duty = float(volts_per_duty)
+        self.encoder_sign = 1 if encoder_sign >= 0 else -1
+        self._counts_per_rad = rig.options.encoder_cpr / (2 * math.pi)
+
+    def _dcount_now(self) -> int:
+        rig = self.rig
+        count = math.floor(float(rig.x[2]) * self._counts_per_rad)
+        d = count - int(rig._count_prev)
+        if rig.noise_sigma:
+            per_count = 2 * math.pi / (rig.options.encoder_cpr * rig.dt)
+            d += int(np.rint(rig.rng.normal(0.0, rig.noise_sigma / per_count)))
+        return self.encoder_sign * d
+
+    def step(self, loop: SpeedLoop, r: int, held: int | None = None
+             ) -> tuple[int, int, float]:
+        """One instant: ``(u, dcount, current)``; ``held`` is the duty of an underrun (the
+        loop is bypassed)."""
+        d = self._dcount_now()
+        if held is None:
+            u = loop.step(r, d)
+        else:
+            loop.underrun()
+            u = held
+        sample = self.rig.sample(np.array([u * self.volts_per_duty]))
+        return u, d, float(sample.i[0])

@@ -184,6 +184,8 @@ class Backend:
     """What :attr:`DeviceInfo.transport` says for this backend."""
     protocol = True
     """Whether the device speaks the wire protocol (has a version, a link, a heartbeat)."""
+    version: int | None = 2
+    """The protocol version the device speaks (``None``: whichever it was built with)."""
 
     def __init__(self, request: pytest.FixtureRequest) -> None:
         self.request = request
@@ -430,7 +432,7 @@ def build_firmware(base: Path) -> tuple[Path, Path]:
 
 
 class FirmwareBackend(Backend):
-    name, scheme = "firmware", "serial"
+    name, scheme, version = "firmware", "serial", None
 
     @contextmanager
     def rig(self, faults: Faults = Faults()) -> Iterator[Rig]:
@@ -567,7 +569,7 @@ def _can_state(spec: str, node: int, timeout: float = 2.0) -> int:
 
 
 class HardwareSerialBackend(Backend):
-    name, scheme = "hardware-serial", "serial"
+    name, scheme, version = "hardware-serial", "serial", None
 
     @contextmanager
     def rig(self, faults: Faults = Faults()) -> Iterator[Rig]:
@@ -587,7 +589,7 @@ class HardwareSerialBackend(Backend):
 
 
 class HardwareCanBackend(Backend):
-    name, scheme = "hardware-can", "can"
+    name, scheme, version = "hardware-can", "can", None
 
     @contextmanager
     def rig(self, faults: Faults = Faults()) -> Iterator[Rig]:

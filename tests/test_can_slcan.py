@@ -45,10 +45,12 @@ def test_adapter_answers_the_commands_python_can_sends():
     assert a.feed(b"V\rN\rF\r", 0.0) == b"V1013\rNM0ID\rF00\r"
     assert a.feed(b"Q\r", 0.0) == b"\a"
     assert a.feed(b"t0011", 0.0) == b""           # bytes split across reads
-    info = a.feed(b"01\r", 0.0)                   # HELLO → INFO in 3 frames
-    assert info.split(b"\r")[:4] == [b"z", b"t00C864000000" b"40420F00",
+    info = a.feed(b"02\r", 0.0)                   # HELLO(2) → a v2 INFO in 5 frames
+    assert info.split(b"\r")[:6] == [b"z", b"t00C864000000" b"40420F00",
                                      b"t00D8" b"0040" b"FF00" b"E02E" b"20" b"00",
-                                     b"t0028" b"01" b"00" b"01" b"00" b"0024F400"]
+                                     b"t0173" b"0F" b"0001",
+                                     b"t0188" b"8813" b"0A" b"B900" b"C409" b"01",
+                                     b"t0028" b"02" b"00" b"02" b"00" b"0024F400"]
     assert a.feed(b"t00120100\r", 0.0) == b"z\rt00720103\r"  # 2-byte HELLO → NACK
     assert a.feed(b"t01F0\r", 0.0) == b"z\rt00721F02\r"  # unknown command → NACK
     assert a.feed(b"T000000010\rr0010\r", 0.0) == b"Z\rz\r"  # not motorid frames
@@ -61,8 +63,9 @@ def test_received_frames_are_t_lines_with_optional_time_stamps():
     assert encode_frame(CanFrame(0x7FF, b""), timestamp_ms=61_234) == b"t7FF004D2\r"
     a = _adapter(node=2)
     a.feed(b"Z1\rS8\rO\r", 0.0)
-    # the node's heartbeat at 1.5 s: time_us 1,500,000, state idle, then the time stamp
-    assert a.poll(1.5) == b"t0455" b"60E31600" b"00" b"05DC\r"
+    # the node's heartbeat at 1.5 s (v2: its stream part first, then time_us 1,500,000 and
+    # state idle), each with the time stamp
+    assert a.poll(1.5) == b"t0594" b"0000" b"0000" b"05DC\r" b"t0455" b"60E31600" b"00" b"05DC\r"
 
 
 def test_a_wrong_bitrate_lets_nothing_through_and_reports_bus_errors():

@@ -137,7 +137,7 @@ def test_paper_study_over_the_emulator_matches_a_sim_session(tmp_path, emulator,
     assert session["gaps"]["total"] == 0 and session["gaps"]["per_experiment"] == [0] * 4
     device = session["transport"]["device"]
     assert device["name"] == f"{emu.path} at 1000000 baud"
-    assert device["protocol_version"] == 1 and device["encoder_cpr"] == 16384
+    assert device["protocol_version"] == 2 and device["encoder_cpr"] == 16384
     assert session["calibration"]["volts_per_duty"] == pytest.approx(12.0 / 255)
     rows = csv_rows(path)
     assert len(rows) == 128

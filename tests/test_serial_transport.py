@@ -75,7 +75,7 @@ def test_handshake_reports_the_device_calibration():
         info = tr.info
     assert info.transport == "serial"
     assert info.name == f"{server.path} at 1000000 baud"
-    assert (info.protocol_version, info.firmware_version) == (1, "0.1.0")
+    assert (info.protocol_version, info.firmware_version) == (2, "0.2.0")
     assert (info.encoder_cpr, info.pwm_max, info.supply_voltage) == (4000, 255, 12.0)
     assert (info.min_sample_period, info.max_sample_period, info.max_block) == (1e-4, 1.0, 32)
     assert info.clock_hz == 16_000_000 and info.extra["last_fault"] == "NONE"
@@ -279,7 +279,8 @@ def test_latched_fault_is_reported_as_a_warning_and_cleared():
 
 def test_excitation_the_device_cannot_generate_is_refused():
     with served() as server, SerialTransport(server.path) as tr:
-        with pytest.raises(UnsupportedRequest, match="knows step and prbs; multisine"):
+        with pytest.raises(UnsupportedRequest,
+                           match="knows step, prbs, square and ramp; multisine"):
             list(tr.run(ExperimentRequest(1, 0.001, 100, Multisine(1.0), 10.0)))
 
 

@@ -159,7 +159,8 @@ def test_a_complete_experiment_arrives_whole_on_the_device_clock(backend, kind, 
     info, n, block = tr.info, request.n_samples, request.block_size
     assert info.transport == backend.scheme
     if backend.protocol:
-        assert info.protocol_version == 1
+        assert info.protocol_version == backend.version or (
+            backend.version is None and info.protocol_version in (1, 2))
     k, t, u = columns(blocks)
     np.testing.assert_array_equal(k, np.arange(n))
     assert [b.k0 for b in blocks] == list(range(0, n, block))

@@ -12,7 +12,6 @@ interface; :mod:`motorid.emulator.slcan` puts a :class:`CanNode` behind a pty in
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -25,14 +24,14 @@ from motorid.protocol.can import (
     CanFrame,
     HostMessageAssembler,
     IncompleteMessage,
+    SetpointFrame,
     encode_device_message,
+    resolve_setpoints,
 )
 from motorid.protocol.messages import (
     Ack,
     DeviceHeartbeat,
-    DeviceState,
     ErrorCode,
-    FaultCode,
     Message,
     MessageType,
     Nack,
@@ -77,7 +76,8 @@ class CanNode:
         self.lose_samples = frozenset(lose_samples)
         self.heartbeat_interval = float(heartbeat_interval)
         self.counters = {"messages_in": 0, "frames_out": 0, "nacked": 0, "lost_on_purpose": 0}
-        self._assembler = HostMessageAssembler(node, 1)
+        self.version = device.protocol_version
+        self._assembler = HostMessageAssembler(node, self.version)
         self._period_us = 0
         self._next_heartbeat = 0.0
 
@@ -101,6 +101,11 @@ class CanNode:
                               ErrorCode.BAD_LENGTH if known else ErrorCode.UNKNOWN_TYPE)
         if msg is None:
             return []
+        if isinstance(msg, SetpointFrame):
+            position = self.device.stream_position(now)
+            if position is None:
+                return self._nack(now, CanCommand.SETPOINTS, ErrorCode.BAD_PARAMETER)
+            msg = resolve_setpoints(msg, *position)
         self.counters["messages_in"] += 1
         replies = self.device.receive(msg, now)
         return self._frames(replies, now, msg.sample_period_us if isinstance(msg, Run) else None)
@@ -121,11 +126,7 @@ class CanNode:
 
     # -- internals -----------------------------------------------------------------------
     def _heartbeat(self, now: float) -> DeviceHeartbeat:
-        dev = self.device
-        state = (DeviceState.RUNNING if dev.running
-                 else DeviceState.FAULT if dev.latched_fault != FaultCode.NONE
-                 else DeviceState.IDLE)
-        return DeviceHeartbeat(math.floor(now * 1e6 + 1e-6) % _U32, int(state))
+        return self.device.heartbeat(now)
 
     def _nack(self, now: float, command: int, error: ErrorCode) -> list[CanFrame]:
         self.counters["nacked"] += 1
@@ -137,15 +138,17 @@ class CanNode:
         frames: list[CanFrame] = []
         for msg in messages:
             if (run_period_us is not None and isinstance(msg, Ack)
-                    and msg.acked == MessageType.RUN):
+                    and msg.acked_type == MessageType.RUN):
                 self._period_us = run_period_us
             if isinstance(msg, DeviceHeartbeat):
                 self._next_heartbeat = now + self.heartbeat_interval
-            encoded = encode_device_message(msg, self.node, self._period_us, version=1)
+            encoded = encode_device_message(msg, self.node, self._period_us,
+                                            version=self.version)
             if self.lose_samples and encoded and encoded[0].command == CanCommand.SAMPLES:
                 kept = [encoded[0]]
                 for f in encoded[1:]:
-                    if int.from_bytes(f.data[:2], "little") in self.lose_samples:
+                    if f.command == CanCommand.SAMPLE and (
+                            int.from_bytes(f.data[:2], "little") in self.lose_samples):
                         self.counters["lost_on_purpose"] += 1
                     else:
                         kept.append(f)

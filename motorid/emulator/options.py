@@ -10,7 +10,12 @@ import argparse
 import dataclasses
 
 from motorid.argtypes import count, positive_int
-from motorid.emulator.device import DeviceFaults, EmulatedDevice
+from motorid.emulator.device import (
+    DEFAULT_CURRENT_SENSOR,
+    DEFAULT_SETPOINT_BUFFER,
+    DeviceFaults,
+    EmulatedDevice,
+)
 from motorid.motor import PAPER_MOTOR, DCMotor
 
 __all__ = ["add_arguments", "device_from_args"]
@@ -45,6 +50,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="longest sample period the device accepts (default 1 s)")
     dev.add_argument("--time-scale", type=float, default=1.0, metavar="FACTOR",
                      help="device seconds per wall second (default 1: real time)")
+    dev.add_argument("--protocol", type=int, choices=(1, 2), default=2,
+                     help="protocol version the device speaks: 2 (current, streamed, "
+                          "continuous and closed-loop experiments) or 1, as firmware "
+                          "before v2 (default 2)")
+    dev.add_argument("--setpoint-buffer", type=positive_int, default=DEFAULT_SETPOINT_BUFFER,
+                     metavar="N", help="setpoints the device holds ahead in a streamed "
+                                       f"experiment (default {DEFAULT_SETPOINT_BUFFER})")
+    dev.add_argument("--no-current", action="store_true",
+                     help="a device without a current sensor (the current sensor is the "
+                          "config's [sim.current], else an ACS712-05B on a 10-bit ADC)")
     can = parser.add_argument_group("slcan")
     can.add_argument("--node", type=count, default=0,
                      help="--slcan: CAN node id, 0..63 (default 0)")
@@ -65,7 +80,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     faults.add_argument("--disconnect-after", type=count, default=None, metavar="N",
                         help="vanish halfway through the experiment after N complete ones")
     faults.add_argument("--protocol-version", type=count, default=None, metavar="V",
-                        help="announce this protocol version in INFO")
+                        help="announce this protocol version in INFO (a mismatch for the "
+                             "host; the device keeps speaking --protocol)")
     faults.add_argument("--fault-seed", type=int, default=0,
                         help="seed of the byte-fault generator (default 0)")
 
@@ -79,12 +95,13 @@ def device_from_args(args: argparse.Namespace) -> EmulatedDevice:
         A bad option value; the message names it.
     """
     motor, cpr, supply, pwm_max = PAPER_MOTOR, 16384, 12.0, 255
-    rig, seed = None, 0
+    rig, seed, sensor = None, 0, DEFAULT_CURRENT_SENSOR
     if args.config:
         from motorid.config import load_config
 
         sim = load_config(args.config).sim
         motor, rig, seed = sim.motor, sim.rig, sim.seed
+        sensor = sim.current or sensor
         cpr = sim.rig.encoder_cpr or cpr
         supply = sim.rig.supply_voltage or supply
         pwm_max = sim.rig.pwm_max or pwm_max
@@ -109,7 +126,13 @@ def device_from_args(args: argparse.Namespace) -> EmulatedDevice:
         **({} if args.protocol_version is None
            else {"protocol_version": args.protocol_version}),
     )
+    if getattr(args, "no_current", False):
+        sensor = None
     return EmulatedDevice(motor, encoder_cpr=cpr, pwm_max=pwm_max,
                           supply_mv=round(supply * 1000), min_period_us=args.min_period_us,
                           max_period_us=args.max_period_us, faults=faults,
-                          time_scale=args.time_scale, rig=rig, seed=seed)
+                          time_scale=args.time_scale, rig=rig, seed=seed,
+                          protocol_version=getattr(args, "protocol", 2),
+                          current_sensor=sensor,
+                          setpoint_buffer=getattr(args, "setpoint_buffer",
+                                                  DEFAULT_SETPOINT_BUFFER))

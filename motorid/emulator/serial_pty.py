@@ -4,6 +4,9 @@ The server owns the master side of an ``os.openpty()`` pair and hands out the sl
 (:attr:`PtyDeviceServer.path`), which the host opens like a USB serial port. Host bytes go
 through a :class:`~motorid.protocol.frames.StreamDecoder` into the device; the device's
 messages are framed and written back, paced to the device clock (wall clock × ``time_scale``).
+Framing and layouts are those of the device's protocol version: a version-2 device answers a
+frame framed as version 1 (a HELLO(1) from a host still looking for its version) with
+``NACK(0, BAD_CRC)``, as a real one does.
 
 Byte-level faults live here (:class:`LinkFaults`): corrupting a byte of every Nth block,
 inserting garbage (ended by a delimiter) before every Nth frame.
@@ -84,7 +87,8 @@ class PtyDeviceServer:
         tty.setraw(self._slave)
         tty.setraw(self._master)
         self.path = os.ttyname(self._slave)
-        self.decoder = StreamDecoder()
+        self.version = device.protocol_version
+        self.decoder = StreamDecoder(versions=self.version)
         self.frames_sent = 0
         self.blocks_sent = 0
         self.frames_corrupted = 0
@@ -110,7 +114,7 @@ class PtyDeviceServer:
         chunks = []
         faults = self.faults
         for msg in messages:
-            frame = encode_message(msg)
+            frame = encode_message(msg, self.version)
             self.frames_sent += 1
             if faults.garbage_every and self.frames_sent % faults.garbage_every == 0:
                 junk = self._rng.integers(1, 256, int(self._rng.integers(1, 21)), dtype=np.uint8)

@@ -505,7 +505,7 @@ class DeviceProtocolTransport(Transport):
 
     def _capability_hint(self, missing: list[str]) -> str:
         if self.protocol_version == 1:
-            return f"{self.info.name} speaks protocol v1; {FIRMWARE_UPDATE}"
+            return f"it speaks protocol v1: {FIRMWARE_UPDATE}"
         return ("its INFO does not list that capability; a firmware built with it, or "
                 "another device, can")
 

@@ -146,12 +146,12 @@ class SetpointSender(threading.Thread):
         self.error: BaseException | None = None
         """What the source raised, for the consumer's side to report."""
         self.messages = 0
-        self._stop = threading.Event()
+        self._halt = threading.Event()
 
     def run(self) -> None:
         pacer, end = self.pacer, self.n_samples
         try:
-            while not self._stop.is_set():
+            while not self._halt.is_set():
                 room = pacer.k_next + pacer.buffer - self.k_sent
                 if end is not None:
                     room = min(room, end - self.k_sent)
@@ -178,7 +178,7 @@ class SetpointSender(threading.Thread):
 
     def stop(self) -> None:
         """Stop sending (and wait for the thread, unless called from it)."""
-        self._stop.set()
+        self._halt.set()
         self.pacer.wake.set()
         if self.is_alive() and threading.current_thread() is not self:
             self.join(timeout=2.0)
