@@ -41,7 +41,8 @@ def stream_delay(sample_period: float) -> int:
 
 class SetpointSource:
     """A user's iterable of values (numbers, or 1-D arrays of them), taken a chunk at a time
-    and converted to device integers by ``convert`` (volts → duty, rad/s → setpoint).
+    and converted by ``convert`` (to device integers: volts → duty, rad/s → setpoint; the
+    sim on a rig without PWM keeps the volts).
 
     Raises whatever the iterable raises, from :meth:`take`.
     """
@@ -54,7 +55,7 @@ class SetpointSource:
         self.exhausted = False
 
     def take(self, m: int) -> np.ndarray:
-        """Up to ``m`` device values (int16); fewer only when the source is exhausted."""
+        """Up to ``m`` converted values; fewer only when the source is exhausted."""
         while len(self._held) < m and not self.exhausted:
             try:
                 item = next(self._it)
@@ -67,7 +68,7 @@ class SetpointSource:
                                  f"{item!r}")
             self._held = np.concatenate([self._held, values])
         out, self._held = self._held[:m], self._held[m:]
-        return np.asarray(self._convert(out), dtype=np.int16)
+        return np.asarray(self._convert(out))
 
 
 class StreamPacer:
