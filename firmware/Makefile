@@ -9,7 +9,11 @@
 # Hardware settings (reported to the host in INFO):
 #   BAUD=1000000|115200  ENCODER_CPR=counts/rev after x4  SUPPLY_MV=bridge supply
 #   PWM_PRESCALER=1 (62.5 kHz, TB6612FNG) | 8 (7.8 kHz, L298N)
+#   CURRENT_SENSE=0 (no sensor) | 1 (bidirectional) | 2 (magnitude only), on A0, with
+#   CURRENT_MV_PER_A (sensitivity), CURRENT_ZERO_MV (output at 0 A), CURRENT_REF_MV (ADC ref)
 # A different setting needs its own BUILD folder, e.g. make BAUD=115200 BUILD=build/115200.
+# ANNOUNCE_VERSION=N makes INFO announce protocol version N (a test build for the host's
+# version check; the firmware still speaks v2).
 
 MCU ?= atmega328p
 F_CPU ?= 16000000UL
@@ -18,9 +22,17 @@ BAUD ?= 1000000
 ENCODER_CPR ?= 4000
 SUPPLY_MV ?= 12000
 PWM_PRESCALER ?= 1
+# keep the CURRENT_* defaults equal to those of core/device.h
+CURRENT_SENSE ?= 0
+CURRENT_MV_PER_A ?= 185
+CURRENT_ZERO_MV ?= 2500
+CURRENT_REF_MV ?= 5000
+ANNOUNCE_VERSION ?=
 BUILD ?= build
 PORT ?= /dev/ttyACM0
 PYTHON ?= python3
+AVRDUDE ?= avrdude
+AVRDUDE_CONF ?=
 
 FLASH_LIMIT := 8192
 RAM_LIMIT := 1024
@@ -31,22 +43,40 @@ AVRSIZE := avr-size
 HOSTCC ?= gcc
 
 # core/hal.h includes the port's hal_port.h from the include path: avr/ here, test/ on the host.
-CONFIG := -DF_CPU=$(F_CPU) -DBAUD=$(BAUD)UL -DDEVICE_ENCODER_CPR=$(ENCODER_CPR)u \
-          -DDEVICE_SUPPLY_MV=$(SUPPLY_MV)u -DPWM_PRESCALER=$(PWM_PRESCALER)
-CFLAGS := -mmcu=$(MCU) $(CONFIG) -Iavr -std=c99 -Os -Wall -Wextra -Werror -flto \
+CALIBRATION := -DDEVICE_ENCODER_CPR=$(ENCODER_CPR)u -DDEVICE_SUPPLY_MV=$(SUPPLY_MV)u \
+               -DDEVICE_CURRENT_SENSE=$(CURRENT_SENSE)u \
+               -DDEVICE_CURRENT_MV_PER_A=$(CURRENT_MV_PER_A)u \
+               -DDEVICE_CURRENT_ZERO_MV=$(CURRENT_ZERO_MV) -DDEVICE_CURRENT_REF_MV=$(CURRENT_REF_MV)u \
+               $(if $(ANNOUNCE_VERSION),-DANNOUNCE_VERSION=$(ANNOUNCE_VERSION)u)
+CONFIG := -DF_CPU=$(F_CPU) -DBAUD=$(BAUD)UL -DPWM_PRESCALER=$(PWM_PRESCALER) $(CALIBRATION)
+# the Uno's sample tick is avr/tick.S; PORTABLE_TICK=1 builds core/tick.c's C instead
+PORTABLE_TICK ?=
+ifneq ($(PORTABLE_TICK),)
+CONFIG += -DPORTABLE_TICK
+endif
+# -Os and three optimisations off that make this code larger on the AVR (about 250 bytes of
+# the 8 KB flash budget: `make size`); the timed paths are in assembly (avr/tick.S)
+OPT := -Os -fno-gcse -fno-move-loop-invariants -fshort-enums
+CFLAGS := -mmcu=$(MCU) $(CONFIG) -Iavr -std=c99 -g $(OPT) -Wall -Wextra -Werror -flto -mrelax $(TUNE) \
           -ffunction-sections -fdata-sections
-LDFLAGS := -mmcu=$(MCU) -Os -Wall -Wextra -Werror -flto -Wl,--gc-sections
+LDFLAGS := -mmcu=$(MCU) -g $(OPT) -Wall -Wextra -Werror -flto -mrelax $(TUNE) -Wl,--gc-sections
 
-FW_SRC := core/crc16.c core/frame.c core/excitation.c core/device.c avr/hal_avr.c avr/main.c
-FW_OBJ := $(patsubst %.c,$(BUILD)/avr-obj/%.o,$(FW_SRC))
+CORE_SRC := core/crc16.c core/frame.c core/excitation.c core/speed_loop.c core/setpoints.c \
+            core/tick.c core/device.c
+FW_SRC := $(CORE_SRC) avr/hal_avr.c avr/main.c $(if $(PORTABLE_TICK),,avr/tick.S avr/speed_loop.S)
+FW_OBJ := $(patsubst %.S,$(BUILD)/avr-obj/%.o,$(patsubst %.c,$(BUILD)/avr-obj/%.o,$(FW_SRC)))
 HEADERS := $(wildcard core/*.h avr/*.h)
 ELF := $(BUILD)/motorid-uno.elf
 HEX := $(BUILD)/motorid-uno.hex
 
-HOST_SRC := core/crc16.c core/frame.c core/excitation.c core/device.c test/fake_hal.c \
-            test/test_core.c
+HOST_SRC := $(CORE_SRC) test/fake_hal.c test/test_core.c test/test_device.c
 HOST_CFLAGS := -std=c99 -g -O1 -Wall -Wextra -Werror -fsanitize=address,undefined \
                -fno-sanitize-recover=all -fno-omit-frame-pointer
+# the host tests run a device with a current sensor (the fake's), whatever the board has
+HOST_CALIBRATION := -DDEVICE_ENCODER_CPR=$(ENCODER_CPR)u -DDEVICE_SUPPLY_MV=$(SUPPLY_MV)u \
+                    -DDEVICE_CURRENT_SENSE=1u -DDEVICE_CURRENT_MV_PER_A=$(CURRENT_MV_PER_A)u \
+                    -DDEVICE_CURRENT_ZERO_MV=$(CURRENT_ZERO_MV) \
+                    -DDEVICE_CURRENT_REF_MV=$(CURRENT_REF_MV)u
 TEST_BIN := $(BUILD)/host/test_core
 PRBS_VECTORS := $(BUILD)/host/prbs.txt
 
@@ -67,6 +97,10 @@ $(BUILD)/avr-obj/%.o: %.c $(HEADERS) $(BUILD)/config.txt
 	@mkdir -p $(dir $@)
 	$(CC) $(CFLAGS) -c $< -o $@
 
+$(BUILD)/avr-obj/%.o: %.S $(BUILD)/config.txt
+	@mkdir -p $(dir $@)
+	$(CC) -mmcu=$(MCU) -c $< -o $@
+
 $(ELF): $(FW_OBJ)
 	$(CC) $(LDFLAGS) $^ -o $@
 
@@ -80,24 +114,31 @@ size: $(ELF)
 	  END { printf "flash: %d bytes (limit %d)\nram: %d bytes (limit %d)\n", flash, fl, ram, rl; \
 	        if (flash > fl || ram > rl) { print "over the size limit"; exit 1 } }'
 
-flash: $(HEX)
-	avrdude -p m328p -c arduino -P $(PORT) -b 115200 -D -U flash:w:$(HEX):i
+# avrdude is checked before anything is built, so that its absence is one line
+ifneq ($(filter flash,$(MAKECMDGOALS)),)
+ifeq ($(shell command -v $(AVRDUDE) 2>/dev/null),)
+$(error $(AVRDUDE) not found: install avrdude (Debian/Ubuntu: sudo apt-get install avrdude), or use the Arduino IDE's: make flash AVRDUDE=<its avrdude> AVRDUDE_CONF=<its avrdude.conf>)
+endif
+endif
 
-$(TEST_BIN): $(HOST_SRC) $(HEADERS) test/fake_hal.h test/hal_port.h
+flash: $(HEX)
+	$(AVRDUDE) $(if $(AVRDUDE_CONF),-C $(AVRDUDE_CONF)) -p m328p -c arduino -P $(PORT) -b 115200 \
+	  -D -U flash:w:$(HEX):i
+
+$(TEST_BIN): $(HOST_SRC) $(HEADERS) test/fake_hal.h test/hal_port.h test/check.h
 	@mkdir -p $(dir $@)
-	$(HOSTCC) $(HOST_CFLAGS) -Itest -DDEVICE_ENCODER_CPR=$(ENCODER_CPR)u \
-	  -DDEVICE_SUPPLY_MV=$(SUPPLY_MV)u $(HOST_SRC) -o $@
+	$(HOSTCC) $(HOST_CFLAGS) -Itest $(HOST_CALIBRATION) $(HOST_SRC) -o $@
 
 $(PRBS_VECTORS): test/prbs_vectors.py
 	@mkdir -p $(dir $@)
 	$(PYTHON) test/prbs_vectors.py $@
 
 test: $(TEST_BIN) $(PRBS_VECTORS)
-	$(TEST_BIN) ../tests/vectors/frames.txt ../tests/vectors/crc.txt $(PRBS_VECTORS)
+	$(TEST_BIN) ../tests/vectors $(PRBS_VECTORS)
 
-$(SIM_BIN): sim/uno_sim.c sim/motor_plant.c sim/motor_plant.h
+$(SIM_BIN): sim/uno_sim.c sim/motor_plant.c sim/motor_plant.h sim/link.c sim/link.h
 	@mkdir -p $(dir $@)
-	$(HOSTCC) $(SIM_CFLAGS) sim/uno_sim.c sim/motor_plant.c -o $@ $(SIM_LIBS)
+	$(HOSTCC) $(SIM_CFLAGS) sim/uno_sim.c sim/motor_plant.c sim/link.c -o $@ $(SIM_LIBS)
 
 sim: $(SIM_BIN) $(ELF)
 

@@ -419,16 +419,19 @@ def load_harness() -> Any:
     return sys.modules[_HARNESS]
 
 
-def build_firmware(base: Path) -> tuple[Path, Path]:
+def build_firmware(base: Path, announce_version: int | None = None) -> tuple[Path, Path]:
     """Build the ELF and uno-sim at 1 Mbaud (skip where the toolchain is missing; fail in CI).
 
     The folder is the one tests/test_firmware.py builds into, so a session running both
-    builds once (make finds it up to date).
+    builds once (make finds it up to date). ``announce_version``: a firmware whose INFO
+    announces that protocol version (``make ANNOUNCE_VERSION=N``), in a folder of its own.
     """
-    require_tools("avr-gcc", "avr-objcopy", "avr-size", "simavr", "make", "gcc")
+    require_tools("avr-gcc", "avr-objcopy", "avr-size", "avr-nm", "simavr", "make", "gcc")
     require(Path("/usr/include/simavr/sim_avr.h").is_file(),
             "missing /usr/include/simavr/sim_avr.h (apt-get install libsimavr-dev)")
-    return load_harness().build(base / "firmware-1000000", 1_000_000)
+    folder = "firmware-1000000" if announce_version is None else \
+        f"firmware-1000000-announces-v{announce_version}"
+    return load_harness().build(base / folder, 1_000_000, announce_version=announce_version)
 
 
 class FirmwareBackend(Backend):
@@ -437,19 +440,19 @@ class FirmwareBackend(Backend):
     @contextmanager
     def rig(self, faults: Faults = Faults()) -> Iterator[Rig]:
         _skip_unsupported(faults, {
-            "drop_block": "the simavr harness (firmware/sim/uno-sim, harness.UnoSim) has no "
-                          "fault injection to lose a SAMPLES block on demand",
             "lose_sample": "the firmware speaks serial, not CAN: no CAN frames to lose",
-            "stall_at": "the simavr harness has no fault injection that stops the firmware's "
-                        "sample stream while it keeps answering HEARTBEAT",
-            "protocol_version": "the firmware's protocol version is a fixed #define "
-                                "(PROTOCOL_VERSION in firmware/core/protocol.h) with no build "
-                                "setting or harness option, so no ELF announces another one",
         })
         harness = load_harness()
-        elf, uno_sim = self.request.getfixturevalue("firmware_build")
+        if faults.protocol_version is None:
+            elf, uno_sim = self.request.getfixturevalue("firmware_build")
+        else:  # the same firmware, built to announce another version in INFO
+            base = self.request.getfixturevalue("tmp_path_factory").getbasetemp()
+            elf, uno_sim = build_firmware(base, faults.protocol_version)
         workdir = self.request.getfixturevalue("tmp_path") / "uno-sim"
-        sim = harness.UnoSim(elf, uno_sim, workdir)
+        # a lost block and a stalled stream are the harness's, on the wire from the firmware
+        sim = harness.UnoSim(elf, uno_sim, workdir,
+                             faults=harness.LinkFaults(drop_block=faults.drop_block,
+                                                       stall_at=faults.stall_at))
         vanished: list[float] = []
 
         def duty_of(tr: Transport, volts: float) -> int:

@@ -1,26 +1,32 @@
 """The Uno firmware: build limits, its host unit tests, and the real ELF under simavr.
 
 The protocol-level tests talk to the firmware running in ``firmware/sim``'s uno-sim harness
-through its pty, with pyserial and motorid's own codec, and check bytes and timing a host
-relies on: NACK for a bad CRC or an unknown type while the experiment carries on, the
-host-silence watchdog (the harness sees the duty drop to 0, the host gets FAULT then and
-again on reconnect), and a transmit overflow counted in DONE rather than hidden.
+through its pty, with pyserial and motorid's own codec (protocol v2), and check bytes and
+timing a host relies on: NACK for a bad CRC or an unknown type while the experiment carries
+on, the host-silence watchdog in open and closed loop (the harness sees the duty drop to 0,
+the host gets FAULT then and again on reconnect), a transmit overflow counted in DONE rather
+than hidden, DONE's receive-overflow and quadrature-error counters against what the harness
+made happen, the duty limit on the pins, and ``make flash`` without avrdude.
 """
 
 from __future__ import annotations
 
-import importlib.util
+import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, require, require_tools
+from backends import load_harness
+from conftest import require, require_tools
 
 from motorid.protocol.messages import (
     Ack,
+    Capability,
+    Channel,
+    Control,
+    DeviceHeartbeat,
     Done,
     DoneReason,
     ErrorCode,
@@ -30,6 +36,7 @@ from motorid.protocol.messages import (
     Heartbeat,
     Hello,
     Info,
+    Mode,
     Nack,
     Run,
     Samples,
@@ -38,16 +45,12 @@ from motorid.protocol.messages import (
 
 pytestmark = [pytest.mark.serial, pytest.mark.firmware]
 
-_spec = importlib.util.spec_from_file_location("motorid_firmware_harness",
-                                               REPO / "firmware" / "sim" / "harness.py")
-harness = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = harness
-_spec.loader.exec_module(harness)
+harness = load_harness()
 
 
 def require_firmware_toolchain() -> None:
     """avr-gcc, simavr and the libsimavr headers, or skip (fail under CI)."""
-    require_tools("avr-gcc", "avr-objcopy", "avr-size", "simavr", "make", "gcc")
+    require_tools("avr-gcc", "avr-objcopy", "avr-size", "avr-nm", "simavr", "make", "gcc")
     require(Path("/usr/include/simavr/sim_avr.h").is_file(),
             "missing /usr/include/simavr/sim_avr.h (apt-get install libsimavr-dev)")
 
@@ -84,16 +87,20 @@ def collect_experiment(link, timeout: float, heartbeat: bool = True):
             samples.append(msg)
         elif isinstance(msg, Done):
             return samples, msg, others
-        elif msg is not None:
+        elif msg is not None and not isinstance(msg, DeviceHeartbeat):
             others.append(msg)
     raise AssertionError(f"no DONE within {timeout} s ({len(samples)} SAMPLES, {others})")
 
 
 def step_run(experiment_id: int, n: int, period_us: int, block: int, level: int,
-             timeout_ms: int = 0) -> Run:
+             timeout_ms: int = 0, **kw) -> Run:
     return Run(experiment_id=experiment_id, sample_period_us=period_us, n_samples=n,
                block_size=block, limit_duty=256, host_timeout_ms=timeout_ms,
-               kind=ExcitationKind.STEP, delay=0, level=level)
+               kind=ExcitationKind.STEP, delay=0, high=level, **kw)
+
+
+def rows(samples: list[Samples], column: str = "u") -> np.ndarray:
+    return np.concatenate([getattr(s, column) for s in samples]).astype(np.int64)
 
 
 # -- build ---------------------------------------------------------------------------------
@@ -101,8 +108,9 @@ def step_run(experiment_id: int, n: int, period_us: int, block: int, level: int,
 def test_firmware_builds_warning_free_within_uno_limits(build_1m):
     elf, _ = build_1m
     flags = (elf.parent / "config.txt").read_text()
-    assert "-Os -Wall -Wextra -Werror" in flags
+    assert "-Os" in flags and "-Wall -Wextra -Werror" in flags
     assert "-mmcu=atmega328p" in flags and "-DBAUD=1000000UL" in flags
+    assert "-DDEVICE_CURRENT_SENSE=1u" in flags  # the harness's board has a current sensor
     assert (elf.parent / "motorid-uno.hex").read_text().startswith(":")
     size = harness.firmware_size(elf.parent)
     assert 0 < size["flash"] <= 8192
@@ -114,10 +122,28 @@ def test_core_host_tests_pass_under_sanitizers(tmp_path):
     done = subprocess.run(["make", "-s", "-C", str(harness.FIRMWARE), f"BUILD={tmp_path}", "test"],
                           capture_output=True, text=True)
     assert done.returncode == 0, done.stdout + done.stderr
-    assert "frame vectors: 18" in done.stdout  # every vector of tests/vectors/frames.txt
-    assert "crc vectors: 5" in done.stdout
-    assert "excitation cases: 19" in done.stdout  # PRBS orders 2..16 and steps vs signals.py
-    assert ", 0 failed" in done.stdout
+    out = done.stdout
+    # every vector of tests/vectors, both versions' framing
+    assert "frame vectors (init 0x0000): 18" in out and "frame vectors (init 0xffff): 46" in out
+    assert "crc vectors (init 0x0000): 5" in out and "crc vectors (init 0xffff): 8" in out
+    assert "framing rejects: 10" in out and "wire vectors: 46" in out
+    assert "excitation vectors: 18" in out
+    assert "speed loop vectors: 10 cases, 836 samples" in out
+    assert "excitation cases: 19" in out  # PRBS orders 2..16 and steps vs signals.py
+    assert ", 0 failed" in out
+
+
+def test_make_flash_without_avrdude_names_the_package_in_one_line(tmp_path):
+    require_tools("make")
+    env = dict(os.environ, PATH=str(tmp_path))  # nothing to run on PATH: no avrdude
+    done = subprocess.run(["/usr/bin/make", "-C", str(harness.FIRMWARE), f"BUILD={tmp_path}",
+                           "flash", "PORT=/dev/null"], capture_output=True, text=True, env=env)
+    assert done.returncode != 0
+    errors = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(errors) == 1, done.stderr
+    assert "sudo apt-get install avrdude" in errors[0] and "Arduino IDE" in errors[0]
+    assert "Error 127" not in done.stdout + done.stderr
+    assert not (tmp_path / "motorid-uno.hex").exists()  # nothing was built first
 
 
 # -- the real ELF in simavr, byte by byte -------------------------------------------------
@@ -129,10 +155,18 @@ def test_hello_answers_info_with_the_boards_calibration(rig):
     stats = rig.stop()
     # the hardware watchdog is armed as the firmware runs: WDE set, 250 ms (WDP2), no WDIE
     assert stats["wdtcsr"] & 0b0110_1111 == 0b0000_1100
-    assert info == Info(protocol_version=1, fw_major=0, fw_minor=1, fw_patch=0,
+    sensor = harness.SENSOR
+    assert info == Info(protocol_version=2, fw_major=0, fw_minor=2, fw_patch=0,
                         clock_hz=16_000_000, min_period_us=200, max_period_us=32767,
                         encoder_cpr=harness.ENCODER_CPR, pwm_max=256, supply_mv=12000,
-                        max_block=32, last_fault=0)
+                        max_block=32, last_fault=0,
+                        capabilities=Capability.CURRENT | Capability.STREAM
+                        | Capability.CLOSED_LOOP | Capability.CONTINUOUS,
+                        setpoint_buffer=64, current_ref_mv=sensor.ref_mv, current_adc_bits=10,
+                        current_mv_per_a=sensor.mv_per_a, current_zero_mv=sensor.zero_mv,
+                        current_sense=sensor.sense)
+    # what the firmware's static RAM leaves the stack, and what it used of it
+    assert 0 < stats["stack_bytes"] < 2048 - 1024
 
 
 def test_bad_crc_and_unknown_type_are_nacked_and_the_experiment_carries_on(rig):
@@ -140,42 +174,46 @@ def test_bad_crc_and_unknown_type_are_nacked_and_the_experiment_carries_on(rig):
         link.send(Hello())
         link.expect(Info)
         link.send(step_run(5, n=400, period_us=1000, block=20, level=100))
-        assert link.expect(Ack) == Ack(acked=0x03)
-        link.send_payload(Heartbeat().pack(), corrupt_crc=True)
+        assert link.expect(Ack) == Ack(acked_type=0x03)
+        link.send_payload(Heartbeat().pack(2), corrupt_crc=True)
         link.send_payload(bytes([0x1F, 1, 2, 3]))
         samples, done, others = collect_experiment(link, timeout=3.0)
     nacks = [m for m in others if isinstance(m, Nack)]
     assert nacks == [Nack(rejected=0, error=ErrorCode.BAD_CRC),
                      Nack(rejected=0x1F, error=ErrorCode.UNKNOWN_TYPE)]
     assert done == Done(experiment_id=5, n_samples=400, n_blocks=20, overruns=0, tx_dropped=0,
-                        reason=DoneReason.COMPLETE)
+                        reason=DoneReason.COMPLETE, rx_overflows=0, quadrature_errors=0,
+                        underruns=0)
     assert [s.seq for s in samples] == list(range(20))
     assert [s.k0 for s in samples] == list(range(0, 400, 20))
-    u = np.concatenate([s.u for s in samples])
-    assert np.array_equal(u, np.full(400, 100))
+    assert np.array_equal(rows(samples), np.full(400, 100))
     # device time: sample k at t0 + k · period, exactly
     t0 = np.array([s.t0_us for s in samples], dtype=np.int64)
     assert np.array_equal(np.diff(t0), np.full(19, 20 * 1000))
 
 
-def test_host_silence_zeroes_the_output_within_600_ms_and_faults_on_reconnect(rig):
+def _silence_then_reconnect(rig, run: Run, control: Control | None = None) -> None:
+    """Run without heartbeats: the output goes to 0 500..600 ms after the host's last byte,
+    FAULT(HOST_TIMEOUT) and DONE(FAULT) follow, and the next HELLO hears of it again."""
     with harness.DeviceLink(rig.port) as link:
         link.send(Hello())
         link.expect(Info)
-        link.send(step_run(9, n=5000, period_us=1000, block=32, level=128))  # default 500 ms
+        if control is not None:
+            link.send(control)
+            assert link.expect(Ack) == Ack(acked_type=0x15)
+        link.send(run)
         link.expect(Ack)
         samples, done, others = collect_experiment(link, timeout=3.0, heartbeat=False)
     assert others[-1:] == [Fault(code=FaultCode.HOST_TIMEOUT, time_us=others[-1].time_us)]
     assert done.reason == DoneReason.FAULT and 450 <= done.n_samples <= 520
-    assert sum(len(s.u) for s in samples) == done.n_samples  # what was measured is delivered
+    assert sum(len(s) for s in samples) == done.n_samples  # what was measured is delivered
 
-    on = rig.wait_duty(lambda c: c.duty == 128)
-    off = rig.wait_duty(lambda c: c.sim_us > on.sim_us and c.duty == 0)
-    changes = rig.duty_changes()
-    # the harness measures the duty over 1.024 ms windows: off.sim_us is the window's end
+    # the zero after 0.4 s of silence (a closed loop's duty may pass 0 before); the harness
+    # measures the duty over 1.024 ms windows: off.sim_us is the window's end
+    off = rig.wait_duty(lambda c: c.duty == 0 and c.sim_us - c.last_rx_us > 400_000)
     silence_us = off.sim_us - off.last_rx_us
     assert 500_000 <= silence_us <= 600_000, f"output zeroed {silence_us} us after the host"
-    assert not [c for c in changes if c.sim_us > off.sim_us and c.duty != 0]
+    assert not [c for c in rig.duty_changes() if c.sim_us > off.sim_us and c.duty != 0]
 
     with harness.DeviceLink(rig.port) as link:  # the host comes back
         link.send(Hello())
@@ -185,8 +223,20 @@ def test_host_silence_zeroes_the_output_within_600_ms_and_faults_on_reconnect(ri
     assert fault.code == FaultCode.HOST_TIMEOUT
 
 
+def test_host_silence_zeroes_the_output_within_600_ms_and_faults_on_reconnect(rig):
+    _silence_then_reconnect(rig, step_run(9, n=5000, period_us=1000, block=32, level=128))
+
+
+def test_host_silence_zeroes_the_output_in_closed_loop_too(rig):
+    # the loop drives the motor toward 20 counts a period; the watchdog is the same
+    run = Run(experiment_id=10, sample_period_us=1000, n_samples=5000, block_size=32,
+              limit_duty=200, host_timeout_ms=0, kind=ExcitationKind.STEP, high=16 * 20,
+              mode=Mode.CLOSED_LOOP, channels=Channel.SETPOINT)
+    _silence_then_reconnect(rig, run, Control(kp=64, ki=8, shift=6))
+
+
 def test_transmit_overflow_is_counted_in_done_never_silent(build_115k, tmp_path):
-    # 5 kHz in blocks of 32 is 22.5 kB/s; 115,200 baud carries about 10.7 kB/s in simavr
+    # 5 kHz in blocks of 32 is 23.4 kB/s; 115,200 baud carries 11.5 kB/s
     with harness.UnoSim(*build_115k, tmp_path / "rig") as rig, \
             harness.DeviceLink(rig.port) as link:
         link.send(Hello())
@@ -212,20 +262,28 @@ def test_device_clamps_the_duty_to_the_hosts_limit_on_the_pins(rig):
         link.expect(Info)
         run = Run(experiment_id=2, sample_period_us=1000, n_samples=200, block_size=25,
                   limit_duty=100, host_timeout_ms=0, kind=ExcitationKind.STEP, delay=20,
-                  level=-200)
+                  high=-200)
         link.send(run)
         link.expect(Ack)
         samples, done, _ = collect_experiment(link, timeout=3.0)
     assert done.reason == DoneReason.COMPLETE and done.n_samples == 200
-    u = np.concatenate([s.u for s in samples])
-    assert np.array_equal(u, np.r_[np.zeros(20), np.full(180, -100)])
-    # what the bridge got, measured on the pins by the harness over 1.024 ms windows; the
-    # first and last windows straddle the switching instants
-    last_on = rig.wait_duty(lambda c: c.duty == 0 and c.sim_us > 30_000)  # after the step
-    driven = [c.duty for c in rig.duty_changes() if c.duty != 0 and c.sim_us < last_on.sim_us]
-    assert len(driven) >= 3, driven
-    outside = [(i, d) for i, d in enumerate(driven[1:-1], 1) if not -101 <= d <= -99]
-    assert not outside, (outside, len(driven))
+    assert np.array_equal(rows(samples), np.r_[np.zeros(20), np.full(180, -100)])
+    # What the bridge got, measured on the pins by the harness as the mean duty of each
+    # 1.024 ms window, logged when it changes. The 180 ms step covers at least 173 whole
+    # windows and at most two partial ones (between 0 and -100). A whole window reads -100,
+    # or a count off now and then (simavr's compare output moves an edge of the odd PWM
+    # period): so every logged duty lies in [-101, 0], and the duty is within a count of
+    # -100 for 180 ms less two windows at most, wherever the step falls on the window grid.
+    window_us = 1024
+    on = rig.wait_duty(lambda c: abs(c.duty + 100) <= 1)
+    off = rig.wait_duty(lambda c: c.sim_us > on.sim_us and c.duty == 0)
+    changes = [c for c in rig.duty_changes() if c.sim_us <= off.sim_us]
+    assert all(-101 <= c.duty <= 0 for c in changes), [c.duty for c in changes]
+    # each change's sim_us is the end of its window; its duty holds until the next change
+    ends = [c.sim_us for c in changes]
+    at_limit_us = sum(ends[i + 1] - ends[i] for i, c in enumerate(changes[:-1])
+                      if abs(c.duty + 100) <= 1)
+    assert 180_000 - 2 * window_us <= at_limit_us <= 180_000, at_limit_us
 
 
 def test_stop_zeroes_the_output_within_2_ms_and_ends_with_done_stopped(rig):
@@ -243,10 +301,10 @@ def test_stop_zeroes_the_output_within_2_ms_and_ends_with_done_stopped(rig):
         done = link.expect(Done, keep=others)
         ack = link.expect(Ack)
     assert done.reason == DoneReason.STOPPED and 100 <= done.n_samples < 5000
-    assert ack == Ack(acked=0x04)
+    assert ack == Ack(acked_type=0x04)
     on = rig.wait_duty(lambda c: c.duty == 200)
     off = rig.wait_duty(lambda c: c.duty == 0 and c.sim_us > on.sim_us)
-    # the STOP frame reaches the firmware 5 bytes x 11 us after its first byte entered the
+    # the STOP frame reaches the firmware 5 bytes x 10 us after its first byte entered the
     # UART; the duty reads 0 in the first whole window after that: two windows at most
     assert off.sim_us - off.last_rx_us <= 2 * 1024 + 100
 
@@ -262,3 +320,47 @@ def test_two_harnesses_run_side_by_side_on_their_own_ptys(build_1m, tmp_path):
             _, done_b, _ = collect_experiment(link_b, timeout=3.0)
     assert (done_a.experiment_id, done_a.n_samples) == (11, 50)
     assert (done_b.experiment_id, done_b.n_samples) == (22, 80)
+
+
+# -- DONE's counters against what the harness made happen --------------------------------
+
+def test_done_counts_the_one_illegal_quadrature_transition_the_harness_made(build_1m, tmp_path):
+    with harness.UnoSim(*build_1m, tmp_path / "rig", encoder_jump_s=0.5) as rig, \
+            harness.DeviceLink(rig.port) as link:
+        link.send(Hello())
+        link.expect(Info)
+        link.send(step_run(6, n=1500, period_us=1000, block=25, level=60))  # 0.2 .. 1.7 s
+        link.expect(Ack)
+        samples, done, _ = collect_experiment(link, timeout=4.0)
+    stats = rig.stats
+    assert stats["quadrature_errors"] == stats["encoder_jumps"] == 1
+    assert done.quadrature_errors == 1 and done.rx_overflows == 0
+    assert done.reason == DoneReason.COMPLETE and done.n_samples == 1500
+
+
+def test_done_counts_the_receive_overflows_of_a_flood(build_1m, tmp_path):
+    # the current and setpoint columns in blocks of 29 rows of 8 bytes: packing a block keeps
+    # the main loop over a millisecond from the receive ring, while 20 kB of line noise (no
+    # frame delimiter but the last byte) arrive back to back at 1 Mbaud
+    with harness.UnoSim(*build_1m, tmp_path / "rig") as rig, \
+            harness.DeviceLink(rig.port) as link:
+        link.send(Hello())
+        link.expect(Info)
+        link.send(Control(kp=64, ki=8, shift=6))
+        link.expect(Ack)
+        link.send(Run(experiment_id=7, sample_period_us=1000, n_samples=1000, block_size=29,
+                      limit_duty=128, host_timeout_ms=0, kind=ExcitationKind.SQUARE, low=-160,
+                      high=160, clock_period=100, mode=Mode.CLOSED_LOOP,
+                      channels=Channel.CURRENT | Channel.SETPOINT))
+        link.expect(Ack)
+        first = link.expect(Samples)
+        link.send_bytes(b"\x55" * 20_000 + b"\x00")
+        samples, done, others = collect_experiment(link, timeout=6.0)
+        samples.insert(0, first)
+    stats = rig.stats
+    assert done.reason == DoneReason.COMPLETE and done.n_samples == 1000
+    assert done.rx_overflows > 0
+    # the firmware's own counter (read from its RAM by the harness) moved only in this run
+    assert done.rx_overflows == stats["rx_overflows"]
+    assert done.tx_dropped == 0 and done.overruns == 0
+    assert sum(len(s) for s in samples) == 1000  # the flood cost no sample

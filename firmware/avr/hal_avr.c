@@ -27,6 +27,12 @@
 /* double-speed UART: UBRR = F_CPU / (8 BAUD) - 1, rounded (1 Mbaud: 1; 115200: 16) */
 #define UBRR_VALUE ((F_CPU + 4UL * BAUD) / (8UL * BAUD) - 1UL)
 
+#if HAL_ADC_PRESCALER == 128
+#define ADC_PS (_BV(ADPS2) | _BV(ADPS1) | _BV(ADPS0))
+#else
+#error "HAL_ADC_PRESCALER: only 128 is set up here"
+#endif
+
 #define PWM_BIT _BV(PD6)
 #define DIR1_BIT _BV(PD7)
 #define DIR2_BIT _BV(PB0)
@@ -36,7 +42,8 @@
 
 /* Written by an interrupt and read by the main loop, or the other way round: volatile. The
  * 16-bit ones are read with interrupts disabled. (uno-sim reads the two counters by name.) */
-static volatile int16_t encoder_count;
+/* the encoder position; avr/tick.S reads it by name */
+volatile int16_t port_encoder_count;
 static uint8_t encoder_state; /* encoder interrupts only */
 static volatile uint16_t quadrature_errors;
 static volatile uint8_t rx_buf[RX_RING_SIZE];
@@ -48,7 +55,7 @@ static volatile uint16_t rx_overflows;
  * of both channels at once: a step was missed and its direction is unknown, so the count
  * stays and hal_quadrature_errors() counts it. */
 #define ILLEGAL 2
-static const int8_t quadrature_step[16] = {
+static const int8_t quadrature_step[16] PROGMEM = {
     0, +1, -1, ILLEGAL,
     -1, 0, ILLEGAL, +1,
     +1, ILLEGAL, 0, -1,
@@ -83,10 +90,21 @@ void hal_init(void)
     UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
     UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
 
+    /* ADC: AVcc reference, channel 0 (A0), right-adjusted, digital input off on A0. The first
+     * conversion after enabling takes 25 ADC clocks (200 us): get it over with here, so that
+     * every conversion a sample tick starts takes 13 (104 us). */
+    ADMUX = _BV(REFS0);
+    DIDR0 = _BV(ADC0D);
+    ADCSRA = _BV(ADEN) | ADC_PS;
+    ADCSRA = _BV(ADEN) | _BV(ADSC) | ADC_PS;
+    while (ADCSRA & _BV(ADSC)) {
+    }
+
     set_sleep_mode(SLEEP_MODE_IDLE);
 }
 
-void hal_pwm_set(int16_t duty)
+/* The pins for a signed duty: the sample interrupt's and hal_pwm_set()'s. */
+static inline __attribute__((always_inline)) void pwm_apply(int16_t duty)
 {
     uint16_t magnitude = (uint16_t)(duty < 0 ? -duty : duty);
     if (duty > 0) {
@@ -112,10 +130,22 @@ void hal_pwm_set(int16_t duty)
     }
 }
 
+uint16_t hal_current_read(void)
+{
+    while (ADCSRA & _BV(ADSC)) { /* only after a STOP less than a conversion after a tick */
+    }
+    return ADC;
+}
+
+void hal_pwm_set(int16_t duty)
+{
+    pwm_apply(duty);
+}
+
 int16_t hal_encoder_count(void)
 {
     uint8_t s = hal_irq_save();
-    int16_t count = encoder_count;
+    int16_t count = port_encoder_count;
     hal_irq_restore(s);
     return count;
 }
@@ -200,21 +230,33 @@ bool hal_rx_empty(void)
     return rx_tail == rx_head;
 }
 
+#ifndef HAL_TICK /* the Uno's is avr/tick.S: the same, in assembly */
 ISR(TIMER1_COMPA_vect)
 {
-    dev_tick(encoder_count);
+    /* The conversion the last tick started has ended (it takes 104 us). The next one starts
+     * now: its sample-and-hold closes 1.5 ADC clocks (12 us) after ADSC is set, so the
+     * current of row k is i(t_k + the interrupt's entry + 12 us), firmware/README.md. */
+    uint16_t current = ADC;
+    ADCSRA = _BV(ADEN) | _BV(ADSC) | ADC_PS;
+    int16_t count = port_encoder_count;
+    sei(); /* the UART's three characters last 30 us at 1 Mbaud: let its interrupt in */
+    int16_t duty = dev_tick(count, current);
+    if (duty != DEV_DUTY_UNCHANGED) {
+        pwm_apply(duty);
+    }
 }
+#endif
 
 ISR(INT0_vect)
 {
     uint8_t state = (uint8_t)(PIND & ENC_MASK);
     state >>= PD2; /* shifted as a byte: the int shift costs the interrupt 3 cycles more */
-    int8_t step = quadrature_step[(uint8_t)(encoder_state << 2) | state];
+    int8_t step = (int8_t)pgm_read_byte(&quadrature_step[(uint8_t)(encoder_state << 2) | state]);
     encoder_state = state;
     if (__builtin_expect(step == ILLEGAL, 0)) {
         quadrature_errors++;
     } else {
-        encoder_count += step;
+        port_encoder_count += step;
     }
 }
 
@@ -222,7 +264,11 @@ ISR(INT1_vect, ISR_ALIASOF(INT0_vect));
 
 ISR(USART_RX_vect)
 {
+    uint8_t status = UCSR0A; /* before UDR0: DOR0 belongs to the character read next */
     uint8_t byte = UDR0;
+    if (status & _BV(DOR0)) {
+        rx_overflows++; /* the UART itself lost a character: its three were not read in time */
+    }
     uint8_t head = rx_head;
     uint8_t next = (uint8_t)((head + 1u) & (RX_RING_SIZE - 1u));
     if (next == rx_tail) {

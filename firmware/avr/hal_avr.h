@@ -5,6 +5,7 @@
  *   D8  PB0       direction 2 (AIN2 / IN2)
  *   D2  PD2 INT0  encoder channel A
  *   D3  PD3 INT1  encoder channel B
+ *   A0  PC0 ADC0  current sensor output (0 .. 5 V, AVcc reference)
  *   D0/D1         UART0 to the USB serial bridge (/dev/ttyACM0)
  */
 #ifndef MOTORID_HAL_AVR_H

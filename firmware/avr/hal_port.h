@@ -1,11 +1,18 @@
 /* What core/ needs to know of the ATmega328P port (see core/hal.h): its clock, the PWM
- * resolution of Timer0 and the sample periods Timer1 can count. No chip header here. */
+ * resolution of Timer0, the sample periods Timer1 can count and the ADC's resolution. No chip
+ * header here (avr/pgmspace.h only reads flash). */
 #ifndef MOTORID_HAL_PORT_H
 #define MOTORID_HAL_PORT_H
+
+#include <avr/pgmspace.h> /* avr-libc's flash access: no registers */
 
 #ifndef F_CPU
 #define F_CPU 16000000UL
 #endif
+
+/* Constant tables stay in flash, read with LPM. */
+#define HAL_ROM PROGMEM
+#define hal_rom_byte(p) pgm_read_byte(p)
 
 #define HAL_CLOCK_HZ F_CPU
 
@@ -23,5 +30,21 @@
 /* 5 kHz: the sample interrupt and the main loop's block packing at 16 MHz, with the link at
  * 1 Mbaud (measured in simavr, firmware/README.md section 5). */
 #define HAL_SAMPLE_PERIOD_MIN_US 200u
+
+/* The current channel: the 10-bit ADC on A0, its clock F_CPU / 128 (125 kHz at 16 MHz, within
+ * the 50..200 kHz of full resolution). A conversion takes 13 ADC clocks (104 us), shorter than
+ * the shortest sample period, so the conversion a tick starts has ended by the next tick. */
+#define HAL_ADC_BITS 10
+#define HAL_ADC_PRESCALER 128u
+#if 13UL * HAL_ADC_PRESCALER * 1000000UL / F_CPU >= HAL_SAMPLE_PERIOD_MIN_US
+#error "an ADC conversion must end within the shortest sample period"
+#endif
+
+/* The sample tick and its speed loop are this port's own, in assembly (the closed-loop tick's
+ * budget at 5 kHz): dev_tick() is avr/tick.S, speed_loop_step() avr/speed_loop.S. */
+#ifndef PORTABLE_TICK /* make PORTABLE_TICK=1: core/tick.c's C instead, for comparison */
+#define HAL_TICK 1
+#define HAL_SPEED_LOOP_STEP 1
+#endif
 
 #endif

@@ -1,8 +1,8 @@
 #include "crc16.h"
 
-uint16_t crc16_xmodem(const uint8_t *data, size_t len)
+uint16_t crc16(const uint8_t *data, size_t len, uint16_t init)
 {
-    uint16_t crc = 0;
+    uint16_t crc = init;
     while (len--) {
         crc = crc16_update(crc, *data++);
     }

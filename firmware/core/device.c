@@ -1,75 +1,76 @@
 #include "device.h"
 
+#include <stddef.h>
+#include <string.h>
+
 #include "excitation.h"
 #include "frame.h"
 #include "hal.h"
 #include "protocol.h"
+#include "setpoints.h"
+#include "speed_loop.h"
+#include "tick.h"
 
 #if DEVICE_IDLE_PERIOD_US < HAL_SAMPLE_PERIOD_MIN_US || DEVICE_IDLE_PERIOD_US > HAL_SAMPLE_PERIOD_MAX_US
 #error "DEVICE_IDLE_PERIOD_US is outside the port's sample period range"
 #endif
 
-/* Experiment phase, written by the main loop and the sample interrupt. */
-enum {
-    PHASE_IDLE = 0,   /* no experiment; output zero */
-    PHASE_SAMPLING,   /* the tick applies u[k] and records (u[k], dcount) */
-    PHASE_LAST,       /* all samples taken: the next tick zeroes the output */
-    PHASE_ENDED       /* sampling over; the main loop drains samples, sends DONE */
-};
+#define CAPABILITIES                                                                   \
+    ((DEVICE_CURRENT_SENSE != 0 ? CAPABILITY_CURRENT : 0) | CAPABILITY_STREAM          \
+     | CAPABILITY_CLOSED_LOOP | CAPABILITY_CONTINUOUS)
 
+/* The main loop's state; the tick's is dev_tick_state (core/tick.h). */
 typedef struct {
-    int16_t u;
-    int16_t dcount;
-} sample_t;
-
-typedef struct {
-    /* Shared with the sample interrupt. Volatile: what one side writes while the other may
-     * run. The rest belongs to the tick while an experiment runs; the main loop sets it up
-     * only while the tick leaves it alone (phase IDLE) or with interrupts disabled. */
-    volatile uint32_t time_us;  /* device clock at the last tick */
-    volatile uint8_t phase;
-    volatile uint8_t ticked;    /* a tick since the main loop last looked */
-    volatile uint8_t s_head;    /* sample ring: written by the tick */
-    volatile uint8_t s_tail;    /* sample ring: written by the main loop, checked by the tick */
-    volatile uint16_t overruns;
-    uint16_t period_us;
-    uint16_t n_samples;
-    volatile uint16_t n_taken;  /* samples recorded by the tick */
-    int16_t next_duty;
-    int16_t last_count;
-    volatile uint32_t t_first;  /* device time of sample 0, written by the tick */
-    excitation_t excitation;
-    volatile sample_t samples[SAMPLE_RING_SIZE]; /* the main loop reads them after s_head */
-
-    /* main loop only */
-    uint16_t experiment_id;
-    uint16_t seq;
-    uint16_t n_packed;
+    run_body_t run;             /* the experiment's RUN, as received */
+    uint32_t n_blocks;          /* blocks sent or dropped */
     uint16_t tx_dropped;
-    uint8_t block_size;
+    samples_header_t block;     /* the next SAMPLES header: seq, t0 and k0 move on per block */
+    uint8_t s_tail;             /* sample ring: where the next row to send is */
+    uint8_t ring_rows;          /* rows the sample ring holds: 63, 41 or 31 (one stays empty) */
     bool block_deferred;        /* a whole block waits for transmit room */
-    uint8_t end_reason;
-    uint8_t end_fault;
-    uint16_t host_timeout_ms;
+    bool streaming;             /* a STREAM experiment runs: SETPOINTS are staged */
+    uint32_t generated;         /* values in the setpoint ring up to this sample */
+    excitation_t excitation;
     uint32_t last_rx_us;
     uint8_t latched_fault;
     uint32_t fault_time_us;
+    uint32_t host_timeout_us;   /* RUN's host_timeout_ms (0: the default), in us */
     frame_reader_t rx;
     uint16_t rx_overflows_at_run;      /* the port's counters when the experiment began */
     uint16_t quadrature_errors_at_run;
+    bool have_control;          /* a CONTROL since power-on; its gains are in T.loop */
+    uint32_t stage_k;           /* SETPOINTS: the sample of the next staged value */
+    uint32_t time_base;         /* the device clock when dev_tick_state.ticks was 0 */
+    uint8_t seen_ticks;         /* the low byte of ticks at the main loop's last look */
+    uint8_t stage_low;          /* its low byte */
 } device_t;
 
 static device_t dev;
 static tx_ring_t tx_ring; /* bytes for the UART: the transmit interrupt takes them (dev_tx_pop) */
-dev_counters_t dev_counters;
-dev_experiment_counters_t dev_experiment_counters;
+
+#define T dev_tick_state
 
 /* ---- time ---------------------------------------------------------------------------- */
+
+/* The device clock at the last tick: the tick only counts ticks, the main loop does the
+ * arithmetic. Interrupts disabled. */
+static __attribute__((noinline)) uint32_t tick_time(void)
+{
+    return dev.time_base + (uint32_t)T.ticks * T.period_us;
+}
+
+/* Count the ticks into the device clock. Interrupts disabled. */
+static void fold_ticks(void)
+{
+    dev.time_base = tick_time();
+    T.ticks = 0;
+    dev.seen_ticks = 0;
+}
 
 static uint32_t now_us(void)
 {
     uint8_t s = hal_irq_save();
-    uint32_t t = dev.time_us + hal_sample_timer_elapsed_us();
+    uint32_t t = tick_time() + hal_sample_timer_elapsed_us();
     hal_irq_restore(s);
     return t;
 }
@@ -77,8 +78,10 @@ static uint32_t now_us(void)
 /* Restart the tick at a new period without losing device time. Interrupts disabled. */
 static void retime(uint16_t period_us)
 {
-    dev.time_us += hal_sample_timer_elapsed_us();
-    dev.period_us = period_us;
+    dev.time_base = tick_time() + hal_sample_timer_elapsed_us();
+    T.ticks = 0;
+    dev.seen_ticks = 0;
+    T.period_us = period_us;
     hal_sample_timer_start(period_us);
 }
 
@@ -90,7 +93,7 @@ static void reply_begin(frame_writer_t *w, uint8_t payload_len, uint8_t type)
         hal_tx_kick();
         hal_tx_wait();
     }
-    frame_begin(w, &tx_ring);
+    frame_begin(w, &tx_ring, PROTOCOL_CRC_INIT);
     frame_put(w, type);
 }
 
@@ -100,77 +103,88 @@ static void reply_end(frame_writer_t *w)
     hal_tx_kick();
 }
 
-static void send_ack(uint8_t type)
+/* A reply of type and a body of n bytes at body. */
+static void reply(uint8_t type, const void *body, uint8_t n)
 {
     frame_writer_t w;
-    reply_begin(&w, 2, MSG_ACK);
-    frame_put(&w, type);
+    reply_begin(&w, (uint8_t)(1u + n), type);
+    frame_put_bytes(&w, body, n);
     reply_end(&w);
+}
+
+static void send_ack(uint8_t type)
+{
+    reply(MSG_ACK, &type, 1);
 }
 
 static void send_nack(uint8_t type, uint8_t error)
 {
-    frame_writer_t w;
-    reply_begin(&w, 3, MSG_NACK);
-    frame_put(&w, type);
-    frame_put(&w, error);
-    reply_end(&w);
+    uint8_t body[2] = {type, error};
+    reply(MSG_NACK, body, 2);
 }
 
 static void send_fault(uint8_t code, uint32_t time_us)
 {
-    frame_writer_t w;
-    reply_begin(&w, 6, MSG_FAULT);
-    frame_put(&w, code);
-    frame_put_u32(&w, time_us);
-    reply_end(&w);
+    struct WIRE {
+        uint8_t code;
+        uint32_t time_us;
+    } body = {code, time_us};
+    reply(MSG_FAULT, &body, BODY_FAULT);
 }
+
+/* INFO's body: constants but for last_fault (INFO_LAST_FAULT). */
+#define LE16(x) (uint8_t)((x) & 0xFFu), (uint8_t)(((x) >> 8) & 0xFFu)
+#define LE32(x) LE16((uint32_t)(x) & 0xFFFFu), LE16(((uint32_t)(x) >> 16) & 0xFFFFu)
+#define INFO_LAST_FAULT 23u
+static const uint8_t info_body[BODY_INFO] HAL_ROM = {
+    ANNOUNCE_VERSION, FW_VERSION_MAJOR, FW_VERSION_MINOR, FW_VERSION_PATCH,
+    LE32(HAL_CLOCK_HZ), LE32(HAL_SAMPLE_PERIOD_MIN_US), LE32(HAL_SAMPLE_PERIOD_MAX_US),
+    LE16(DEVICE_ENCODER_CPR), LE16(HAL_PWM_MAX), LE16(DEVICE_SUPPLY_MV), MAX_BLOCK,
+    0, /* last_fault */
+    /* v2 */
+    CAPABILITIES, LE16(SETPOINT_RING_SIZE),
+#if DEVICE_CURRENT_SENSE != 0
+    LE16(DEVICE_CURRENT_REF_MV), HAL_ADC_BITS, LE16(DEVICE_CURRENT_MV_PER_A),
+    LE16((uint16_t)(DEVICE_CURRENT_ZERO_MV)), DEVICE_CURRENT_SENSE,
+#else
+    0, 0, 0, 0, 0, 0, 0, 0, /* no current channel: its calibration is 0 */
+#endif
+};
 
 static void send_info(void)
 {
     frame_writer_t w;
-    reply_begin(&w, 25, MSG_INFO);
-    frame_put(&w, PROTOCOL_VERSION);
-    frame_put(&w, FW_VERSION_MAJOR);
-    frame_put(&w, FW_VERSION_MINOR);
-    frame_put(&w, FW_VERSION_PATCH);
-    frame_put_u32(&w, HAL_CLOCK_HZ);
-    frame_put_u32(&w, HAL_SAMPLE_PERIOD_MIN_US);
-    frame_put_u32(&w, HAL_SAMPLE_PERIOD_MAX_US);
-    frame_put_u16(&w, DEVICE_ENCODER_CPR);
-    frame_put_u16(&w, HAL_PWM_MAX);
-    frame_put_u16(&w, DEVICE_SUPPLY_MV);
-    frame_put(&w, MAX_BLOCK);
-    frame_put(&w, dev.latched_fault);
+    reply_begin(&w, 1 + BODY_INFO, MSG_INFO);
+    for (uint8_t i = 0; i < BODY_INFO; i++) {
+        frame_put(&w, i == INFO_LAST_FAULT ? dev.latched_fault : hal_rom_byte(&info_body[i]));
+    }
     reply_end(&w);
 }
 
 static void send_heartbeat(void)
 {
-    uint8_t state = STATE_IDLE;
-    if (dev.phase != PHASE_IDLE) {
-        state = STATE_RUNNING;
+    struct WIRE {
+        uint32_t time_us;
+        uint8_t state;
+        uint16_t stream_level;
+        uint16_t underruns;
+    } body;
+    body.state = STATE_IDLE;
+    body.stream_level = 0;
+    body.underruns = 0;
+    if (T.phase != PHASE_IDLE) {
+        body.state = STATE_RUNNING;
+        if (dev.streaming) {
+            body.stream_level = setpoint_level(&dev_setpoints);
+        }
+        uint8_t s = hal_irq_save();
+        body.underruns = T.underruns;
+        hal_irq_restore(s);
     } else if (dev.latched_fault != FAULT_NONE) {
-        state = STATE_FAULT;
+        body.state = STATE_FAULT;
     }
-    frame_writer_t w;
-    reply_begin(&w, 6, MSG_HEARTBEAT);
-    frame_put_u32(&w, now_us());
-    frame_put(&w, state);
-    reply_end(&w);
-}
-
-static void send_done(void)
-{
-    frame_writer_t w;
-    reply_begin(&w, 12, MSG_DONE);
-    frame_put_u16(&w, dev.experiment_id);
-    frame_put_u16(&w, dev.n_taken);
-    frame_put_u16(&w, dev.seq);
-    frame_put_u16(&w, dev.overruns);
-    frame_put_u16(&w, dev.tx_dropped);
-    frame_put(&w, dev.end_reason);
-    reply_end(&w);
+    body.time_us = now_us();
+    reply(MSG_HEARTBEAT, &body, BODY_DEVICE_HEARTBEAT);
 }
 
 static void latch_fault(uint8_t code, uint32_t time_us)
@@ -181,73 +195,108 @@ static void latch_fault(uint8_t code, uint32_t time_us)
 
 /* ---- sample blocks ------------------------------------------------------------------- */
 
-static uint8_t samples_ready(void)
+/* Transmit room kept free of SAMPLES for the small replies (HEARTBEAT, ACK, NACK: 12 bytes at
+ * most), so that answering the host never waits for a block to go out, while received bytes
+ * pile up in the port's receive ring. A block needs this much room more, unless the ring is
+ * empty (a block of 250 bytes must go some time). */
+#define REPLY_ROOM FRAME_ENCODED_MAX(1u + BODY_DEVICE_HEARTBEAT)
+
+static bool block_fits(uint8_t payload)
 {
-    return (uint8_t)((dev.s_head - dev.s_tail) & (SAMPLE_RING_SIZE - 1u));
+    uint8_t room = tx_ring_free(&tx_ring);
+    return room == TX_RING_SIZE - 1u ? room >= FRAME_ENCODED_MAX(payload)
+                                     : room >= FRAME_ENCODED_MAX(payload) + REPLY_ROOM;
 }
 
-/* Send (or, when the link cannot keep up, drop and count) one SAMPLES message of n samples. */
+/* Bytes of the sample ring from s_tail to the tick's s_head. */
+/* Rows the tick has handed over (written and complete, not yet sent). */
+static uint8_t rows_ready(void)
+{
+    uint8_t s = hal_irq_save();
+    uint8_t n = (uint8_t)(dev.ring_rows - T.free_rows - T.row_pending);
+    hal_irq_restore(s);
+    return n;
+}
+
+/* Send (or, when the link cannot keep up, drop and count) one SAMPLES message of n rows. Each
+ * row goes back to the tick as soon as its bytes are in the transmit ring; its underrun bit
+ * is counted and cleared for the sample 64 later (the tick sets other samples' bits
+ * meanwhile, hence one row at a time with interrupts disabled). */
 static void send_block(uint8_t n)
 {
-    uint8_t payload = (uint8_t)(12u + 4u * n);
-    uint8_t tail = dev.s_tail;
-    if (tx_ring_free(&tx_ring) >= FRAME_ENCODED_MAX(payload)) {
-        frame_writer_t w;
-        frame_begin(&w, &tx_ring);
+    samples_header_t *h = &dev.block;
+    uint8_t row = T.row_bytes;
+    h->n = n;
+    bool send = block_fits((uint8_t)(SAMPLES_HEADER + n * row));
+    uint8_t k = (uint8_t)h->k0;
+    for (uint8_t i = 0; i < n; i++, k++) {
+        uint8_t mask = (uint8_t)(1u << (k & 7u));
+        volatile uint8_t *bits = &dev_underrun_bits[(k >> 3) & 7u];
+        uint8_t s = hal_irq_save();
+        uint8_t b = *bits;
+        *bits = (uint8_t)(b & ~mask);
+        hal_irq_restore(s);
+        h->underruns = (uint16_t)(h->underruns + ((b & mask) != 0));
+    }
+    frame_writer_t w;
+    if (send) {
+        frame_begin(&w, &tx_ring, PROTOCOL_CRC_INIT);
         frame_put(&w, MSG_SAMPLES);
-        frame_put_u16(&w, dev.experiment_id);
-        frame_put_u16(&w, dev.seq);
-        frame_put_u32(&w, dev.t_first + (uint32_t)dev.n_packed * dev.period_us);
-        frame_put_u16(&w, dev.n_packed);
-        frame_put(&w, n);
-        for (uint8_t i = 0; i < n; i++) {
-            const volatile sample_t *s = &dev.samples[(tail + i) & (SAMPLE_RING_SIZE - 1u)];
-            frame_put_u16(&w, (uint16_t)s->u);
-            frame_put_u16(&w, (uint16_t)s->dcount);
-        }
-        frame_end(&w);
-        hal_tx_kick();
+        frame_put_bytes(&w, h, sizeof *h);
     } else {
         dev.tx_dropped++;
     }
-    dev.s_tail = (uint8_t)((tail + n) & (SAMPLE_RING_SIZE - 1u)); /* frees the slots for the tick */
-    dev.n_packed += n;
-    dev.seq++;
+    uint8_t tail = dev.s_tail;
+    for (uint8_t i = 0; i < n; i++) {
+        if (send) {
+            frame_put_bytes(&w, (const uint8_t *)&dev_samples[tail], row);
+        }
+        tail = (uint8_t)(tail + row);
+        if (tail == T.ring_end) {
+            tail = 0;
+        }
+        dev.s_tail = tail;
+        uint8_t s = hal_irq_save();
+        T.free_rows++;
+        hal_irq_restore(s);
+    }
+    if (send) {
+        frame_end(&w);
+        hal_tx_kick();
+    }
+    h->k0 += n;
+    h->t0_us += (uint32_t)n * T.period_us;
+    h->seq++;
+    dev.n_blocks++;
 }
 
 /* Pack whole blocks (and the last, shorter one). While sampling, a block that does not fit
- * the transmit ring waits as long as the sample ring has room; then it is dropped and
- * counted. With drain set (sampling over) every block waits for room. */
+ * the transmit ring waits as long as the sample ring has room for another block; then it is
+ * dropped and counted. With drain set (sampling over) every block waits for room. */
 static void pack_blocks(bool drain)
 {
     dev.block_deferred = false;
     for (;;) {
-        uint8_t ready = samples_ready();
-        uint8_t n = dev.block_size;
+        uint8_t ready = rows_ready();
+        uint8_t n = dev.run.block_size;
+        uint32_t left = dev.run.n_samples - dev.block.k0;
         if (drain) {
-            if (ready == 0) {
-                return;
-            }
-            if (n > ready) {
+            if (ready < n) {
                 n = ready;
             }
-        } else {
-            if ((uint16_t)(dev.n_samples - dev.n_packed) < n) {
-                n = (uint8_t)(dev.n_samples - dev.n_packed);
-            }
-            if (n == 0 || ready < n) {
-                return;
-            }
+        } else if (dev.run.n_samples != 0 && left < n) {
+            n = (uint8_t)left;
         }
-        uint8_t payload = (uint8_t)(12u + 4u * n);
-        bool fits = tx_ring_free(&tx_ring) >= FRAME_ENCODED_MAX(payload);
-        if (!fits) {
+        if (n == 0 || ready < n) {
+            return;
+        }
+        if (!block_fits((uint8_t)(SAMPLES_HEADER + n * T.row_bytes))) {
             if (drain) {
                 hal_tx_kick();
                 hal_tx_wait();
                 continue;
             }
-            if (ready < SAMPLE_RING_SIZE - 1u - MAX_BLOCK) {
+            if (T.free_rows > dev.run.block_size) {
                 dev.block_deferred = true; /* the UART is busy with earlier blocks: later */
                 return;
             }
@@ -257,108 +306,283 @@ static void pack_blocks(bool drain)
 }
 
 /* Stop sampling now (output zero), send what was recorded, then FAULT (if any) and DONE. */
-static void end_experiment(uint8_t reason, uint8_t fault)
+static void end_experiment(uint8_t reason, uint8_t fault, uint32_t fault_time_us)
 {
     uint8_t s = hal_irq_save();
-    if (dev.phase == PHASE_SAMPLING || dev.phase == PHASE_LAST) {
-        dev.phase = PHASE_ENDED;
+    if (T.phase == PHASE_SAMPLING) {
+        T.phase = PHASE_ENDED; /* the tick leaves the sample ring alone from now on */
         hal_pwm_set(0);
     }
     hal_irq_restore(s);
+    if (T.row_pending) {
+        /* the last row waits for the current of the conversion its tick started (it ends
+         * within a sample period; interrupts stay on meanwhile) */
+        uint16_t current = hal_current_read();
+        uint8_t head = T.s_head;
+        dev_samples[head + ROW_CURRENT_OFFSET] = (uint8_t)current;
+        dev_samples[head + ROW_CURRENT_OFFSET + 1u] = (uint8_t)(current >> 8);
+        head = (uint8_t)(head + T.row_bytes);
+        T.s_head = head == T.ring_end ? 0 : head;
+        T.row_pending = 0;
+    }
+    dev.streaming = false;
+    done_body_t d;
     /* the encoder matters while samples are taken; the receiver until DONE */
-    dev_experiment_counters.quadrature_errors =
-        (uint16_t)(hal_quadrature_errors() - dev.quadrature_errors_at_run);
+    d.quadrature_errors = (uint16_t)(hal_quadrature_errors() - dev.quadrature_errors_at_run);
     pack_blocks(true);
     if (fault != FAULT_NONE) {
-        uint32_t t = now_us();
-        latch_fault(fault, t);
-        send_fault(fault, t);
+        latch_fault(fault, fault_time_us);
+        send_fault(fault, fault_time_us);
     }
-    dev.end_reason = reason;
-    dev_experiment_counters.rx_overflows = (uint16_t)(hal_rx_overflows() - dev.rx_overflows_at_run);
-    send_done();
+    d.experiment_id = dev.run.experiment_id;
     s = hal_irq_save();
-    dev.phase = PHASE_IDLE;
+    /* every tick took a value; one that stopped sampling on its own recorded no row for it */
+    d.n_samples = setpoint_next(&dev_setpoints) - T.tick_stopped;
+    d.overruns = T.overruns;
+    d.underruns = T.underruns;
+    hal_irq_restore(s);
+    d.n_blocks = dev.n_blocks;
+    d.tx_dropped = dev.tx_dropped;
+    d.rx_overflows = (uint16_t)(hal_rx_overflows() - dev.rx_overflows_at_run);
+    d.reason = reason;
+    reply(MSG_DONE, &d, BODY_DONE);
+    s = hal_irq_save();
+    T.phase = PHASE_IDLE;
     retime(DEVICE_IDLE_PERIOD_US);
     hal_irq_restore(s);
 }
 
 /* ---- commands ------------------------------------------------------------------------ */
 
+/* Fields of a received body (little-endian, as the CPU: core/protocol.h) */
 static uint16_t get_u16(const uint8_t *p)
 {
-    return (uint16_t)(p[0] | (p[1] << 8));
+    uint16_t v;
+    memcpy(&v, p, sizeof v);
+    return v;
 }
 
 static uint32_t get_u32(const uint8_t *p)
 {
-    return (uint32_t)get_u16(p) | ((uint32_t)get_u16(p + 2) << 16);
+    uint32_t v;
+    memcpy(&v, p, sizeof v);
+    return v;
+}
+
+/* Keep the setpoint ring full ahead of the tick, so that the tick takes every value the same
+ * way, generated or streamed: the excitation (open loop clamped to the limit) to its end
+ * (n_samples 0: forever), or for STREAM zeros for the delay (the host's values come after
+ * it). The ring holds SETPOINT_RING_SIZE samples, more than the sample ring's rows: the
+ * sample ring overruns first if the main loop ever falls that far behind. */
+static void generate(void)
+{
+    bool stream = T.flags & TICK_STREAM;
+    uint32_t end = stream ? dev.run.excitation.delay : dev.run.n_samples;
+    if (stream && end == 0) {
+        return;
+    }
+    uint8_t s = hal_irq_save();
+    uint32_t next = setpoint_next(&dev_setpoints); /* only grows: the room seen here is there */
+    hal_irq_restore(s);
+    uint32_t k = dev.generated;
+    while (k - next < SETPOINT_RING_SIZE && (end == 0 || k != end)) {
+        int16_t value = 0;
+        if (!stream) {
+            value = excitation_next(&dev.excitation, &dev.run.excitation);
+            if (!(T.flags & TICK_CLOSED_LOOP)) {
+                value = duty_clamp(value, T.limit);
+            }
+        }
+        setpoint_stage(&dev_setpoints, k, value);
+        setpoint_commit(&dev_setpoints, k);
+        k++;
+    }
+    dev.generated = k;
+}
+
+/* 6-byte rows: every block of up to MAX_BLOCK rows fits a message; 8-byte rows: this many */
+#define MAX_BLOCK_8 ((MAX_PAYLOAD - SAMPLES_HEADER) / 8u)
+typedef char max_block_fits_6_byte_rows[SAMPLES_HEADER + 6u * MAX_BLOCK <= MAX_PAYLOAD ? 1 : -1];
+
+/* The RUN in dev.run is valid: 0, or the NACK error. */
+static uint8_t run_refused(void)
+{
+    const run_body_t *r = &dev.run;
+    const excitation_params_t *e = &r->excitation;
+    uint8_t channels = r->channels;
+    uint8_t kind = e->kind;
+    uint8_t allowed = DEVICE_CURRENT_SENSE != 0 ? CHANNEL_CURRENT : 0;
+    if (r->mode == MODE_CLOSED_LOOP) {
+        allowed |= CHANNEL_SETPOINT;
+    }
+    uint8_t block_max = channels == (CHANNEL_CURRENT | CHANNEL_SETPOINT) ? MAX_BLOCK_8 : MAX_BLOCK;
+    if (r->sample_period_us - HAL_SAMPLE_PERIOD_MIN_US > HAL_SAMPLE_PERIOD_MAX_US - HAL_SAMPLE_PERIOD_MIN_US
+        || (uint8_t)(r->block_size - 1u) >= block_max || r->mode > MODE_CLOSED_LOOP
+        || (uint8_t)(kind - EXCITATION_STEP) > EXCITATION_STREAM - EXCITATION_STEP
+        || (channels & (uint8_t)~allowed)
+        || (kind == EXCITATION_PRBS && ((uint8_t)(e->order - 2u) > 14u || e->seed == 0))
+        || ((uint8_t)(kind - EXCITATION_PRBS) <= EXCITATION_RAMP - EXCITATION_PRBS
+            && e->clock_period == 0)
+        || (kind == EXCITATION_STREAM && e->repeat != 0)) {
+        return NACK_BAD_PARAMETER;
+    }
+    if (r->mode == MODE_CLOSED_LOOP && !dev.have_control) {
+        return NACK_NO_CONTROLLER;
+    }
+    return 0;
 }
 
 static void command_run(const uint8_t *b)
 {
-    if (dev.phase != PHASE_IDLE) {
+    if (T.phase != PHASE_IDLE) {
         send_nack(MSG_RUN, NACK_BUSY);
         return;
     }
-    uint32_t period = get_u32(b + 2);
-    uint16_t n = get_u16(b + 6);
-    uint8_t block = b[8];
-    uint16_t limit = get_u16(b + 9);
-    uint8_t kind = b[13];
-    uint8_t order = b[18];
-    uint16_t seed = get_u16(b + 21);
-    uint16_t clock = get_u16(b + 23);
-    bool ok = period >= HAL_SAMPLE_PERIOD_MIN_US && period <= HAL_SAMPLE_PERIOD_MAX_US && n >= 1
-              && block >= 1 && block <= MAX_BLOCK;
-    if (kind == EXCITATION_PRBS) {
-        ok = ok && order >= 2 && order <= 16 && seed != 0 && clock != 0;
-    } else if (kind != EXCITATION_STEP) {
-        ok = false;
-    }
-    if (!ok) {
-        send_nack(MSG_RUN, NACK_BAD_PARAMETER);
+    memcpy(&dev.run, b, sizeof dev.run); /* nothing reads it while no experiment runs */
+    uint8_t refused = run_refused();
+    if (refused) {
+        send_nack(MSG_RUN, refused);
         return;
     }
-    excitation_t *e = &dev.excitation;
-    e->kind = kind;
-    e->delay = get_u16(b + 14);
-    e->level = (int16_t)get_u16(b + 16);
-    e->taps = get_u16(b + 19);
-    e->state = seed;
-    e->clock_period = clock;
-    e->clock_count = 0;
-    e->low = (int16_t)get_u16(b + 25);
-    e->high = (int16_t)get_u16(b + 27);
-    e->limit = (int16_t)(limit < HAL_PWM_MAX ? limit : HAL_PWM_MAX);
-    e->k = 0;
-    dev.experiment_id = get_u16(b);
-    dev.n_samples = n;
-    dev.block_size = block;
-    dev.host_timeout_ms = get_u16(b + 11);
-    if (dev.host_timeout_ms == 0) {
-        dev.host_timeout_ms = HOST_TIMEOUT_DEFAULT_MS;
+    const run_body_t *r = &dev.run;
+    uint8_t channels = r->channels;
+    uint8_t flags = 0;
+    uint8_t row = 4;
+    if (channels & CHANNEL_CURRENT) {
+        flags |= TICK_CURRENT;
+        row += 2;
     }
-    dev.seq = 0;
-    dev.n_packed = 0;
+    if (channels & CHANNEL_SETPOINT) {
+        flags |= TICK_SETPOINT;
+        row += 2;
+    }
+    if (r->mode == MODE_CLOSED_LOOP) {
+        flags |= TICK_CLOSED_LOOP;
+    }
+    dev.streaming = r->excitation.kind == EXCITATION_STREAM;
+    if (dev.streaming) {
+        flags |= TICK_STREAM;
+    } else {
+        excitation_start(&dev.excitation, &dev.run.excitation);
+    }
+    int16_t limit = (int16_t)(r->limit_duty < HAL_PWM_MAX ? r->limit_duty : HAL_PWM_MAX);
+    uint16_t timeout_ms = r->host_timeout_ms;
+    dev.host_timeout_us = (uint32_t)(timeout_ms != 0 ? timeout_ms : HOST_TIMEOUT_DEFAULT_MS) * 1000u;
+    dev.n_blocks = 0;
     dev.tx_dropped = 0;
-    dev_experiment_counters.rx_overflows = 0;
-    dev_experiment_counters.quadrature_errors = 0;
+    memset(&dev.block, 0, sizeof dev.block);
+    dev.block.experiment_id = r->experiment_id;
+    dev.block.channels = channels;
+    dev.s_tail = 0;
+    dev.generated = 0;
     dev.rx_overflows_at_run = hal_rx_overflows();
     send_ack(MSG_RUN); /* before any SAMPLES */
 
+    /* the tick is idle (phase IDLE): its state is the main loop's until phase SAMPLING */
+    tick_t *t = &T;
+    t->flags = flags;
+    t->row_bytes = row;
+    t->ring_end = (uint8_t)(SAMPLE_RING_BYTES - SAMPLE_RING_BYTES % row);
+    t->setpoint_at = (channels & CHANNEL_CURRENT) ? 6u : 4u;
+    dev.ring_rows = (uint8_t)(SAMPLE_RING_BYTES / row - 1u); /* one row stays empty */
+    t->free_rows = dev.ring_rows;
+    t->s_head = 0;
+    t->row_pending = 0;
+    t->limit = limit;
+    t->underrun_duty = duty_clamp(r->underrun_duty, limit);
+    t->overruns = 0;
+    t->underruns = 0;
+    t->end_fault = FAULT_NONE;
+    t->tick_stopped = 0;
+    t->end_next = r->n_samples + 1u; /* continuous: 0, reached after 2^32 samples */
+    speed_loop_start(&t->loop, limit); /* with the CONTROL's gains */
+    setpoint_ring_clear(&dev_setpoints);
+    memset((uint8_t *)dev_underrun_bits, 0, sizeof dev_underrun_bits);
+    generate();
+
     uint8_t s = hal_irq_save();
-    dev.s_head = 0;
-    dev.s_tail = 0;
-    dev.n_taken = 0;
-    dev.overruns = 0;
-    dev.next_duty = excitation_next(e);
-    dev.last_count = hal_encoder_count();
+    t->last_count = hal_encoder_count();
     dev.quadrature_errors_at_run = hal_quadrature_errors(); /* with the count they belong to */
-    retime((uint16_t)period);
-    dev.last_rx_us = dev.time_us;
-    dev.phase = PHASE_SAMPLING;
+    retime((uint16_t)r->sample_period_us);
+    dev.block.t0_us = tick_time() + (uint16_t)r->sample_period_us; /* the first tick's time */
+    dev.last_rx_us = tick_time();
+    t->phase = PHASE_SAMPLING;
     hal_irq_restore(s);
+}
+
+#define SAME_OFFSET(field) (offsetof(speed_gains_t, field) == offsetof(control_body_t, field))
+typedef char gains_are_control_body[sizeof(speed_gains_t) == BODY_CONTROL && SAME_OFFSET(kp)
+                                    && SAME_OFFSET(ki) && SAME_OFFSET(shift) && SAME_OFFSET(flags)
+                                    && SAME_OFFSET(runaway_samples) && SAME_OFFSET(runaway_margin)
+                                    ? 1 : -1];
+
+static void command_control(const uint8_t *b)
+{
+    if (T.phase != PHASE_IDLE) {
+        send_nack(MSG_CONTROL, NACK_BUSY);
+        return;
+    }
+    const control_body_t *c = (const control_body_t *)b;
+    if (c->kp < 0 || c->ki < 0 || c->shift > 15 || c->flags != 0) {
+        send_nack(MSG_CONTROL, NACK_BAD_PARAMETER);
+        return;
+    }
+    /* the gains are CONTROL's body (core/speed_loop.h); the tick leaves them alone while idle */
+    memcpy(&T.loop.gains, b, sizeof T.loop.gains);
+    dev.have_control = true;
+    send_ack(MSG_CONTROL);
+}
+
+/* SETPOINTS: the values were staged as they arrived (frame_stream_byte); commit them now
+ * that the CRC is good. No reply unless something is wrong. */
+static void command_setpoints(const uint8_t *b, uint8_t body)
+{
+    uint8_t n = b[6];
+    if (body != BODY_SETPOINTS_HEADER + 2u * n) {
+        send_nack(MSG_SETPOINTS, NACK_BAD_LENGTH);
+        return;
+    }
+    if (n == 0 || n > SETPOINTS_MAX || !dev.streaming || get_u16(b) != dev.run.experiment_id) {
+        send_nack(MSG_SETPOINTS, NACK_BAD_PARAMETER);
+        return;
+    }
+    if (T.phase != PHASE_SAMPLING) {
+        return; /* all its samples are taken: every value is late */
+    }
+    uint32_t k = get_u32(b + 2);
+    bool full = false;
+    for (uint8_t i = 0; i < n; i++, k++) {
+        if (dev.run.n_samples != 0 && k - dev.run.n_samples < 0x80000000u) {
+            continue; /* beyond the experiment's last sample: the slot of sample n stays empty */
+        }
+        if (k < dev.run.excitation.delay) {
+            continue; /* the delay's samples are 0, whatever the host sends */
+        }
+        full |= setpoint_commit(&dev_setpoints, k) == SETPOINT_FULL;
+    }
+    if (full) {
+        send_nack(MSG_SETPOINTS, NACK_BUFFER_FULL);
+    }
+}
+
+uint8_t frame_stream_header(uint8_t type)
+{
+    return type == MSG_SETPOINTS ? 1u + BODY_SETPOINTS_HEADER : 0u;
+}
+
+void frame_stream_byte(uint8_t index, uint8_t byte)
+{
+    if (!dev.streaming) {
+        return;
+    }
+    if (index == 1u + BODY_SETPOINTS_HEADER) {
+        dev.stage_k = get_u32(dev.rx.buf + 3);
+    }
+    if (!(index & 1u)) {
+        dev.stage_low = byte;
+    } else {
+        setpoint_stage(&dev_setpoints, dev.stage_k++, (int16_t)(dev.stage_low | (byte << 8)));
+    }
 }
 
 static void handle_payload(const uint8_t *p, uint8_t len)
@@ -372,6 +596,14 @@ static void handle_payload(const uint8_t *p, uint8_t len)
     case MSG_RUN: expected = BODY_RUN; break;
     case MSG_STOP: expected = BODY_STOP; break;
     case MSG_HEARTBEAT: expected = BODY_HEARTBEAT; break;
+    case MSG_CONTROL: expected = BODY_CONTROL; break;
+    case MSG_SETPOINTS:
+        if (body < BODY_SETPOINTS_HEADER) {
+            send_nack(type, NACK_BAD_LENGTH);
+        } else {
+            command_setpoints(p + 1, body);
+        }
+        return;
     default:
         send_nack(type, NACK_UNKNOWN_TYPE);
         return;
@@ -382,8 +614,8 @@ static void handle_payload(const uint8_t *p, uint8_t len)
     }
     switch (type) {
     case MSG_HELLO:
-        if (dev.phase != PHASE_IDLE) {
-            end_experiment(DONE_STOPPED, FAULT_NONE);
+        if (T.phase != PHASE_IDLE) {
+            end_experiment(DONE_STOPPED, FAULT_NONE, 0);
         }
         send_info();
         if (dev.latched_fault != FAULT_NONE) {
@@ -395,12 +627,15 @@ static void handle_payload(const uint8_t *p, uint8_t len)
         command_run(p + 1);
         break;
     case MSG_STOP:
-        if (dev.phase != PHASE_IDLE) {
-            end_experiment(DONE_STOPPED, FAULT_NONE);
+        if (T.phase != PHASE_IDLE) {
+            end_experiment(DONE_STOPPED, FAULT_NONE, 0);
         } else {
             hal_pwm_set(0);
         }
         send_ack(MSG_STOP);
+        break;
+    case MSG_CONTROL:
+        command_control(p + 1);
         break;
     default:
         send_heartbeat();
@@ -413,12 +648,16 @@ static void handle_payload(const uint8_t *p, uint8_t len)
 void dev_init(uint8_t reset_fault)
 {
     hal_pwm_set(0);
-    dev.phase = PHASE_IDLE;
-    dev.time_us = 0;
-    dev.period_us = DEVICE_IDLE_PERIOD_US;
+    T.phase = PHASE_IDLE;
+    T.ticks = 0;
+    dev.time_base = 0;
+    dev.seen_ticks = 0;
+    T.period_us = DEVICE_IDLE_PERIOD_US;
+    dev.have_control = false;
+    dev.streaming = false;
     tx_ring.head = 0;
     tx_ring.tail = 0;
-    frame_reader_init(&dev.rx);
+    frame_reader_init(&dev.rx, PROTOCOL_CRC_INIT);
     latch_fault(reset_fault, 0);
     hal_sample_timer_start(DEVICE_IDLE_PERIOD_US);
 }
@@ -430,15 +669,14 @@ void dev_rx_byte(uint8_t byte)
         handle_payload(dev.rx.buf, dev.rx.len);
         break;
     case FRAME_BAD_CRC:
-        dev_counters.rx_bad_crc++;
         send_nack(0, NACK_BAD_CRC);
         break;
-    case FRAME_BAD_COBS:
-    case FRAME_TOO_SHORT:
     case FRAME_TOO_LONG:
-        dev_counters.rx_bad_frame++;
+        if (dev.rx.len != 0) { /* valid, but longer than any buffered message */
+            send_nack(dev.rx.buf[0], NACK_BAD_LENGTH);
+        }
         break;
-    default:
+    default: /* bad COBS, too short, longer than any frame, empty: dropped */
         break;
     }
 }
@@ -447,24 +685,37 @@ void dev_poll(void)
 {
     /* Only a tick (time, samples) or a block waiting for transmit room makes work here;
      * encoder interrupts wake the loop far more often and must cost next to nothing. */
-    uint8_t phase = dev.phase;
-    if (!dev.ticked && !dev.block_deferred && phase != PHASE_ENDED) {
+    uint8_t phase = T.phase;
+    uint8_t ticks = (uint8_t)T.ticks; /* one byte: read at once */
+    if (ticks == dev.seen_ticks && !dev.block_deferred && phase != PHASE_ENDED) {
         return;
     }
-    dev.ticked = 0;
+    uint8_t s = hal_irq_save();
+    fold_ticks();
+    hal_irq_restore(s);
     if (phase == PHASE_IDLE) {
         return;
     }
-    if (phase != PHASE_ENDED
-        && now_us() - dev.last_rx_us >= (uint32_t)dev.host_timeout_ms * 1000u) {
-        end_experiment(DONE_FAULT, FAULT_HOST_TIMEOUT);
-        return;
+    if (phase != PHASE_ENDED) {
+        uint32_t now = now_us();
+        if (now - dev.last_rx_us >= dev.host_timeout_us) {
+            end_experiment(DONE_FAULT, FAULT_HOST_TIMEOUT, now);
+            return;
+        }
     }
+    generate();
     pack_blocks(false);
     if (phase == PHASE_ENDED) {
-        /* all samples taken (or the tick ran out of sample ring) */
-        end_experiment(dev.overruns ? DONE_FAULT : DONE_COMPLETE,
-                       dev.overruns ? FAULT_OVERRUN : FAULT_NONE);
+        /* all samples taken, or the tick stopped on a fault: its time is the tick of the
+         * sample it stopped at */
+        uint8_t fault = T.end_fault;
+        s = hal_irq_save();
+        uint32_t k = setpoint_next(&dev_setpoints) - 1u;
+        hal_irq_restore(s);
+        /* from the next block's first sample: its rows, and that sample, are still here */
+        uint8_t after = (uint8_t)(k - dev.block.k0);
+        end_experiment(fault != FAULT_NONE ? DONE_FAULT : DONE_COMPLETE, fault,
+                       dev.block.t0_us + (uint32_t)after * T.period_us);
     }
 }
 
@@ -482,42 +733,5 @@ int16_t dev_tx_pop(void)
 bool dev_idle(void)
 {
     /* a block waiting for transmit room sleeps too: the UART interrupt wakes the loop */
-    return !dev.ticked && dev.phase != PHASE_ENDED;
-}
-
-void dev_tick(int16_t encoder_count)
-{
-    uint32_t t = dev.time_us + dev.period_us;
-    dev.time_us = t;
-    dev.ticked = 1;
-    uint8_t phase = dev.phase;
-    if (phase == PHASE_SAMPLING) {
-        int16_t u = dev.next_duty;
-        hal_pwm_set(u);
-        int16_t dcount = (int16_t)(encoder_count - dev.last_count);
-        dev.last_count = encoder_count;
-        uint8_t head = dev.s_head;
-        uint8_t next = (uint8_t)((head + 1u) & (SAMPLE_RING_SIZE - 1u));
-        if (next == dev.s_tail) {
-            /* the main loop fell behind: stop rather than lose a sample silently */
-            dev.overruns++;
-            hal_pwm_set(0);
-            dev.phase = PHASE_ENDED;
-            return;
-        }
-        if (dev.n_taken == 0) {
-            dev.t_first = t;
-        }
-        dev.samples[head].u = u;
-        dev.samples[head].dcount = dcount;
-        dev.s_head = next;
-        if (++dev.n_taken == dev.n_samples) {
-            dev.phase = PHASE_LAST;
-        } else {
-            dev.next_duty = excitation_next(&dev.excitation);
-        }
-    } else if (phase == PHASE_LAST) {
-        hal_pwm_set(0);
-        dev.phase = PHASE_ENDED;
-    }
+    return (uint8_t)T.ticks == dev.seen_ticks && T.phase != PHASE_ENDED;
 }

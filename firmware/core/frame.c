@@ -12,19 +12,12 @@
 
 FRAME_INLINE void emit(frame_writer_t *w, uint8_t byte)
 {
-    if (w->written >= w->room) {
-        w->overflow = true;
-        return;
-    }
     w->ring->data[w->pos++] = byte;
-    w->written++;
 }
 
 FRAME_INLINE void close_block(frame_writer_t *w)
 {
-    if (!w->overflow) {
-        w->ring->data[w->code_pos] = w->code;
-    }
+    w->ring->data[w->code_pos] = w->code;
 }
 
 FRAME_INLINE void open_block(frame_writer_t *w)
@@ -49,14 +42,11 @@ FRAME_INLINE void stuff(frame_writer_t *w, uint8_t byte)
     }
 }
 
-void frame_begin(frame_writer_t *w, tx_ring_t *ring)
+void frame_begin(frame_writer_t *w, tx_ring_t *ring, uint16_t crc_init)
 {
     w->ring = ring;
-    w->crc = 0;
+    w->crc = crc_init;
     w->pos = ring->head;
-    w->written = 0;
-    w->room = tx_ring_free(ring);
-    w->overflow = false;
     open_block(w);
 }
 
@@ -78,90 +68,112 @@ void frame_put_u32(frame_writer_t *w, uint32_t value)
     frame_put_u16(w, (uint16_t)(value >> 16));
 }
 
-bool frame_end(frame_writer_t *w)
+void frame_put_bytes(frame_writer_t *w, const void *data, uint8_t n)
+{
+    const uint8_t *p = data;
+    while (n--) {
+        frame_put(w, *p++);
+    }
+}
+
+void frame_end(frame_writer_t *w)
 {
     uint16_t crc = w->crc;
-    stuff(w, (uint8_t)crc);
-    stuff(w, (uint8_t)(crc >> 8));
+    frame_put(w, (uint8_t)crc); /* the CRC's own bytes change w->crc, which is not used again */
+    frame_put(w, (uint8_t)(crc >> 8));
     close_block(w);
     emit(w, 0x00);
-    if (w->overflow) {
-        return false;
-    }
     w->ring->head = w->pos; /* one byte store: the UART sees the whole frame at once */
-    return true;
 }
 
-void frame_reader_init(frame_reader_t *r)
+static void start_frame(frame_reader_t *r)
 {
-    r->len = 0;
+    r->count = 0;
+    r->keep = FRAME_RX_BUFFER;
+    r->block_left = 0;
+    r->zero_due = false;
     r->overflow = false;
-    r->done = false;
+    r->crc = r->crc_init;
 }
 
-/* Decode r->buf[0 .. r->len) in place; return the decoded length or -1. */
-static int16_t cobs_decode_in_place(frame_reader_t *r)
+void frame_reader_init(frame_reader_t *r, uint16_t crc_init)
 {
-    uint8_t in = 0;
-    uint8_t out = 0;
-    while (in < r->len) {
-        uint8_t code = r->buf[in++];
-        if (code == 0) {
-            return -1;
-        }
-        for (uint8_t i = 1; i < code; i++) {
-            if (in >= r->len) {
-                return -1;
-            }
-            r->buf[out++] = r->buf[in++];
-        }
-        if (code != 0xFF && in < r->len) {
-            r->buf[out++] = 0;
+    r->crc_init = crc_init;
+    r->len = 0;
+    start_frame(r);
+}
+
+/* One decoded byte: the CRC runs two bytes behind (the last two are the CRC itself). */
+static __attribute__((noinline)) void decoded(frame_reader_t *r, uint8_t byte)
+{
+    uint8_t i = r->count;
+    if (i >= FRAME_DECODED_MAX) {
+        r->overflow = true;
+        return;
+    }
+    if (i == 0) {
+        uint8_t header = frame_stream_header(byte);
+        if (header != 0) {
+            r->keep = header;
         }
     }
-    return out;
+    if (i < r->keep) {
+        r->buf[i] = byte;
+    } else if (r->keep < FRAME_RX_BUFFER) {
+        frame_stream_byte(i, byte);
+    }
+    if (i >= 2) {
+        r->crc = crc16_update(r->crc, r->lag[0]);
+    }
+    r->lag[0] = r->lag[1];
+    r->lag[1] = byte;
+    r->count = (uint8_t)(i + 1u);
 }
 
 frame_status_t frame_read_byte(frame_reader_t *r, uint8_t byte)
 {
-    if (r->done) {
-        r->done = false;
-        r->len = 0;
-    }
     if (byte != 0) {
-        if (r->len < RX_FRAME_MAX) {
-            r->buf[r->len++] = byte;
-        } else {
-            r->overflow = true;
+        if (r->overflow) {
+            return FRAME_PENDING; /* discard up to the delimiter */
         }
+        uint8_t left = r->block_left;
+        if (left == 0) { /* a code byte: the previous block's implied zero is due */
+            bool zero = r->zero_due;
+            r->block_left = (uint8_t)(byte - 1u);
+            r->zero_due = byte != 0xFF;
+            if (!zero) {
+                return FRAME_PENDING;
+            }
+            byte = 0;
+        } else {
+            r->block_left = (uint8_t)(left - 1u);
+        }
+        decoded(r, byte);
         return FRAME_PENDING;
     }
     /* delimiter: judge what was collected, then start over */
-    bool overflow = r->overflow;
-    uint8_t encoded = r->len;
-    r->overflow = false;
-    if (overflow) {
+    frame_status_t status;
+    uint8_t n = r->count;
+    if (r->overflow) {
         r->len = 0;
-        return FRAME_TOO_LONG;
+        status = FRAME_TOO_LONG;
+    } else if (r->block_left != 0) {
+        status = FRAME_BAD_COBS; /* the last block is cut short */
+    } else if (n == 0) {
+        status = r->zero_due ? FRAME_TOO_SHORT : FRAME_EMPTY; /* 0x01 0x00 decodes to nothing */
+    } else if (n < 3) {
+        status = FRAME_TOO_SHORT;
+    } else {
+        uint8_t len = (uint8_t)(n - 2u);
+        r->len = len;
+        if (r->crc != (uint16_t)(r->lag[0] | (r->lag[1] << 8))) {
+            status = FRAME_BAD_CRC;
+        } else if (len > r->keep && r->keep == FRAME_RX_BUFFER) {
+            status = FRAME_TOO_LONG; /* a valid frame longer than a buffered one may be */
+        } else {
+            status = FRAME_OK;
+        }
     }
-    if (encoded == 0) {
-        return FRAME_EMPTY;
-    }
-    int16_t n = cobs_decode_in_place(r);
-    if (n < 0) {
-        r->len = 0;
-        return FRAME_BAD_COBS;
-    }
-    if (n < 3) {
-        r->len = 0;
-        return FRAME_TOO_SHORT;
-    }
-    uint8_t payload = (uint8_t)(n - 2);
-    uint16_t sent = (uint16_t)(r->buf[payload] | (r->buf[payload + 1] << 8));
-    r->len = payload;
-    r->done = true;
-    if (crc16_xmodem(r->buf, payload) != sent) {
-        return FRAME_BAD_CRC;
-    }
-    return FRAME_OK;
+    start_frame(r);
+    return status;
 }

@@ -3,8 +3,7 @@
  *
  *   - the port's constants: the port's own hal_port.h, found on the include path
  *     (avr/hal_port.h for the Uno, test/hal_port.h for the host tests);
- *   - calls down, hal_*: the port implements them, core calls them from the main loop
- *     (and dev_tick calls hal_pwm_set from the sample interrupt);
+ *   - calls down, hal_*: the port implements them, core calls them from the main loop;
  *   - calls up, dev_*: core implements them, the port's interrupts call them. They are the
  *     only way an interrupt reaches core's state.
  */
@@ -19,12 +18,21 @@
  *   HAL_PWM_MAX               full-scale duty: |duty| = HAL_PWM_MAX applies the whole supply
  *   HAL_SAMPLE_PERIOD_MIN_US  shortest sample period the port sustains (interrupt and link)
  *   HAL_SAMPLE_PERIOD_MAX_US  longest period the sample timer can count (<= 65535)
+ *   HAL_ADC_BITS              resolution of the current channel's ADC, reported in INFO
+ *   HAL_ROM, hal_rom_byte(p)  where constant tables live (flash on the Uno) and how to read
+ *                             one byte of them
  * and nothing core must not see: hal_port.h includes no chip header. */
 #include "hal_port.h"
 
 #if !defined(HAL_CLOCK_HZ) || !defined(HAL_PWM_MAX) || !defined(HAL_SAMPLE_PERIOD_MIN_US) \
-    || !defined(HAL_SAMPLE_PERIOD_MAX_US)
-#error "hal_port.h must define HAL_CLOCK_HZ, HAL_PWM_MAX and HAL_SAMPLE_PERIOD_MIN_US/MAX_US"
+    || !defined(HAL_SAMPLE_PERIOD_MAX_US) || !defined(HAL_ADC_BITS)
+#error "hal_port.h must define HAL_CLOCK_HZ, HAL_PWM_MAX, HAL_SAMPLE_PERIOD_MIN_US/MAX_US and HAL_ADC_BITS"
+#endif
+#if !defined(HAL_ROM) || !defined(hal_rom_byte)
+#error "hal_port.h must define HAL_ROM and hal_rom_byte(p)"
+#endif
+#if HAL_ADC_BITS < 1 || HAL_ADC_BITS > 16
+#error "hal_port.h: HAL_ADC_BITS must be 1 .. 16"
 #endif
 #if HAL_SAMPLE_PERIOD_MAX_US > 65535u || HAL_SAMPLE_PERIOD_MIN_US > HAL_SAMPLE_PERIOD_MAX_US
 #error "hal_port.h: the sample period range must lie within 1 .. 65535 us"
@@ -34,6 +42,11 @@
 
 /* Apply a signed duty, |duty| <= HAL_PWM_MAX; the sign selects the bridge direction. */
 void hal_pwm_set(int16_t duty);
+
+/* The current channel: the result, in ADC counts (0 .. 2^HAL_ADC_BITS - 1), of the
+ * conversion the last sample tick started (see dev_tick), waiting for it to end if it has
+ * not. */
+uint16_t hal_current_read(void);
 
 /* Encoder position in counts (x4 quadrature), wrapping at 16 bits. */
 int16_t hal_encoder_count(void);
@@ -67,8 +80,14 @@ uint16_t hal_quadrature_errors(void);
 
 /* ---- calls up: core implements these, the port's interrupts call them ----------------- */
 
-/* Sample-timer interrupt, with the encoder count read at the tick. */
-void dev_tick(int16_t encoder_count);
+/* Sample-timer interrupt. At every tick the port reads the encoder count and the current
+ * channel's last conversion (started at the previous tick; the port's shortest sample period
+ * is longer than a conversion), starts the next conversion, then calls dev_tick() with both
+ * and applies the duty it returns at once, as hal_pwm_set() does, unless it is
+ * DEV_DUTY_UNCHANGED. (The duty goes back to the port rather than through hal_pwm_set() so
+ * that the interrupt can set the pins without a call.) */
+#define DEV_DUTY_UNCHANGED INT16_MIN
+int16_t dev_tick(int16_t encoder_count, uint16_t current);
 
 /* Transmit interrupt: the next byte for the UART, or -1 when the transmit ring is empty
  * (the port then stops the interrupt until the next hal_tx_kick()). */

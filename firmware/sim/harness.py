@@ -1,6 +1,6 @@
 """Drive the firmware-in-the-loop rig from Python: build, run uno-sim on its own pty, read its log.
 
-Used by ``tests/test_firmware*.py`` and ``benchmarks/bench_firmware.py``::
+Used by ``tests/test_firmware*.py``, ``tests/backends.py`` and ``benchmarks/bench_firmware.py``::
 
     elf, uno_sim = build(Path("/tmp/fw"), baud=1_000_000)
     with UnoSim(elf, uno_sim, Path("/tmp/fw/run1")) as rig:
@@ -8,8 +8,13 @@ Used by ``tests/test_firmware*.py`` and ``benchmarks/bench_firmware.py``::
     rig.stats["isr_sample_max"]      # cycles of the sample interrupt, measured by simavr
     rig.stats["quadrature_errors"]   # the firmware's own counter, read from its RAM
 
-The plant is :data:`PLANT` (the harness's default motor, passed on its command line), so a
-test can compare what the firmware measured with ``PLANT.discretize(dt)``.
+The plant is :data:`PLANT` (the harness's default motor, passed on its command line) with a
+current sensor :data:`SENSOR` on A0 (the firmware is built with the same calibration, which it
+reports in INFO), so a test can compare what the firmware measured with
+``PLANT.discretize(dt)`` and the current the plant computed (``UnoSim(log_current=True)``,
+:meth:`UnoSim.conversions`). Faults of the link (bytes dropped, duplicated, corrupted; a lost
+SAMPLES block; a stalled stream), a plant that drifts, and a swapped encoder are options of
+:class:`UnoSim`; another announced protocol version is a build setting of :func:`build`.
 """
 
 from __future__ import annotations
@@ -24,14 +29,16 @@ from pathlib import Path
 
 import numpy as np
 import serial
-from cobs import cobs
 
 from motorid.motor import DCMotor
-from motorid.protocol.frames import StreamDecoder, crc16, encode_frame, encode_message
+from motorid.protocol.frames import StreamDecoder, encode_frame, encode_message
 from motorid.protocol.messages import Message, decode_device_message
 
 FIRMWARE = Path(__file__).resolve().parent.parent
 """The firmware/ folder (its Makefile)."""
+
+VERSION = 2
+"""The protocol version the firmware speaks (its framing and layouts)."""
 
 PLANT = DCMotor(J=2e-5, b=1e-5, R=2.0, L=2e-3, K1=0.05, K2=0.05)
 """A small hobby motor: mechanical time constant 16 ms, electrical 1 ms, 19.8 rad/s per volt."""
@@ -46,13 +53,58 @@ PWM_MAX = 256
 """Full-scale duty of the firmware."""
 
 
-def _settings(baud: int) -> list[str]:
+@dataclass(frozen=True)
+class Sensor:
+    """The current sensor on A0 and the ADC behind it (the firmware's CURRENT_* settings).
+
+    ``sense`` 1 is bidirectional (an ACS712: ``zero_mv`` at 0 A), 2 magnitude only (an
+    INA169 or an L298N's sense resistor through an op-amp). The harness adds Gaussian noise
+    of ``noise_mv`` (RMS, seeded) to the sensor's output before the ADC quantises it.
+    """
+
+    sense: int = 1
+    mv_per_a: int = 185
+    zero_mv: int = 2500
+    ref_mv: int = 5000
+    adc_bits: int = 10
+    noise_mv: float = 0.0
+
+    def make_settings(self) -> list[str]:
+        """The make variables of this sensor."""
+        return [f"CURRENT_SENSE={self.sense}", f"CURRENT_MV_PER_A={self.mv_per_a}",
+                f"CURRENT_ZERO_MV={self.zero_mv}", f"CURRENT_REF_MV={self.ref_mv}"]
+
+    def amperes(self, code: np.ndarray) -> np.ndarray:
+        """A reading's current, as the host converts it (docs/protocol.md, INFO): the middle
+        of the code's interval."""
+        volts_mv = (np.asarray(code, dtype=float) + 0.5) * self.ref_mv / 2**self.adc_bits
+        return (volts_mv - self.zero_mv) / self.mv_per_a
+
+    @property
+    def amperes_per_code(self) -> float:
+        """One ADC code in amperes."""
+        return self.ref_mv / 2**self.adc_bits / self.mv_per_a
+
+
+SENSOR = Sensor()
+"""An ACS712-05B (185 mV/A, 2.5 V at 0 A) on the Uno's 5 V AVcc, noise-free."""
+
+
+def _settings(baud: int, sensor: Sensor, announce_version: int | None) -> list[str]:
     """The make variables of the harness's board (reported to the host in INFO)."""
-    return [f"BAUD={baud}", f"ENCODER_CPR={ENCODER_CPR}", f"SUPPLY_MV={int(SUPPLY_VOLTAGE * 1000)}"]
+    out = [f"BAUD={baud}", f"ENCODER_CPR={ENCODER_CPR}", f"SUPPLY_MV={int(SUPPLY_VOLTAGE * 1000)}",
+           *sensor.make_settings()]
+    if announce_version is not None:
+        out.append(f"ANNOUNCE_VERSION={announce_version}")
+    return out
 
 
-def build(build_dir: Path, baud: int = 1_000_000) -> tuple[Path, Path]:
+def build(build_dir: Path, baud: int = 1_000_000, sensor: Sensor = SENSOR,
+          announce_version: int | None = None) -> tuple[Path, Path]:
     """Build the firmware for ``baud`` and the harness into ``build_dir`` with ``make``.
+
+    ``announce_version`` builds a firmware whose INFO announces that protocol version (it
+    still speaks version 2): for the host's version check.
 
     Returns
     -------
@@ -65,26 +117,37 @@ def build(build_dir: Path, baud: int = 1_000_000) -> tuple[Path, Path]:
         ``make`` failed; the message carries its output.
     """
     build_dir = Path(build_dir)
-    cmd = ["make", "-s", "-C", str(FIRMWARE), f"BUILD={build_dir}", *_settings(baud), "all", "sim"]
+    cmd = ["make", "-s", "-C", str(FIRMWARE), f"BUILD={build_dir}",
+           *_settings(baud, sensor, announce_version), "all", "sim"]
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stdout}{done.stderr}")
     return build_dir / "motorid-uno.elf", build_dir / "uno-sim"
 
 
-def firmware_size(build_dir: Path, baud: int = 1_000_000) -> dict[str, int]:
-    """Flash and RAM bytes of the ELF that :func:`build` made in ``build_dir`` for ``baud``.
+def firmware_size(build_dir: Path, baud: int = 1_000_000, sensor: Sensor = SENSOR
+                  ) -> dict[str, int]:
+    """Flash and RAM bytes of the ELF that :func:`build` made in ``build_dir``.
 
     The same settings are passed to ``make size``, so it measures that ELF rather than
     rebuilding it with the Makefile's defaults.
     """
     done = subprocess.run(["make", "-s", "-C", str(FIRMWARE), f"BUILD={build_dir}",
-                           *_settings(baud), "size"], capture_output=True, text=True)
+                           *_settings(baud, sensor, None), "size"], capture_output=True, text=True)
     out = done.stdout + done.stderr
     sizes = {k: int(v) for k, v in re.findall(r"^(flash|ram): (\d+) bytes", out, re.M)}
     if done.returncode != 0 or len(sizes) != 2:
         raise RuntimeError(f"make size failed:\n{out}")
     return sizes
+
+
+def ram_end(elf: Path) -> int:
+    """The first RAM address above the firmware's variables (the ELF's ``_end``)."""
+    out = subprocess.run(["avr-nm", str(elf)], capture_output=True, text=True, check=True).stdout
+    m = re.search(r"^([0-9a-f]+) \w _end$", out, re.M)
+    if not m:
+        raise RuntimeError(f"{elf} has no _end symbol")
+    return int(m.group(1), 16) & 0xFFFF
 
 
 @dataclass(frozen=True)
@@ -97,12 +160,72 @@ class DutyChange:
     duty: int
 
 
+@dataclass(frozen=True)
+class Conversion:
+    """One line of the harness log (``log_current``): an ADC conversion's sample-and-hold."""
+
+    sim_us: int
+    amperes: float
+    """The plant's armature current at that instant."""
+    sensor_mv: float
+    """The sensor's output (with its noise), clipped to the ADC's range."""
+    code: int
+    """What the conversion reads."""
+
+
+@dataclass(frozen=True)
+class LinkFaults:
+    """Faults of the serial link, made by the harness (firmware/sim/link.h).
+
+    ``rate`` is the probability that a byte is dropped, duplicated or corrupted (``kinds``)
+    in the ``direction`` asked ("rx": host to device, "tx", "both"), from ``seed``.
+    ``drop_block``: the SAMPLES message of that sequence number is lost in every experiment.
+    ``stall_at``: every SAMPLES message holding sample ``stall_at`` or later is lost, and the
+    experiment's DONE, while the firmware runs on and answers.
+    """
+
+    rate: float = 0.0
+    kinds: tuple[str, ...] = ("drop", "duplicate", "corrupt")
+    direction: str = "both"
+    seed: int = 1
+    drop_block: int | None = None
+    stall_at: int | None = None
+
+    def arguments(self) -> list[str]:
+        """uno-sim's command-line options for these faults."""
+        out = []
+        if self.rate:
+            out += ["--fault-rate", repr(self.rate), "--fault-kinds", ",".join(self.kinds),
+                    "--fault-direction", self.direction, "--fault-seed", str(self.seed)]
+        if self.drop_block is not None:
+            out += ["--drop-block", str(self.drop_block)]
+        if self.stall_at is not None:
+            out += ["--stall-at", str(self.stall_at)]
+        return out
+
+
+@dataclass(frozen=True)
+class Drift:
+    """A plant parameter (one of J b R L K1 K2) times ``factor`` from ``t0`` seconds of
+    simulated time on, or ramped from 1 at ``t0`` to ``factor`` at ``t1``."""
+
+    param: str
+    factor: float
+    t0: float
+    t1: float | None = None
+
+    def argument(self) -> str:
+        """uno-sim's ``--drift`` value."""
+        tail = "" if self.t1 is None else f":{self.t1!r}"
+        return f"{self.param}={self.factor!r}@{self.t0!r}{tail}"
+
+
 @dataclass
 class UnoSim:
     """One uno-sim process: the firmware ELF on a simulated Uno with :data:`PLANT` attached.
 
-    Each instance has its own pty (never simavr's shared ``/tmp/simavr-uart0`` link) and its
-    own log in ``workdir``, so several can run side by side.
+    Each instance has its own pty and its own log in ``workdir``, so several can run side by
+    side.
     """
 
     elf: Path
@@ -111,9 +234,20 @@ class UnoSim:
     motor: DCMotor = PLANT
     encoder_cpr: int = ENCODER_CPR
     supply_voltage: float = SUPPLY_VOLTAGE
+    sensor: Sensor = SENSOR
+    sensor_seed: int = 1
+    log_current: bool = False
+    """Log every conversion (:meth:`conversions`)."""
     trace: bool = False
+    """Log every sample tick with the encoder count (:meth:`ticks`) and every received byte."""
     encoder_jump_s: float | None = None
     """Simulated time at which the encoder jumps two states at once (an illegal transition)."""
+    swap_encoder: bool = False
+    """The encoder's A and B wired the wrong way round (the firmware counts backwards)."""
+    faults: LinkFaults = field(default_factory=LinkFaults)
+    drifts: tuple[Drift, ...] = ()
+    status_every_s: float | None = None
+    """A ``status`` line (CPU load, stack depth) this often (:meth:`status`)."""
     stats: dict[str, float] = field(default_factory=dict)
     _proc: subprocess.Popen | None = None
     port: str = ""
@@ -123,23 +257,39 @@ class UnoSim:
         """The harness log."""
         return self.workdir / "uno-sim.log"
 
+    def command(self) -> list[str]:
+        """uno-sim's command line."""
+        m, s = self.motor, self.sensor
+        cmd = [str(self.uno_sim), "--elf", str(self.elf), "--pty-file", str(self.workdir / "pty"),
+               "--log", str(self.log_path), "--J", repr(m.J), "--b", repr(m.b), "--R", repr(m.R),
+               "--L", repr(m.L), "--K1", repr(m.K1), "--K2", repr(m.K2),
+               "--supply", repr(self.supply_voltage), "--cpr", str(self.encoder_cpr),
+               "--current-sense", str(s.sense), "--current-mv-per-a", str(s.mv_per_a),
+               "--current-zero-mv", str(s.zero_mv), "--current-ref-mv", str(s.ref_mv),
+               "--current-noise-mv", repr(s.noise_mv), "--current-seed", str(self.sensor_seed),
+               "--ram-end", hex(ram_end(self.elf)), *self.faults.arguments()]
+        for drift in self.drifts:
+            cmd += ["--drift", drift.argument()]
+        if self.log_current:
+            cmd.append("--log-current")
+        if self.trace:
+            cmd.append("--trace")
+        if self.encoder_jump_s is not None:
+            cmd += ["--encoder-jump", repr(self.encoder_jump_s)]
+        if self.swap_encoder:
+            cmd.append("--swap-encoder")
+        if self.status_every_s:
+            cmd += ["--status-every", repr(self.status_every_s)]
+        return cmd
+
     def start(self, timeout: float = 10.0) -> UnoSim:
         """Start the harness and wait until its pty exists."""
         self.workdir.mkdir(parents=True, exist_ok=True)
         pty_file = self.workdir / "pty"
         pty_file.unlink(missing_ok=True)
-        m = self.motor
-        cmd = [str(self.uno_sim), "--elf", str(self.elf), "--pty-file", str(pty_file),
-               "--log", str(self.log_path), "--J", repr(m.J), "--b", repr(m.b), "--R", repr(m.R),
-               "--L", repr(m.L), "--K1", repr(m.K1), "--K2", repr(m.K2),
-               "--supply", repr(self.supply_voltage), "--cpr", str(self.encoder_cpr)]
-        if self.trace:
-            cmd.append("--trace")
-        if self.encoder_jump_s is not None:
-            cmd += ["--encoder-jump", repr(self.encoder_jump_s)]
         stderr_path = self.workdir / "stderr.txt"
         with open(stderr_path, "wb") as stderr:  # the child keeps its own descriptor
-            self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=stderr)
+            self._proc = subprocess.Popen(self.command(), stdout=subprocess.DEVNULL, stderr=stderr)
         deadline = time.monotonic() + timeout
         while not pty_file.exists():
             if self._proc.poll() is not None:
@@ -152,13 +302,40 @@ class UnoSim:
         self.port = pty_file.read_text().strip()
         return self
 
+    def _lines(self, tag: str) -> list[list[str]]:
+        prefix = tag + " "
+        return [line.split()[1:] for line in self.log_path.read_text().splitlines()
+                if line.startswith(prefix)]
+
     def duty_changes(self) -> list[DutyChange]:
-        """Every change of the applied duty the harness logged so far."""
-        out = []
-        for line in self.log_path.read_text().splitlines():
-            if line.startswith("duty "):
-                out.append(DutyChange(*(int(v) for v in line.split()[1:5])))
-        return out
+        """Every change of the applied duty the harness logged so far (1.024 ms windows)."""
+        return [DutyChange(*(int(v) for v in f[:4])) for f in self._lines("duty")]
+
+    def conversions(self) -> list[Conversion]:
+        """Every ADC conversion so far (with ``log_current``)."""
+        return [Conversion(int(f[0]), float(f[1]), float(f[2]), int(f[3]))
+                for f in self._lines("adc")]
+
+    def ticks(self) -> np.ndarray:
+        """``(sim_us, encoder_count)`` at every sample-interrupt entry so far (with ``trace``)."""
+        rows = [(int(f[0]), int(f[1])) for f in self._lines("tick")]
+        return np.array(rows, dtype=np.int64).reshape(-1, 2)
+
+    def link_faults(self) -> list[tuple[int, str, str]]:
+        """``(sim_us, direction, kind)`` of every byte fault made so far."""
+        return [(int(f[0]), f[1], f[2]) for f in self._lines("fault")]
+
+    def lost_blocks(self) -> list[tuple[str, int, int]]:
+        """``(why, seq, k0)`` of every SAMPLES message the harness kept from the host
+        (``lost``: drop_block, ``stalled``: stall_at)."""
+        out = [("lost", int(f[2]), int(f[4])) for f in self._lines("lost")]
+        return out + [("stalled", int(f[2]), int(f[4])) for f in self._lines("stalled")
+                      if f[1] == "block"]
+
+    def status(self) -> list[dict[str, float]]:
+        """The ``status`` lines so far: simulated time, CPU busy fraction and stack depth."""
+        return [{"sim_s": float(f[0]), "cpu": float(f[2]), "stack": int(f[4])}
+                for f in self._lines("status")]
 
     def wait_duty(self, predicate, timeout: float = 2.0) -> DutyChange:
         """The first logged duty change for which ``predicate(change)`` holds.
@@ -228,32 +405,52 @@ def _closing_stats(log: str) -> dict[str, float]:
             stats["rx_overflows"] = int(f[1])
         elif f[:1] == ["watchdog"]:
             stats["wdtcsr"] = int(f[1], 16)
+        elif f[:1] == ["faults"] and len(f) == 9:
+            for i, kind in enumerate(("drop", "duplicate", "corrupt")):
+                stats[f"rx_{kind}"], stats[f"tx_{kind}"] = int(f[2 + i]), int(f[6 + i])
+        elif f[:1] == ["frames"]:
+            stats["tx_frames"], stats["blocks_lost"], stats["blocks_stalled"] = \
+                int(f[1]), int(f[3]), int(f[5])
+        elif f[:1] == ["receiver_overruns"]:
+            stats["receiver_overruns"] = int(f[1])
+        elif f[:1] == ["pty_dropped"]:
+            stats["pty_dropped"] = int(f[1])
+        elif f[:1] == ["stack"]:
+            stats["stack_bytes"] = int(f[1])
     return stats
 
 
 class DeviceLink:
-    """The host end of the wire, message by message, with pyserial and motorid's codec."""
+    """The host end of the wire, message by message, with pyserial and motorid's codec
+    (protocol version 2, the firmware's)."""
 
     def __init__(self, port: str) -> None:
         self.serial = serial.Serial(port, 1_000_000, timeout=0.02)
         self.serial.reset_input_buffer()
-        self.decoder = StreamDecoder()
+        self.decoder = StreamDecoder(versions=VERSION)
         self._pending: list[Message] = []
 
     def send(self, msg: Message) -> float:
         """Send one message; return the wall time (``time.monotonic``) after the write."""
-        self.serial.write(encode_message(msg))
+        self.serial.write(encode_message(msg, VERSION))
         self.serial.flush()
         return time.monotonic()
 
     def send_payload(self, payload: bytes, corrupt_crc: bool = False) -> None:
         """Send a raw payload, optionally with its CRC broken."""
+        frame = encode_frame(payload, VERSION)
         if corrupt_crc:
-            crc = crc16(payload) ^ 0x0100
+            from cobs import cobs
+
+            from motorid.protocol.frames import frame_crc
+            crc = frame_crc(payload, VERSION) ^ 0x0100
             frame = cobs.encode(bytes(payload) + bytes((crc & 0xFF, crc >> 8))) + b"\x00"
-        else:
-            frame = encode_frame(payload)
         self.serial.write(frame)
+        self.serial.flush()
+
+    def send_bytes(self, data: bytes) -> None:
+        """Raw bytes on the wire."""
+        self.serial.write(data)
         self.serial.flush()
 
     def receive(self, timeout: float) -> Message | None:
@@ -264,7 +461,8 @@ class DeviceLink:
             if left <= 0:
                 return None
             data = self.serial.read(max(1, self.serial.in_waiting))
-            self._pending.extend(decode_device_message(p) for p in self.decoder.feed(data))
+            self._pending.extend(decode_device_message(p, VERSION)
+                                 for p in self.decoder.feed(data))
         return self._pending.pop(0)
 
     def expect(self, kind: type, timeout: float = 2.0, keep: list | None = None) -> Message:
@@ -305,5 +503,6 @@ def encoder_residual_counts(u_duty: np.ndarray, dcount: np.ndarray, dt: float,
     return np.asarray(dcount, dtype=float) - omega * dt * ENCODER_CPR / (2 * np.pi)
 
 
-__all__ = ["FIRMWARE", "PLANT", "ENCODER_CPR", "SUPPLY_VOLTAGE", "PWM_MAX", "build",
-           "firmware_size", "DutyChange", "UnoSim", "DeviceLink", "encoder_residual_counts"]
+__all__ = ["FIRMWARE", "VERSION", "PLANT", "ENCODER_CPR", "SUPPLY_VOLTAGE", "PWM_MAX", "Sensor",
+           "SENSOR", "build", "firmware_size", "ram_end", "DutyChange", "Conversion",
+           "LinkFaults", "Drift", "UnoSim", "DeviceLink", "encoder_residual_counts"]

@@ -55,6 +55,19 @@ static void expm(double out[N][N], double m[N][N])
     memcpy(out, sum, sizeof sum);
 }
 
+int motor_plant_retune(motor_plant_t *m, const motor_params_t *p, double h)
+{
+    double x[3];
+    memcpy(x, m->x, sizeof x);
+    motor_plant_t next;
+    if (motor_plant_init(&next, p, h) != 0) {
+        return -1;
+    }
+    memcpy(next.x, x, sizeof x);
+    *m = next;
+    return 0;
+}
+
 int motor_plant_init(motor_plant_t *m, const motor_params_t *p, double h)
 {
     if (!(p->J > 0 && p->R > 0 && p->L > 0 && p->K2 > 0 && p->b >= 0 && p->K1 >= 0 && h > 0)) {

@@ -18,6 +18,10 @@ typedef struct {
 /* Discretise with sub-step h seconds; returns 0, or -1 for non-physical parameters. */
 int motor_plant_init(motor_plant_t *m, const motor_params_t *p, double h);
 
+/* New parameters at the same sub-step, keeping the state (a plant that drifts); returns 0,
+ * or -1 (and the plant as it was) for non-physical parameters. */
+int motor_plant_retune(motor_plant_t *m, const motor_params_t *p, double h);
+
 /* Advance one sub-step with armature voltage u held constant. */
 void motor_plant_step(motor_plant_t *m, double u);
 

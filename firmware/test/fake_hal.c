@@ -14,6 +14,10 @@ size_t fake_wire_len;
 unsigned fake_tx_waits;
 uint16_t fake_rx_overflows;
 uint16_t fake_quadrature_errors;
+uint16_t fake_current;
+unsigned fake_adc_starts;
+unsigned fake_adc_reads;
+static uint16_t adc_held; /* what the last conversion sampled */
 
 void hal_pwm_set(int16_t duty) { fake_pwm = duty; }
 int16_t hal_encoder_count(void) { return fake_encoder; }
@@ -33,6 +37,11 @@ uint8_t hal_irq_save(void) { return 0; }
 void hal_irq_restore(uint8_t state) { (void)state; }
 uint16_t hal_rx_overflows(void) { return fake_rx_overflows; }
 uint16_t hal_quadrature_errors(void) { return fake_quadrature_errors; }
+uint16_t hal_current_read(void)
+{
+    fake_adc_reads++;
+    return adc_held;
+}
 
 void fake_uart_drain(void)
 {
@@ -47,7 +56,15 @@ void fake_uart_drain(void)
 void fake_tick(void)
 {
     fake_elapsed_us = 0;
-    dev_tick(fake_encoder);
+    /* as a port does: the last conversion's result, this tick's conversion (its
+     * sample-and-hold closes at the start), then the duty */
+    uint16_t current = adc_held;
+    adc_held = fake_current;
+    fake_adc_starts++;
+    int16_t duty = dev_tick(fake_encoder, current);
+    if (duty != DEV_DUTY_UNCHANGED) {
+        hal_pwm_set(duty);
+    }
 }
 
 void fake_reset(void)
@@ -57,6 +74,8 @@ void fake_reset(void)
     fake_encoder = 0;
     fake_rx_overflows = 0;
     fake_quadrature_errors = 0;
-    memset(&dev_counters, 0, sizeof dev_counters);
-    memset(&dev_experiment_counters, 0, sizeof dev_experiment_counters);
+    fake_current = 0;
+    fake_adc_starts = 0;
+    fake_adc_reads = 0;
+    adc_held = 0xFFFF; /* no conversion yet */
 }

@@ -16,6 +16,9 @@ extern size_t fake_wire_len;
 extern unsigned fake_tx_waits;         /* times core waited for transmit room */
 extern uint16_t fake_rx_overflows;     /* what hal_rx_overflows() returns */
 extern uint16_t fake_quadrature_errors; /* what hal_quadrature_errors() returns */
+extern uint16_t fake_current;          /* ADC counts at the current sensor's pin now */
+extern unsigned fake_adc_starts;       /* conversions started (each samples fake_current) */
+extern unsigned fake_adc_reads;        /* results read */
 
 /* The UART sends everything in the transmit ring (as the transmit interrupt: dev_tx_pop). */
 void fake_uart_drain(void);

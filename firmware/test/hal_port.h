@@ -7,5 +7,8 @@
 #define HAL_PWM_MAX 1000
 #define HAL_SAMPLE_PERIOD_MIN_US 100u
 #define HAL_SAMPLE_PERIOD_MAX_US 65535u
+#define HAL_ADC_BITS 12
+#define HAL_ROM
+#define hal_rom_byte(p) (*(p))
 
 #endif

@@ -1,5 +1,8 @@
-/* Host unit tests of firmware/core: protocol vectors, CRC, PRBS against motorid.signals,
- * and the device state machine on a fake chip. Run by `make test`. */
+/* Host unit tests of firmware/core, protocol v2: CRC and framing against tests/vectors, the
+ * v1 weakness v2 closes, the streamed decoder, excitations against motorid.signals and the
+ * definitions of docs/protocol.md, the speed loop against its definition in 64-bit integers,
+ * the setpoint ring, and the device state machine on a fake chip. Run by `make test`. */
+#include <inttypes.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -9,24 +12,19 @@
 #include "../core/excitation.h"
 #include "../core/frame.h"
 #include "../core/protocol.h"
+#include "../core/setpoints.h"
+#include "../core/speed_loop.h"
+#include "../core/tick.h"
 #include "fake_hal.h"
 #include "hal_port.h"
+#include "check.h"
 
-static int failures;
-static int checks;
+int failures;
+int checks;
 
-#define CHECK(cond, ...)                                                   \
-    do {                                                                   \
-        checks++;                                                          \
-        if (!(cond)) {                                                     \
-            failures++;                                                    \
-            fprintf(stderr, "%s:%d: check failed: %s: ", __FILE__, __LINE__, #cond); \
-            fprintf(stderr, __VA_ARGS__);                                  \
-            fprintf(stderr, "\n");                                         \
-        }                                                                  \
-    } while (0)
+/* ---- utilities ------------------------------------------------------------------------ */
 
-static size_t hex_decode(const char *hex, uint8_t *out, size_t cap)
+size_t hex_decode(const char *hex, uint8_t *out, size_t cap)
 {
     size_t n = 0;
     if (strcmp(hex, "-") == 0) {
@@ -34,13 +32,15 @@ static size_t hex_decode(const char *hex, uint8_t *out, size_t cap)
     }
     for (; hex[0] && hex[1] && n < cap; hex += 2) {
         unsigned v;
-        sscanf(hex, "%2x", &v);
+        if (sscanf(hex, "%2x", &v) != 1) {
+            break;
+        }
         out[n++] = (uint8_t)v;
     }
     return n;
 }
 
-static FILE *open_or_die(const char *path)
+FILE *open_or_die(const char *path)
 {
     FILE *f = fopen(path, "r");
     if (!f) {
@@ -50,20 +50,27 @@ static FILE *open_or_die(const char *path)
     return f;
 }
 
-/* ---- framing against tests/vectors --------------------------------------------------- */
+static uint32_t rng_state = 12345u;
+uint32_t rng(void) /* xorshift32, seeded: every run is the same */
+{
+    rng_state ^= rng_state << 13;
+    rng_state ^= rng_state >> 17;
+    rng_state ^= rng_state << 5;
+    return rng_state;
+}
 
-static size_t encode_frame(const uint8_t *payload, size_t n, uint8_t *out)
+
+/* Encode a frame with the given CRC initial value; returns its length (delimiter included). */
+size_t encode_frame(const uint8_t *payload, size_t n, uint8_t *out, uint16_t crc_init)
 {
     static tx_ring_t ring;
     ring.head = ring.tail = 0;
     frame_writer_t w;
-    frame_begin(&w, &ring);
+    frame_begin(&w, &ring, crc_init);
     for (size_t i = 0; i < n; i++) {
         frame_put(&w, payload[i]);
     }
-    if (!frame_end(&w)) {
-        return 0;
-    }
+    frame_end(&w);
     size_t len = tx_ring_used(&ring);
     for (size_t i = 0; i < len; i++) {
         out[i] = ring.data[(uint8_t)(ring.tail + i)];
@@ -71,30 +78,115 @@ static size_t encode_frame(const uint8_t *payload, size_t n, uint8_t *out)
     return len;
 }
 
-static void test_frame_vectors(const char *path)
+/* ---- CRC -------------------------------------------------------------------------------- */
+
+static void test_crc(const char *path, uint16_t default_init)
 {
+    /* the check values of both variants */
+    const uint8_t check[] = "123456789";
+    CHECK(crc16(check, 9, CRC16_INIT_V1) == 0x31C3, "CRC-16/XMODEM check value 0x%04x",
+          crc16(check, 9, CRC16_INIT_V1));
+    CHECK(crc16(check, 9, CRC16_INIT_V2) == 0x29B1, "CRC-16/CCITT-FALSE check value 0x%04x",
+          crc16(check, 9, CRC16_INIT_V2));
+
+    /* tests/vectors/crc.txt (init 0x0000), crc-v2.txt (init 0xFFFF): data crc; '-' is no data */
     FILE *f = open_or_die(path);
-    char line[4096], name[64], payload_hex[1024], frame_hex[1024];
+    char line[4096], data_hex[1100];
     int vectors = 0;
     while (fgets(line, sizeof line, f)) {
-        if (line[0] == '#' || sscanf(line, "%63s %1023s %1023s", name, payload_hex, frame_hex) != 3) {
+        unsigned expected, init = default_init;
+        if (line[0] == '#' || sscanf(line, "%1099s %x %x", data_hex, &expected, &init) < 2) {
+            continue;
+        }
+        uint8_t data[600];
+        size_t n = strcmp(data_hex, "-") == 0 ? 0 : hex_decode(data_hex, data, sizeof data);
+        uint16_t crc = crc16(data, n, (uint16_t)init);
+        CHECK(crc == expected, "crc of %.16s... (init 0x%04x): 0x%04x, expected 0x%04x", data_hex,
+              init, crc, expected);
+        vectors++;
+    }
+    fclose(f);
+    CHECK(vectors >= 5, "only %d crc vectors read from %s", vectors, path);
+    printf("crc vectors (init 0x%04x): %d\n", default_init, vectors);
+}
+
+/* v1's CRC starts at 0: zero bytes in front of a payload leave it unchanged, so such a frame
+ * passed the CRC and was refused only for its type 0. v2's start at 0xFFFF: the framing
+ * itself refuses it. */
+static void test_leading_zeros(void)
+{
+    const uint8_t stop[] = {MSG_STOP};
+    const uint8_t zeros_stop[] = {0, 0, MSG_STOP};
+    CHECK(crc16(stop, 1, CRC16_INIT_V1) == crc16(zeros_stop, 3, CRC16_INIT_V1),
+          "v1: leading zeros changed the CRC");
+    CHECK(crc16(stop, 1, CRC16_INIT_V2) != crc16(zeros_stop, 3, CRC16_INIT_V2),
+          "v2: leading zeros left the CRC as it was");
+    for (int v = 1; v <= 2; v++) {
+        uint16_t init = v == 1 ? CRC16_INIT_V1 : CRC16_INIT_V2;
+        /* the corrupted frame: COBS(00 00 04 || crc(04)) 00 */
+        uint8_t body[5] = {0, 0, MSG_STOP, 0, 0};
+        uint16_t crc = crc16(stop, 1, init);
+        body[3] = (uint8_t)crc;
+        body[4] = (uint8_t)(crc >> 8);
+        uint8_t frame[16];
+        size_t n = 0, code_at = 0;
+        frame[n++] = 1;
+        for (int i = 0; i < 5; i++) { /* a tiny COBS encoder for 5 bytes */
+            if (body[i] == 0) {
+                code_at = n;
+                frame[n++] = 1;
+            } else {
+                frame[n++] = body[i];
+                frame[code_at]++;
+            }
+        }
+        frame[n++] = 0;
+        frame_reader_t r;
+        frame_reader_init(&r, init);
+        frame_status_t st = FRAME_PENDING;
+        for (size_t i = 0; i < n; i++) {
+            st = frame_read_byte(&r, frame[i]);
+        }
+        if (v == 1) {
+            CHECK(st == FRAME_OK && r.len == 3 && r.buf[0] == 0, "v1 reader: status %d", st);
+        } else {
+            CHECK(st == FRAME_BAD_CRC, "v2 reader: status %d, expected BAD_CRC", st);
+        }
+    }
+}
+
+/* ---- framing ------------------------------------------------------------------------------ */
+
+static void test_frame_vectors(const char *path, uint16_t init)
+{
+    FILE *f = open_or_die(path);
+    char line[4096], name[64], payload_hex[1100], frame_hex[1100];
+    int vectors = 0;
+    while (fgets(line, sizeof line, f)) {
+        if (line[0] == '#' || sscanf(line, "%63s %1099s %1099s", name, payload_hex, frame_hex) != 3) {
             continue;
         }
         uint8_t payload[300], frame[300], encoded[300];
         size_t np = hex_decode(payload_hex, payload, sizeof payload);
         size_t nf = hex_decode(frame_hex, frame, sizeof frame);
-        size_t ne = encode_frame(payload, np, encoded);
+        size_t ne = encode_frame(payload, np, encoded, init);
         CHECK(ne == nf && memcmp(encoded, frame, nf) == 0, "vector %s: encoder differs", name);
 
-        /* the receiver accepts the frame; only host-sized frames fit its buffer */
+        /* the receiver of that version accepts it; buffered frames up to RUN's size, longer
+         * ones when streamed (SETPOINTS) */
+        bool fits = np <= FRAME_RX_BUFFER || (payload[0] == MSG_SETPOINTS && np <= MAX_PAYLOAD);
         frame_reader_t r;
-        frame_reader_init(&r);
+        frame_reader_init(&r, init);
         frame_status_t st = FRAME_PENDING;
         for (size_t i = 0; i < nf; i++) {
             st = frame_read_byte(&r, frame[i]);
         }
-        if (nf - 1 <= RX_FRAME_MAX) {
-            CHECK(st == FRAME_OK && r.len == np && memcmp(r.buf, payload, np) == 0,
+        if (fits) {
+            size_t kept = np < FRAME_RX_BUFFER ? np : FRAME_RX_BUFFER;
+            if (payload[0] == MSG_SETPOINTS && kept > 1u + BODY_SETPOINTS_HEADER) {
+                kept = 1u + BODY_SETPOINTS_HEADER;
+            }
+            CHECK(st == FRAME_OK && r.len == np && memcmp(r.buf, payload, kept) == 0,
                   "vector %s: decoder status %d len %u", name, st, r.len);
             /* one flipped bit: rejected (bad CRC or bad COBS), then resynchronised */
             frame[nf / 2] ^= 0x10;
@@ -108,6 +200,12 @@ static void test_frame_vectors(const char *path)
                 st = frame_read_byte(&r, frame[i]);
             }
             CHECK(st == FRAME_OK && r.len == np, "vector %s: no resync after corruption", name);
+            /* under the other version's CRC it is refused */
+            frame_reader_init(&r, init == CRC16_INIT_V2 ? CRC16_INIT_V1 : CRC16_INIT_V2);
+            for (size_t i = 0; i < nf; i++) {
+                st = frame_read_byte(&r, frame[i]);
+            }
+            CHECK(st == FRAME_BAD_CRC, "vector %s: accepted under the other CRC", name);
         } else {
             CHECK(st == FRAME_TOO_LONG, "vector %s: long frame status %d", name, st);
         }
@@ -115,41 +213,98 @@ static void test_frame_vectors(const char *path)
     }
     fclose(f);
     CHECK(vectors >= 18, "only %d frame vectors read from %s", vectors, path);
-    printf("frame vectors: %d\n", vectors);
+    printf("frame vectors (init 0x%04x): %d\n", init, vectors);
 }
 
-static void test_crc_vectors(const char *path)
+/* tests/vectors/framing-v2-rejects.txt: frames the v2 framing refuses, and what a v1 reader
+ * makes of the same bytes */
+static void test_framing_rejects(const char *path)
 {
     FILE *f = open_or_die(path);
-    char line[4096], data_hex[1024];
-    unsigned expected;
+    char line[4096], name[64], frame_hex[1100], v1_hex[1100];
     int vectors = 0;
     while (fgets(line, sizeof line, f)) {
-        if (line[0] == '#' || sscanf(line, "%1023s %x", data_hex, &expected) != 2) {
+        if (line[0] == '#' || sscanf(line, "%63s %1099s %1099s", name, frame_hex, v1_hex) != 3) {
             continue;
         }
-        uint8_t data[600];
-        size_t n = hex_decode(data_hex, data, sizeof data);
-        uint16_t crc = crc16_xmodem(data, n);
-        CHECK(crc == expected, "crc of %.16s...: 0x%04x, expected 0x%04x", data_hex, crc, expected);
+        uint8_t frame[300], v1_payload[300];
+        size_t nf = hex_decode(frame_hex, frame, sizeof frame);
+        size_t nv1 = strcmp(v1_hex, "-") == 0 ? 0 : hex_decode(v1_hex, v1_payload, sizeof v1_payload);
+        for (int v = 2; v >= 1; v--) {
+            frame_reader_t r;
+            frame_reader_init(&r, v == 2 ? CRC16_INIT_V2 : CRC16_INIT_V1);
+            frame_status_t st = FRAME_PENDING;
+            int complete = 0;
+            for (size_t i = 0; i < nf; i++) {
+                st = frame_read_byte(&r, frame[i]);
+                complete += st != FRAME_PENDING;
+            }
+            CHECK(complete == 1, "reject %s (v%d): %d frame ends", name, v, complete);
+            if (v == 2 || nv1 == 0) {
+                CHECK(st == FRAME_BAD_CRC || st == FRAME_BAD_COBS,
+                      "reject %s: v%d reader status %d, expected BAD_CRC or BAD_COBS", name, v, st);
+            } else {
+                size_t kept = nv1 < FRAME_RX_BUFFER ? nv1 : FRAME_RX_BUFFER;
+                bool fits = nv1 <= FRAME_RX_BUFFER;
+                CHECK(fits ? st == FRAME_OK && r.len == nv1 && memcmp(r.buf, v1_payload, kept) == 0
+                           : st == FRAME_TOO_LONG,
+                      "reject %s: v1 reader status %d len %u", name, st, r.len);
+            }
+        }
         vectors++;
     }
     fclose(f);
-    CHECK(vectors >= 5, "only %d crc vectors read from %s", vectors, path);
-    printf("crc vectors: %d\n", vectors);
+    CHECK(vectors >= 5, "only %d framing rejects read from %s", vectors, path);
+    printf("framing rejects: %d\n", vectors);
 }
 
-/* ---- excitation against motorid.signals ---------------------------------------------- */
+/* The decoder against a plain COBS decoder, on random payloads and on corrupted streams. */
+static void test_decoder_random(void)
+{
+    int accepted = 0;
+    for (int trial = 0; trial < 3000; trial++) {
+        uint8_t payload[FRAME_RX_BUFFER], frame[64];
+        size_t n = 1 + rng() % FRAME_RX_BUFFER;
+        for (size_t i = 0; i < n; i++) {
+            payload[i] = (uint8_t)(rng() % 3 == 0 ? 0 : rng());
+        }
+        payload[0] = (uint8_t)(1 + rng() % 0x1F); /* not a streamed type */
+        if (payload[0] == MSG_SETPOINTS) {
+            payload[0] = MSG_RUN;
+        }
+        size_t nf = encode_frame(payload, n, frame, CRC16_INIT_V2);
+        frame_reader_t r;
+        frame_reader_init(&r, CRC16_INIT_V2);
+        frame_status_t st = FRAME_PENDING;
+        for (size_t i = 0; i < nf; i++) {
+            st = frame_read_byte(&r, frame[i]);
+        }
+        CHECK(st == FRAME_OK && r.len == n && memcmp(r.buf, payload, n) == 0,
+              "random frame %d: status %d", trial, st);
+        /* damage one byte (not the delimiter): never accepted with a different payload */
+        size_t at = rng() % (nf - 1);
+        frame[at] = (uint8_t)(frame[at] ^ (1u + rng() % 255u));
+        for (size_t i = 0; i < nf; i++) {
+            st = frame_read_byte(&r, frame[i]);
+            if (st == FRAME_OK) {
+                accepted += !(r.len == n && memcmp(r.buf, payload, n) == 0);
+            }
+        }
+    }
+    CHECK(accepted == 0, "%d damaged frames accepted with a wrong payload", accepted);
+}
+
+/* ---- excitations -------------------------------------------------------------------------- */
 
 typedef struct {
     char kind[8];
     int order, taps, seed, clock, delay, low, high, n;
     int16_t u[20000];
-} excitation_case_t;
+} signal_case_t;
 
-static excitation_case_t first_prbs;
+static signal_case_t first_prbs;
 
-static int read_case(FILE *f, excitation_case_t *c)
+static int read_signal_case(FILE *f, signal_case_t *c)
 {
     if (fscanf(f, "%7s %d %d %d %d %d %d %d %d", c->kind, &c->order, &c->taps, &c->seed,
                &c->clock, &c->delay, &c->low, &c->high, &c->n) != 9) {
@@ -165,46 +320,43 @@ static int read_case(FILE *f, excitation_case_t *c)
     return 1;
 }
 
-static excitation_t excitation_of(const excitation_case_t *c, int16_t limit)
+excitation_params_t params_of(uint8_t kind, int low, int high, int order, int taps,
+                                     int seed, int clock, int delay, uint32_t repeat)
 {
-    excitation_t e;
-    memset(&e, 0, sizeof e);
-    e.kind = strcmp(c->kind, "prbs") == 0 ? EXCITATION_PRBS : EXCITATION_STEP;
-    e.delay = (uint16_t)c->delay;
-    e.level = (int16_t)c->high;
-    e.taps = (uint16_t)c->taps;
-    e.state = (uint16_t)c->seed;
-    e.clock_period = (uint16_t)c->clock;
-    e.low = (int16_t)c->low;
-    e.high = (int16_t)c->high;
-    e.limit = limit;
-    return e;
+    excitation_params_t p;
+    memset(&p, 0, sizeof p);
+    p.kind = kind;
+    p.low = (int16_t)low;
+    p.high = (int16_t)high;
+    p.order = (uint8_t)order;
+    p.taps = (uint16_t)taps;
+    p.seed = (uint16_t)seed;
+    p.clock_period = (uint16_t)clock;
+    p.delay = (uint16_t)delay;
+    p.repeat = repeat;
+    return p;
 }
 
-static void test_excitation(const char *path)
+/* PRBS and step against the duties motorid.signals writes at test time (prbs_vectors.py). */
+static void test_excitation_signals(const char *path)
 {
     FILE *f = open_or_die(path);
-    static excitation_case_t c;
+    static signal_case_t c;
     int cases = 0;
-    while (read_case(f, &c)) {
-        excitation_t e = excitation_of(&c, HAL_PWM_MAX);
+    while (read_signal_case(f, &c)) {
+        bool prbs = strcmp(c.kind, "prbs") == 0;
+        excitation_params_t p = params_of(prbs ? EXCITATION_PRBS : EXCITATION_STEP, c.low, c.high,
+                                          c.order, c.taps, c.seed, c.clock, c.delay, 0);
+        excitation_t e;
+        excitation_start(&e, &p);
         int first_diff = -1;
         for (int k = 0; k < c.n; k++) {
-            int16_t u = excitation_next(&e);
-            if (u != c.u[k] && first_diff < 0) {
+            if (excitation_next(&e, &p) != c.u[k] && first_diff < 0) {
                 first_diff = k;
             }
         }
         CHECK(first_diff < 0, "%s order %d seed %d: differs from motorid.signals at sample %d",
               c.kind, c.order, c.seed, first_diff);
-        /* clamped to the device limit, sample by sample */
-        e = excitation_of(&c, 60);
-        int clamp_ok = 1;
-        for (int k = 0; k < c.n; k++) {
-            int16_t want = c.u[k] > 60 ? 60 : (c.u[k] < -60 ? -60 : c.u[k]);
-            clamp_ok &= excitation_next(&e) == want;
-        }
-        CHECK(clamp_ok, "%s order %d: not clamped to +-60", c.kind, c.order);
         if (cases == 0) {
             first_prbs = c;
         }
@@ -215,543 +367,452 @@ static void test_excitation(const char *path)
     printf("excitation cases: %d\n", cases);
 }
 
-/* ---- the device on a fake chip ------------------------------------------------------- */
-
-typedef struct {
-    uint8_t p[256];
-    uint8_t len;
-} message_t;
-
-#define MAX_MESSAGES 2048
-static message_t messages[MAX_MESSAGES];
-static int n_messages;
-
-/* Decode everything the device sent since the last call. */
-static void collect(void)
+/* docs/protocol.md's definitions, directly (64-bit, C99 division), for sample k. */
+int64_t reference_value(const excitation_params_t *p, int64_t k)
 {
-    fake_uart_drain();
-    frame_reader_t r;
-    frame_reader_init(&r);
-    static uint8_t big[300];
-    size_t start = 0;
-    n_messages = 0;
-    for (size_t i = 0; i < fake_wire_len; i++) {
-        if (fake_wire[i] != 0) {
+    int64_t j = k - p->delay;
+    if (j < 0) {
+        return 0;
+    }
+    if (p->repeat != 0) {
+        j %= (int64_t)p->repeat;
+    }
+    switch (p->kind) {
+    case EXCITATION_STEP:
+        return p->high;
+    case EXCITATION_SQUARE:
+        return (j / p->clock_period) % 2 == 0 ? p->high : p->low;
+    case EXCITATION_RAMP: {
+        int64_t m = j < p->clock_period ? j : p->clock_period;
+        return p->low + ((int64_t)(p->high - p->low) * m) / p->clock_period; /* truncates */
+    }
+    default: { /* PRBS: the LFSR from seed, stepped j / clock_period times */
+        uint32_t state = p->seed;
+        for (int64_t s = 0; s < j / p->clock_period; s++) {
+            uint32_t lsb = state & 1u;
+            state >>= 1;
+            if (lsb) {
+                state ^= p->taps;
+            }
+        }
+        return (state & 1u) ? p->high : p->low;
+    }
+    }
+}
+
+static void check_against_reference(excitation_params_t p, int n, const char *what)
+{
+    excitation_params_t q = p; /* excitation_start may rewrite a SQUARE's kind */
+    excitation_t e;
+    excitation_start(&e, &q);
+    int first_diff = -1;
+    int64_t want = 0, got = 0;
+    for (int k = 0; k < n; k++) {
+        int16_t v = excitation_next(&e, &q);
+        int64_t r = reference_value(&p, k);
+        if (v != r && first_diff < 0) {
+            first_diff = k;
+            want = r;
+            got = v;
+        }
+    }
+    CHECK(first_diff < 0, "%s (low %d high %d clock %u delay %u repeat %u): sample %d is %" PRId64
+          ", expected %" PRId64, what, p.low, p.high, p.clock_period, p.delay, p.repeat,
+          first_diff, got, want);
+}
+
+static void test_excitation_definitions(void)
+{
+    int cases = 0;
+    /* ramps: both directions, the extreme span, lengths 1 .. 65535, with and without repeat */
+    const int spans[][2] = {{0, 100}, {100, -100}, {-32768, 32767}, {32767, -32768}, {-5, 7},
+                            {250, 250}, {-1, 1}, {3, -32768}};
+    const int lengths[] = {1, 2, 3, 7, 100, 333, 1000, 4097, 65535};
+    for (size_t a = 0; a < sizeof spans / sizeof spans[0]; a++) {
+        for (size_t b = 0; b < sizeof lengths / sizeof lengths[0]; b++) {
+            int clock = lengths[b];
+            int n = clock < 3000 ? clock + 200 : 3000;
+            excitation_params_t p = params_of(EXCITATION_RAMP, spans[a][0], spans[a][1], 0, 0, 0,
+                                              clock, (int)(a % 3) * 5, 0);
+            check_against_reference(p, n, "ramp");
+            p.repeat = (uint32_t)(clock / 2 + 3);
+            check_against_reference(p, 3 * (int)p.repeat + 50, "repeated ramp");
+            cases += 2;
+        }
+    }
+    /* a ramp that never reaches its end within the experiment */
+    check_against_reference(params_of(EXCITATION_RAMP, -32768, 32767, 0, 0, 0, 65535, 0, 0), 65535 + 10,
+                            "full ramp");
+    cases++;
+    /* squares: half periods 1 .. 1000, delays, repeat at and off the period */
+    const int halves[] = {1, 2, 3, 10, 333, 1000};
+    for (size_t b = 0; b < sizeof halves / sizeof halves[0]; b++) {
+        int h = halves[b];
+        excitation_params_t p = params_of(EXCITATION_SQUARE, -120, 80, 0, 0, 0, h, 7, 0);
+        check_against_reference(p, 6 * h + 40, "square");
+        p.repeat = (uint32_t)(3 * h);
+        check_against_reference(p, 10 * h + 40, "repeated square (odd multiple)");
+        p.repeat = (uint32_t)(2 * h + 1);
+        check_against_reference(p, 10 * h + 40, "repeated square");
+        cases += 3;
+    }
+    /* PRBS restarted from its seed at every repeat, steps with delay and repeat */
+    excitation_params_t p = params_of(EXCITATION_PRBS, -50, 70, 7, 0x60, 5, 3, 11, 100);
+    check_against_reference(p, 1000, "repeated prbs");
+    p = params_of(EXCITATION_PRBS, 0, 1, 16, 0xB400, 0xACE1, 1, 0, 65537);
+    check_against_reference(p, 70000, "prbs16 repeated after its period");
+    p = params_of(EXCITATION_STEP, 0, -77, 0, 0, 0, 0, 9, 5);
+    check_against_reference(p, 100, "repeated step");
+    cases += 3;
+    printf("excitation definitions: %d\n", cases);
+}
+
+/* tests/vectors/excitation-v2.txt: the RUN fields and the values at samples k0 .. k0+n-1 */
+static void test_excitation_vectors(const char *path)
+{
+    FILE *f = open_or_die(path);
+    static char line[16384];
+    int vectors = 0;
+    while (fgets(line, sizeof line, f)) {
+        char name[64];
+        unsigned kind, order, taps, seed, clock, delay;
+        unsigned long k0, n, repeat;
+        int low, high, used;
+        if (line[0] == '#' || sscanf(line, "%63s %u %lu %lu %lu %u %d %d %u %u %u %u%n", name, &kind,
+                                     &k0, &n, &repeat, &delay, &low, &high, &order, &taps, &seed,
+                                     &clock, &used) != 12) {
             continue;
         }
-        /* device frames can be longer than the device's own receive buffer: decode here */
-        size_t n = i - start, out = 0, in = 0;
-        memcpy(big, fake_wire + start, n);
-        while (in < n) {
-            uint8_t code = big[in++];
-            for (uint8_t j = 1; j < code; j++) {
-                big[out++] = big[in++];
+        CHECK(strlen(line) < sizeof line - 1, "excitation vector %s: line longer than %u", name,
+              (unsigned)sizeof line);
+        excitation_params_t p = params_of((uint8_t)kind, low, high, (int)order, (int)taps, (int)seed,
+                                          (int)clock, (int)delay, (uint32_t)repeat);
+        excitation_t e;
+        excitation_start(&e, &p);
+        for (unsigned long k = 0; k < k0; k++) {
+            excitation_next(&e, &p);
+        }
+        const char *at = line + used;
+        int bad = 0;
+        unsigned long read = 0;
+        for (unsigned long i = 0; i < n; i++) {
+            int want, len;
+            if (sscanf(at, "%d%n", &want, &len) != 1) {
+                break;
             }
-            if (code != 0xFF && in < n) {
-                big[out++] = 0;
+            at += len;
+            read++;
+            int16_t got = excitation_next(&e, &p);
+            if (got != want && bad++ == 0) {
+                CHECK(0, "excitation vector %s: sample %lu is %d, expected %d", name, k0 + i, got,
+                      want);
             }
         }
-        CHECK(out >= 3, "device frame of %zu bytes", out);
-        uint16_t crc = (uint16_t)(big[out - 2] | (big[out - 1] << 8));
-        CHECK(crc16_xmodem(big, out - 2) == crc, "device frame with a bad CRC");
-        if (n_messages < MAX_MESSAGES) {
-            memcpy(messages[n_messages].p, big, out - 2);
-            messages[n_messages].len = (uint8_t)(out - 2);
-            n_messages++;
-        }
-        start = i + 1;
+        CHECK(read == n, "excitation vector %s: %lu of %lu values", name, read, n);
+        checks++;
+        vectors++;
     }
-    CHECK(start == fake_wire_len, "device left a partial frame");
-    fake_wire_len = 0;
+    fclose(f);
+    CHECK(vectors >= 10, "only %d excitation vectors read from %s", vectors, path);
+    printf("excitation vectors: %d\n", vectors);
 }
 
-static void host_send(const uint8_t *payload, size_t n)
+/* ---- the speed loop -------------------------------------------------------------------- */
+
+static int64_t sat(int64_t x, int64_t lo, int64_t hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+/* docs/protocol.md section 3, in 64-bit integers */
+int16_t reference_step(reference_loop_t *s, const speed_gains_t *g, int limit, int r, int d)
 {
-    uint8_t frame[300];
-    size_t len = encode_frame(payload, n, frame);
-    for (size_t i = 0; i < len; i++) {
-        dev_rx_byte(frame[i]);
+    int64_t e = sat((int64_t)r - 16 * (int64_t)d, INT16_MIN, INT16_MAX);
+    int64_t p = g->kp * e;
+    int64_t i_new = sat(s->integral + g->ki * e, INT32_MIN, INT32_MAX);
+    int64_t x = sat(p + i_new, INT32_MIN, INT32_MAX);
+    int64_t v = x >= 0 ? x >> g->shift : -((-x - 1) >> g->shift) - 1; /* floor */
+    int64_t u = sat(v, -limit, limit);
+    if (!((v > limit && e > 0) || (v < -limit && e < 0))) {
+        s->integral = i_new;
     }
-}
-
-static uint16_t u16_at(const uint8_t *p) { return (uint16_t)(p[0] | (p[1] << 8)); }
-static uint32_t u32_at(const uint8_t *p) { return u16_at(p) | ((uint32_t)u16_at(p + 2) << 16); }
-
-static void put16(uint8_t *p, uint16_t v) { p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); }
-
-typedef struct {
-    uint16_t id;
-    uint32_t period;
-    uint16_t n;
-    uint8_t block;
-    uint16_t limit, timeout;
-    uint8_t kind;
-    uint16_t delay;
-    int16_t level;
-    uint8_t order;
-    uint16_t taps, seed, clock;
-    int16_t low, high;
-} run_t;
-
-static void send_run(const run_t *r)
-{
-    uint8_t p[30];
-    p[0] = MSG_RUN;
-    put16(p + 1, r->id);
-    put16(p + 3, (uint16_t)r->period);
-    put16(p + 5, (uint16_t)(r->period >> 16));
-    put16(p + 7, r->n);
-    p[9] = r->block;
-    put16(p + 10, r->limit);
-    put16(p + 12, r->timeout);
-    p[14] = r->kind;
-    put16(p + 15, r->delay);
-    put16(p + 17, (uint16_t)r->level);
-    p[19] = r->order;
-    put16(p + 20, r->taps);
-    put16(p + 22, r->seed);
-    put16(p + 24, r->clock);
-    put16(p + 26, (uint16_t)r->low);
-    put16(p + 28, (uint16_t)r->high);
-    host_send(p, sizeof p);
-}
-
-static void start_device(uint8_t reset_fault)
-{
-    fake_reset();
-    dev_init(reset_fault);
-}
-
-static void expect_message(int i, const uint8_t *want, uint8_t len, const char *what)
-{
-    CHECK(i < n_messages && messages[i].len == len && memcmp(messages[i].p, want, len) == 0,
-          "%s: message %d of %d (type 0x%02x, %u bytes)", what, i, n_messages,
-          i < n_messages ? messages[i].p[0] : 0, i < n_messages ? messages[i].len : 0);
-}
-
-static void test_hello_info(void)
-{
-    start_device(FAULT_NONE);
-    CHECK(fake_pwm == 0, "power-on duty %d", fake_pwm);
-    CHECK(fake_timer_period_us == DEVICE_IDLE_PERIOD_US, "idle tick %u", fake_timer_period_us);
-    collect();
-    CHECK(n_messages == 0, "device spoke first (%d messages)", n_messages);
-    const uint8_t hello[] = {MSG_HELLO, 1};
-    host_send(hello, sizeof hello);
-    collect();
-    CHECK(n_messages == 1 && messages[0].len == 25 && messages[0].p[0] == MSG_INFO, "no INFO");
-    const uint8_t *p = messages[0].p;
-    CHECK(p[1] == PROTOCOL_VERSION, "protocol %u", p[1]);
-    /* the chip's figures are the port's (test/hal_port.h), not an Uno's */
-    CHECK(u32_at(p + 5) == HAL_CLOCK_HZ, "clock %u", u32_at(p + 5));
-    CHECK(u32_at(p + 9) == HAL_SAMPLE_PERIOD_MIN_US && u32_at(p + 13) == HAL_SAMPLE_PERIOD_MAX_US,
-          "periods %u %u", u32_at(p + 9), u32_at(p + 13));
-    CHECK(u16_at(p + 17) == DEVICE_ENCODER_CPR && u16_at(p + 19) == HAL_PWM_MAX
-              && u16_at(p + 21) == DEVICE_SUPPLY_MV, "calibration");
-    CHECK(p[23] == 32 && p[24] == 0, "max_block %u last_fault %u", p[23], p[24]);
-
-    /* another protocol version is still answered with INFO */
-    const uint8_t hello2[] = {MSG_HELLO, 2};
-    host_send(hello2, sizeof hello2);
-    collect();
-    CHECK(n_messages == 1 && messages[0].p[0] == MSG_INFO, "HELLO v2 not answered");
-
-    /* a watchdog reset is reported once, after INFO */
-    start_device(FAULT_WATCHDOG_RESET);
-    host_send(hello, sizeof hello);
-    collect();
-    CHECK(n_messages == 2 && messages[0].p[24] == FAULT_WATCHDOG_RESET, "INFO.last_fault");
-    CHECK(n_messages == 2 && messages[1].p[0] == MSG_FAULT && messages[1].p[1] == FAULT_WATCHDOG_RESET,
-          "no FAULT(WATCHDOG_RESET)");
-    host_send(hello, sizeof hello);
-    collect();
-    CHECK(n_messages == 1 && messages[0].p[24] == 0, "fault not cleared by HELLO");
-}
-
-static void test_bad_frames(void)
-{
-    start_device(FAULT_NONE);
-    /* bad CRC */
-    uint8_t frame[64];
-    const uint8_t stop[] = {MSG_STOP};
-    size_t n = encode_frame(stop, 1, frame);
-    frame[2] ^= 0x01;
-    for (size_t i = 0; i < n; i++) {
-        dev_rx_byte(frame[i]);
-    }
-    collect();
-    const uint8_t nack_crc[] = {MSG_NACK, 0, NACK_BAD_CRC};
-    expect_message(0, nack_crc, 3, "bad CRC");
-    CHECK(dev_counters.rx_bad_crc == 1, "bad CRC count %u", dev_counters.rx_bad_crc);
-    /* unknown type and a device-to-host type */
-    const uint8_t unknown[] = {0x1F, 1, 2};
-    host_send(unknown, sizeof unknown);
-    const uint8_t info[] = {MSG_INFO};
-    host_send(info, sizeof info);
-    collect();
-    const uint8_t nack_unknown[] = {MSG_NACK, 0x1F, NACK_UNKNOWN_TYPE};
-    const uint8_t nack_info[] = {MSG_NACK, MSG_INFO, NACK_UNKNOWN_TYPE};
-    expect_message(0, nack_unknown, 3, "unknown type");
-    expect_message(1, nack_info, 3, "INFO from the host");
-    /* wrong body lengths */
-    const uint8_t long_stop[] = {MSG_STOP, 0};
-    const uint8_t short_run[] = {MSG_RUN, 1, 2, 3};
-    host_send(long_stop, sizeof long_stop);
-    host_send(short_run, sizeof short_run);
-    collect();
-    const uint8_t nack_len_stop[] = {MSG_NACK, MSG_STOP, NACK_BAD_LENGTH};
-    const uint8_t nack_len_run[] = {MSG_NACK, MSG_RUN, NACK_BAD_LENGTH};
-    expect_message(0, nack_len_stop, 3, "STOP with a body");
-    expect_message(1, nack_len_run, 3, "short RUN");
-    /* garbage without delimiter then a good frame: the garbage is discarded */
-    for (int i = 0; i < 100; i++) {
-        dev_rx_byte((uint8_t)(0x55 + i));
-    }
-    dev_rx_byte(0);
-    const uint8_t hb[] = {MSG_HEARTBEAT};
-    host_send(hb, 1);
-    collect();
-    CHECK(n_messages == 1 && messages[0].p[0] == MSG_HEARTBEAT && messages[0].len == 6
-              && messages[0].p[5] == STATE_IDLE, "no HEARTBEAT after garbage");
-    CHECK(dev_counters.rx_bad_frame == 1, "bad frames %u", dev_counters.rx_bad_frame);
-    /* STOP while idle: ACK */
-    host_send(stop, 1);
-    collect();
-    const uint8_t ack_stop[] = {MSG_ACK, MSG_STOP};
-    expect_message(0, ack_stop, 2, "STOP idle");
-}
-
-static void test_run_parameters(void)
-{
-    start_device(FAULT_NONE);
-    const run_t good = {1, 1000, 10, 5, 256, 0, EXCITATION_PRBS, 0, 0, 7, 0x60, 1, 1, -10, 10};
-    run_t bad[9];
-    for (int i = 0; i < 9; i++) {
-        bad[i] = good;
-    }
-    bad[0].period = HAL_SAMPLE_PERIOD_MIN_US - 1;
-    bad[1].period = HAL_SAMPLE_PERIOD_MAX_US + 1;
-    bad[2].n = 0;
-    bad[3].block = 0;
-    bad[4].block = 33;
-    bad[5].kind = 3;
-    bad[6].order = 17;
-    bad[7].seed = 0;
-    bad[8].clock = 0;
-    for (int i = 0; i < 9; i++) {
-        send_run(&bad[i]);
-        collect();
-        const uint8_t want[] = {MSG_NACK, MSG_RUN, NACK_BAD_PARAMETER};
-        expect_message(0, want, 3, "bad RUN");
-        CHECK(fake_timer_period_us == DEVICE_IDLE_PERIOD_US, "bad RUN %d retimed", i);
-    }
-    send_run(&good);
-    send_run(&good);
-    collect();
-    const uint8_t ack_run[] = {MSG_ACK, MSG_RUN};
-    const uint8_t busy[] = {MSG_NACK, MSG_RUN, NACK_BUSY};
-    expect_message(0, ack_run, 2, "good RUN");
-    expect_message(1, busy, 3, "RUN while running");
-    CHECK(fake_timer_period_us == 1000, "sample period %u", fake_timer_period_us);
-
-    /* the port's whole period range is accepted, and a limit above its full scale clamped */
-    uint16_t edges[] = {HAL_SAMPLE_PERIOD_MIN_US, HAL_SAMPLE_PERIOD_MAX_US};
-    for (int i = 0; i < 2; i++) {
-        start_device(FAULT_NONE);
-        run_t r = good;
-        r.period = edges[i];
-        r.kind = EXCITATION_STEP;
-        r.level = HAL_PWM_MAX + 100;
-        r.limit = 0xFFFF;
-        send_run(&r);
-        collect();
-        expect_message(0, ack_run, 2, "RUN at the edge of the period range");
-        CHECK(fake_timer_period_us == edges[i], "period %u, expected %u", fake_timer_period_us,
-              edges[i]);
-        fake_tick();
-        CHECK(fake_pwm == HAL_PWM_MAX, "duty %d, expected full scale %d", fake_pwm, HAL_PWM_MAX);
-    }
-}
-
-/* Run an experiment to its end on the fake chip; the encoder gains k counts at tick k. */
-static void run_to_end(const run_t *r, int16_t *u, int16_t *dcount, int *n_blocks, uint8_t *done)
-{
-    start_device(FAULT_NONE);
-    send_run(r);
-    collect();
-    const uint8_t ack_run[] = {MSG_ACK, MSG_RUN};
-    expect_message(0, ack_run, 2, "RUN");
-    int16_t pwm_at[4096];
-    int blocks = 0;
-    int received = 0;
-    for (int tick = 0; tick < r->n + 3; tick++) {
-        fake_encoder = (int16_t)(fake_encoder + tick % 7);
-        fake_tick();
-        pwm_at[tick] = fake_pwm;
-        dev_poll();
-        if (tick % 10 == 0) { /* the host keeps talking */
-            const uint8_t hb[] = {MSG_HEARTBEAT};
-            host_send(hb, 1);
-        }
-        collect();
-        for (int i = 0; i < n_messages; i++) {
-            const uint8_t *p = messages[i].p;
-            if (p[0] == MSG_SAMPLES) {
-                uint16_t seq = u16_at(p + 3), k0 = u16_at(p + 9);
-                uint8_t n = p[11];
-                CHECK(seq == blocks, "seq %u, expected %d", seq, blocks);
-                CHECK(k0 == received, "k0 %u, expected %d", k0, received);
-                CHECK(u32_at(p + 5) == (uint32_t)(k0 + 1) * r->period, "t0 %u for k0 %u",
-                      u32_at(p + 5), k0);
-                CHECK(messages[i].len == 12 + 4 * n, "SAMPLES length");
-                for (int j = 0; j < n; j++) {
-                    u[received + j] = (int16_t)u16_at(p + 12 + 4 * j);
-                    dcount[received + j] = (int16_t)u16_at(p + 14 + 4 * j);
-                }
-                received += n;
-                blocks++;
-            } else if (p[0] == MSG_DONE) {
-                memcpy(done, p, 12);
+    if (g->runaway_samples > 0) {
+        bool toward = limit != 0 && ((u == limit && e > 0) || (u == -limit && e < 0));
+        if (!toward) {
+            s->run = 0;
+        } else {
+            int64_t size = e < 0 ? -e : e;
+            if (s->run == 0) {
+                s->bound = size + 16 * (int64_t)g->runaway_margin;
+            }
+            s->run++;
+            if (s->run >= g->runaway_samples && size > s->bound) {
+                s->runaway = true;
             }
         }
     }
-    /* u[k] was on the pins from tick k on; zero after the last sample */
-    for (int k = 0; k < received; k++) {
-        CHECK(pwm_at[k] == u[k], "duty at tick %d is %d, recorded %d", k, pwm_at[k], u[k]);
-    }
-    CHECK(pwm_at[r->n] == 0 && fake_pwm == 0, "output not zero after the experiment");
-    CHECK(received == r->n, "received %d of %u samples", received, r->n);
-    *n_blocks = blocks;
+    return (int16_t)u;
 }
 
-static void test_experiments(void)
+speed_gains_t gains_of(int kp, int ki, int shift, int samples, int margin)
 {
-    static int16_t u[4096], dcount[4096];
-    uint8_t done[12];
-    int blocks;
+    speed_gains_t g;
+    memset(&g, 0, sizeof g);
+    g.kp = (int16_t)kp;
+    g.ki = (int16_t)ki;
+    g.shift = (uint8_t)shift;
+    g.runaway_samples = (uint16_t)samples;
+    g.runaway_margin = (uint16_t)margin;
+    return g;
+}
 
-    /* step, block 32 with a shorter last block, clamped to the limit */
-    run_t step = {7, 1000, 100, 32, 150, 0, EXCITATION_STEP, 3, 200, 0, 0, 0, 0, 0, 0};
-    memset(done, 0, sizeof done);
-    run_to_end(&step, u, dcount, &blocks, done);
-    CHECK(blocks == 4, "%d blocks", blocks);
-    int ok = 1;
+/* n samples of (r, dcount) through the device's loop and the reference; 0 on agreement */
+static int compare_loop(const speed_gains_t *g, int limit, const int16_t *r, const int16_t *d, int n,
+                        const char *what)
+{
+    speed_loop_t s;
+    memset(&s, 0, sizeof s);
+    s.gains = *g;
+    speed_loop_start(&s, (int16_t)limit);
+    reference_loop_t ref = {0, 0, 0, false};
+    for (int k = 0; k < n; k++) {
+        int16_t u = speed_loop_step(&s, r[k], d[k]);
+        int16_t want = reference_step(&ref, g, limit, r[k], d[k]);
+        if (u != want || s.integral != ref.integral || (s.runaway != 0) != ref.runaway) {
+            CHECK(0, "%s: sample %d (r %d, dcount %d): u %d I %" PRId32 " runaway %u, expected u %d"
+                  " I %" PRId64 " runaway %d", what, k, r[k], d[k], u, s.integral, s.runaway,
+                  want, ref.integral, ref.runaway);
+            return 1;
+        }
+    }
+    checks++;
+    return 0;
+}
+
+static void test_speed_loop_definition(void)
+{
+    static int16_t r[4000], d[4000];
+    int sequences = 0;
+    /* random gains, limits and signals, with the extremes of every field */
+    for (int trial = 0; trial < 400; trial++) {
+        int kp = trial % 7 == 0 ? 32767 : (int)(rng() % 32768u);
+        int ki = trial % 5 == 0 ? 32767 : (int)(rng() % (trial % 3 ? 512u : 32768u));
+        int shift = (int)(rng() % 16u);
+        int limit = trial % 11 == 0 ? 0 : (int)(rng() % (HAL_PWM_MAX + 1u));
+        if (trial % 13 == 0) {
+            limit = 32767;
+        }
+        int samples = trial % 4 == 0 ? 0 : 1 + (int)(rng() % 60u);
+        int margin = (int)(rng() % (trial % 9 == 0 ? 65536u : 200u));
+        speed_gains_t g = gains_of(kp, ki, shift, samples, margin);
+        int n = 200 + (int)(rng() % 3000u);
+        for (int k = 0; k < n; k++) {
+            int kind = (int)(rng() % 8u);
+            r[k] = (int16_t)(kind == 0 ? INT16_MIN : kind == 1 ? INT16_MAX : (int)(rng() % 4001u) - 2000);
+            d[k] = (int16_t)(kind == 2 ? INT16_MIN : kind == 3 ? INT16_MAX : (int)(rng() % 301u) - 150);
+            if (kind == 4) {
+                d[k] = (int16_t)((int)(rng() % 8192u) - 4096); /* 16 dcount beyond 16 bits */
+            }
+        }
+        compare_loop(&g, limit, r, d, n, "random");
+        sequences++;
+    }
+    /* a motor: dcount follows the duty with a lag; the integrator winds against the limit */
+    for (int trial = 0; trial < 50; trial++) {
+        speed_gains_t g = gains_of(200 + trial * 37, 10 + trial * 5, 6 + trial % 6, 40, 20);
+        int n = 3000;
+        int limit = 60 + trial * 4;
+        speed_loop_t s;
+        memset(&s, 0, sizeof s);
+        s.gains = g;
+        speed_loop_start(&s, (int16_t)limit);
+        double w = 0;
+        for (int k = 0; k < n; k++) {
+            r[k] = (int16_t)((k / 500) % 2 ? 400 : -300);
+            d[k] = (int16_t)(w + ((int)(rng() % 3u) - 1));
+            int16_t u = speed_loop_step(&s, r[k], d[k]);
+            w += (u * 0.2 - w) * 0.05;
+        }
+        compare_loop(&g, limit, r, d, n, "motor");
+        sequences++;
+    }
+    printf("speed loop sequences: %d\n", sequences);
+}
+
+/* tests/vectors/speed-loop-v2.txt: one sample a line, the cases in order from k = 0 */
+static void test_speed_loop_vectors(const char *path)
+{
+    FILE *f = open_or_die(path);
+    char line[512], name[64], current[64] = "";
+    speed_loop_t s;
+    int cases = 0, samples = 0, trips = 0, underruns = 0, bad = 0;
+    bool ended = false;
+    while (fgets(line, sizeof line, f)) {
+        int k, kp, ki, shift, limit, underrun_duty, runaway_samples, runaway_margin, r, dcount;
+        int underrun, u_want, tripped;
+        long long integral_want;
+        if (line[0] == '#' || sscanf(line, "%63s %d %d %d %d %d %d %d %d %d %d %d %d %lld %d", name,
+                                     &k, &kp, &ki, &shift, &limit, &underrun_duty, &runaway_samples,
+                                     &runaway_margin, &r, &dcount, &underrun, &u_want,
+                                     &integral_want, &tripped) != 15) {
+            continue;
+        }
+        if (strcmp(name, current) != 0) {
+            CHECK(k == 0, "speed loop case %s starts at k = %d", name, k);
+            memset(&s, 0, sizeof s);
+            s.gains = gains_of(kp, ki, shift, runaway_samples, runaway_margin);
+            speed_loop_start(&s, (int16_t)limit);
+            snprintf(current, sizeof current, "%s", name);
+            cases++;
+            bad = 0;
+            ended = false;
+        }
+        CHECK(!ended, "speed loop case %s goes on after its trip (k = %d)", name, k);
+        int16_t u;
+        if (underrun) {
+            speed_loop_hold(&s);
+            u = duty_clamp((int16_t)underrun_duty, (int16_t)limit);
+            underruns++;
+        } else {
+            u = speed_loop_step(&s, (int16_t)r, (int16_t)dcount);
+            if (s.runaway) {
+                u = 0; /* the device applies 0 at the sample that detects a runaway */
+            }
+        }
+        ended = s.runaway;
+        trips += s.runaway;
+        if ((u != u_want || s.integral != integral_want || (s.runaway != 0) != (tripped != 0)) &&
+            bad++ == 0) {
+            CHECK(0, "speed loop case %s, k = %d (r %d, dcount %d%s): u %d I %" PRId32
+                  " tripped %u, expected u %d I %lld tripped %d", name, k, r, dcount,
+                  underrun ? ", underrun" : "", u, s.integral, s.runaway, u_want, integral_want,
+                  tripped);
+        }
+        checks++;
+        samples++;
+    }
+    fclose(f);
+    CHECK(cases >= 5 && trips >= 1 && underruns >= 1, "speed loop vectors: %d cases, %d trips, %d "
+          "underruns read from %s", cases, trips, underruns, path);
+    printf("speed loop vectors: %d cases, %d samples\n", cases, samples);
+}
+
+static void test_speed_loop_behaviour(void)
+{
+    /* anti-windup: saturated toward e, I stays; off the limit, I moves again */
+    speed_gains_t g = gains_of(0, 100, 4, 0, 0);
+    speed_loop_t s;
+    memset(&s, 0, sizeof s);
+    s.gains = g;
+    speed_loop_start(&s, 50);
+    int16_t u = 0;
     for (int k = 0; k < 100; k++) {
-        ok &= u[k] == (k < 3 ? 0 : 150);
-        ok &= dcount[k] == k % 7; /* counts gained over the period ending at tick k */
+        u = speed_loop_step(&s, 1000, 0); /* e = 1000: v grows by 100000 / 16 a sample */
     }
-    CHECK(ok, "step samples wrong");
-    const uint8_t want_done[] = {MSG_DONE, 7, 0, 100, 0, 4, 0, 0, 0, 0, 0, DONE_COMPLETE};
-    CHECK(memcmp(done, want_done, 12) == 0, "DONE %02x %02x %02x", done[3], done[5], done[11]);
+    CHECK(u == 50, "saturated duty %d", u);
+    CHECK(s.integral <= 100000 + 50 * 16 + 100000, "I wound up to %" PRId32, s.integral);
+    u = speed_loop_step(&s, -1000, 0);
+    CHECK(s.integral < 100000, "I held against a reversed error: %" PRId32, s.integral);
 
-    /* PRBS of motorid.signals, one sample per block */
-    const excitation_case_t *c = &first_prbs;
-    run_t prbs = {8, 200, (uint16_t)c->n, 1, 256, 0, EXCITATION_PRBS, (uint16_t)c->delay, 0,
-                  (uint8_t)c->order, (uint16_t)c->taps, (uint16_t)c->seed, (uint16_t)c->clock,
-                  (int16_t)c->low, (int16_t)c->high};
-    run_to_end(&prbs, u, dcount, &blocks, done);
-    CHECK(blocks == c->n, "%d blocks for %d samples", blocks, c->n);
-    CHECK(memcmp(u, c->u, sizeof(int16_t) * (size_t)c->n) == 0, "PRBS on the wire differs");
-}
-
-static void test_stop_and_host_timeout(void)
-{
-    uint8_t hello[] = {MSG_HELLO, 1};
-    const uint8_t stop[] = {MSG_STOP};
-    run_t step = {3, 1000, 1000, 10, 256, 50, EXCITATION_STEP, 0, 100, 0, 0, 0, 0, 0, 0};
-
-    /* STOP: DONE(STOPPED) after the samples so far, then ACK */
-    start_device(FAULT_NONE);
-    send_run(&step);
-    for (int i = 0; i < 25; i++) {
-        fake_tick();
-        dev_poll();
-    }
-    host_send(stop, 1);
-    collect();
-    CHECK(fake_pwm == 0, "STOP left duty %d", fake_pwm);
-    int s = n_messages;
-    CHECK(s >= 5 && messages[s - 2].p[0] == MSG_DONE && messages[s - 2].p[11] == DONE_STOPPED
-              && u16_at(messages[s - 2].p + 3) == 25 && u16_at(messages[s - 2].p + 5) == 3,
-          "no DONE(STOPPED, 25 samples, 3 blocks)");
-    CHECK(messages[s - 1].p[0] == MSG_ACK && messages[s - 1].p[1] == MSG_STOP, "no ACK(STOP)");
-    CHECK(fake_timer_period_us == DEVICE_IDLE_PERIOD_US, "not back to the idle tick");
-
-    /* host silence for 50 ms: output zero, FAULT, DONE(FAULT); HELLO reports it */
-    start_device(FAULT_NONE);
-    send_run(&step);
-    int tick;
-    for (tick = 1; tick <= 100; tick++) {
-        fake_tick();
-        dev_poll();
-        if (fake_pwm == 0) {
-            break;
-        }
-    }
-    CHECK(tick == 50, "output zeroed at tick %d, expected 50", tick);
-    collect();
-    s = n_messages;
-    CHECK(s >= 3 && messages[s - 2].p[0] == MSG_FAULT && messages[s - 2].p[1] == FAULT_HOST_TIMEOUT
-              && u32_at(messages[s - 2].p + 2) == 50000u, "no FAULT(HOST_TIMEOUT) at 50 ms");
-    CHECK(messages[s - 1].p[0] == MSG_DONE && messages[s - 1].p[11] == DONE_FAULT, "no DONE(FAULT)");
-    const uint8_t hb[] = {MSG_HEARTBEAT};
-    host_send(hb, 1);
-    collect();
-    CHECK(n_messages == 1 && messages[0].p[5] == STATE_FAULT, "HEARTBEAT state not FAULT");
-    host_send(hello, sizeof hello);
-    collect();
-    CHECK(n_messages == 2 && messages[0].p[24] == FAULT_HOST_TIMEOUT && messages[1].p[0] == MSG_FAULT,
-          "HELLO did not report the host timeout");
-
-    /* HELLO while running stops the experiment first */
-    start_device(FAULT_NONE);
-    send_run(&step);
-    fake_tick();
-    host_send(hello, sizeof hello);
-    collect();
-    s = n_messages;
-    CHECK(s >= 2 && messages[s - 2].p[0] == MSG_DONE && messages[s - 2].p[11] == DONE_STOPPED
-              && messages[s - 1].p[0] == MSG_INFO, "HELLO while running");
-}
-
-static void test_tx_overflow_and_overrun(void)
-{
-    /* the UART sends nothing while the experiment runs: blocks are dropped and counted */
-    start_device(FAULT_NONE);
-    run_t step = {9, 200, 640, 32, 256, 0, EXCITATION_STEP, 0, 10, 0, 0, 0, 0, 0, 0};
-    send_run(&step);
-    collect();
-    for (int tick = 0; tick < 642; tick++) {
-        fake_tick();
-        dev_poll();
-        if (tick % 100 == 0) {
-            const uint8_t hb[] = {MSG_HEARTBEAT};
-            host_send(hb, 1); /* replies wait for room: the UART drains then */
-        }
-    }
-    collect();
-    int samples = 0, seq_sum = 0;
-    uint16_t dropped = 0xFFFF, n_blocks = 0;
-    for (int i = 0; i < n_messages; i++) {
-        if (messages[i].p[0] == MSG_SAMPLES) {
-            samples += messages[i].p[11];
-            seq_sum++;
-        } else if (messages[i].p[0] == MSG_DONE) {
-            n_blocks = u16_at(messages[i].p + 5);
-            dropped = u16_at(messages[i].p + 9);
-            CHECK(u16_at(messages[i].p + 3) == 640, "DONE n_samples");
-        }
-    }
-    CHECK(n_blocks == 20 && dropped > 0 && seq_sum + dropped == 20,
-          "blocks %u, received %d, dropped %u", n_blocks, seq_sum, dropped);
-    CHECK(samples == 32 * seq_sum, "samples %d", samples);
-
-    /* the main loop stalls for a full sample ring: stop, FAULT(OVERRUN), DONE(FAULT) */
-    start_device(FAULT_NONE);
-    send_run(&step);
-    for (int tick = 0; tick < (int)SAMPLE_RING_SIZE; tick++) {
-        fake_tick();
-    }
-    CHECK(fake_pwm == 0, "overrun left duty %d", fake_pwm);
-    dev_poll();
-    collect();
-    int s = n_messages;
-    CHECK(s >= 2 && messages[s - 2].p[0] == MSG_FAULT && messages[s - 2].p[1] == FAULT_OVERRUN,
-          "no FAULT(OVERRUN)");
-    CHECK(messages[s - 1].p[0] == MSG_DONE && u16_at(messages[s - 1].p + 7) == 1
-              && u16_at(messages[s - 1].p + 3) == SAMPLE_RING_SIZE - 1u
-              && messages[s - 1].p[11] == DONE_FAULT, "DONE after overrun");
-}
-
-/* The port's receive-overflow and quadrature-error counters, per experiment. */
-static void test_experiment_counters(void)
-{
-    const uint8_t stop[] = {MSG_STOP};
-    const uint8_t hb[] = {MSG_HEARTBEAT};
-    run_t step = {5, 1000, 40, 8, 256, 0, EXCITATION_STEP, 0, 50, 0, 0, 0, 0, 0, 0};
-
-    /* counted from RUN on, across the 16-bit wrap of the port's counters */
-    start_device(FAULT_NONE);
-    fake_rx_overflows = 65530;
-    fake_quadrature_errors = 65534;
-    send_run(&step);
-    collect();
-    uint8_t done[12] = {0};
-    uint8_t done_len = 0;
-    for (int tick = 0; tick < 43; tick++) {
-        if (tick == 5 || tick == 20 || tick == 39) {
-            fake_quadrature_errors++; /* the encoder interrupt missed a step */
-        }
-        if (tick == 10) {
-            fake_rx_overflows = (uint16_t)(fake_rx_overflows + 10u); /* a burst the port lost */
-        }
-        fake_tick();
-        dev_poll();
-        host_send(hb, 1);
-        CHECK(tick >= 40 || (dev_experiment_counters.rx_overflows == 0
-                             && dev_experiment_counters.quadrature_errors == 0),
-              "counters set before the end, at tick %d", tick);
-        collect();
-        for (int i = 0; i < n_messages; i++) {
-            if (messages[i].p[0] == MSG_DONE) {
-                done_len = messages[i].len;
-                memcpy(done, messages[i].p, sizeof done);
+    /* runaway: a motor turning the other way (a swapped encoder) trips within the run's
+     * samples; the same motor wired right approaches the setpoint and never trips */
+    for (int swapped = 0; swapped <= 1; swapped++) {
+        g = gains_of(400, 20, 4, 40, 10);
+        memset(&s, 0, sizeof s);
+        s.gains = g;
+        speed_loop_start(&s, 200);
+        double w = 0;
+        int tripped = -1;
+        for (int k = 0; k < 2000 && tripped < 0; k++) {
+            int16_t dcount = (int16_t)((swapped ? -w : w) + 0.5 * (swapped ? -1 : 1));
+            u = speed_loop_step(&s, 16 * 30, dcount); /* 30 counts a period */
+            w += (u * 0.25 - w) * 0.04;
+            if (s.runaway) {
+                tripped = k;
             }
         }
-        if (tick == 41) {
-            fake_quadrature_errors++; /* after the experiment: not its own */
-            fake_rx_overflows++;
+        if (swapped) {
+            CHECK(tripped >= 0 && tripped < 40 + 40, "swapped encoder: runaway at %d", tripped);
+        } else {
+            CHECK(tripped < 0, "a step response tripped the runaway detection at %d", tripped);
         }
     }
-    CHECK(dev_experiment_counters.quadrature_errors == 3, "quadrature errors %u, expected 3",
-          dev_experiment_counters.quadrature_errors);
-    CHECK(dev_experiment_counters.rx_overflows == 10, "rx overflows %u, expected 10",
-          dev_experiment_counters.rx_overflows);
-    /* protocol v1's DONE is unchanged: 12 bytes, no counters */
-    const uint8_t want_done[] = {MSG_DONE, 5, 0, 40, 0, 5, 0, 0, 0, 0, 0, DONE_COMPLETE};
-    CHECK(done_len == 12 && memcmp(done, want_done, 12) == 0, "DONE of %u bytes", done_len);
+}
 
-    /* the next RUN starts from zero; STOP ends it with its own counts */
-    send_run(&step);
-    collect();
-    CHECK(dev_experiment_counters.rx_overflows == 0
-              && dev_experiment_counters.quadrature_errors == 0, "counters not cleared by RUN");
-    fake_tick();
-    fake_quadrature_errors = (uint16_t)(fake_quadrature_errors + 7u);
-    fake_rx_overflows = (uint16_t)(fake_rx_overflows + 2u);
-    fake_tick();
-    dev_poll();
-    host_send(stop, 1);
-    collect();
-    CHECK(n_messages >= 2 && messages[n_messages - 2].p[0] == MSG_DONE
-              && messages[n_messages - 2].len == 12, "no DONE after STOP");
-    CHECK(dev_experiment_counters.quadrature_errors == 7
-              && dev_experiment_counters.rx_overflows == 2, "after STOP: quadrature %u, rx %u",
-          dev_experiment_counters.quadrature_errors, dev_experiment_counters.rx_overflows);
+/* ---- the setpoint ring ------------------------------------------------------------------ */
 
-    /* the device is idle: counting goes on in the port, not in the last experiment */
-    fake_quadrature_errors++;
-    fake_tick();
-    dev_poll();
-    CHECK(dev_experiment_counters.quadrature_errors == 7, "idle changed the counters");
+static void test_setpoint_ring(void)
+{
+    static setpoint_ring_t ring;
+    setpoint_ring_clear(&ring);
+    int16_t v = 0;
+    CHECK(!setpoint_take(&ring, &v), "empty ring gave a value"); /* sample 0 underruns */
+    /* values for 1 .. 64 fit; 65 is a whole ring ahead */
+    for (uint32_t k = 1; k <= 65; k++) {
+        setpoint_stage(&ring, k, (int16_t)(1000 + k));
+        setpoint_commit_t c = setpoint_commit(&ring, k);
+        CHECK(c == (k <= 64 ? SETPOINT_STORED : SETPOINT_FULL), "commit of %u: %d", k, c);
+    }
+    CHECK(setpoint_level(&ring) == 64, "level %u", setpoint_level(&ring));
+    /* a value for a sample already applied is late; a second value for a stored sample does not
+     * replace the first */
+    CHECK(setpoint_commit(&ring, 0) == SETPOINT_LATE, "sample 0 not late");
+    setpoint_stage(&ring, 5, -5);
+    CHECK(setpoint_commit(&ring, 5) == SETPOINT_STORED, "duplicate refused");
+    for (uint32_t k = 1; k <= 64; k++) {
+        v = 0;
+        CHECK(setpoint_take(&ring, &v) && v == (int16_t)(1000 + k), "sample %u: %d", k, v);
+    }
+    CHECK(setpoint_level(&ring) == 0, "level after taking %u", setpoint_level(&ring));
+    /* a slot emptied by its sample is not found by the sample a lap later */
+    CHECK(!setpoint_take(&ring, &v), "sample 65 found the value of sample 1");
+    /* a staged value that was never committed (its frame failed its CRC) is not found */
+    setpoint_stage(&ring, 66, 77);
+    CHECK(!setpoint_take(&ring, &v), "an uncommitted value was taken");
+    /* 300 laps later, with nothing sent, every sample underruns (no stale lap matches) */
+    int found = 0;
+    for (int k = 0; k < 64 * 300; k++) {
+        found += setpoint_take(&ring, &v);
+    }
+    CHECK(found == 0, "%d stale values found", found);
+    /* the 16-bit halves of the cursor carry into the high half */
+    setpoint_ring_clear(&ring);
+    ring.next_lo = 0xFFFE;
+    uint32_t k = 0xFFFEu;
+    setpoint_stage(&ring, k + 1, 9);
+    setpoint_commit(&ring, k + 1);
+    setpoint_stage(&ring, k + 2, 10);
+    setpoint_commit(&ring, k + 2);
+    CHECK(!setpoint_take(&ring, &v), "0xFFFE");
+    CHECK(setpoint_take(&ring, &v) && v == 9, "0xFFFF: %d", v);
+    CHECK(setpoint_next(&ring) == 0x10000u, "next %08x", setpoint_next(&ring));
+    CHECK(setpoint_take(&ring, &v) && v == 10, "0x10000: %d", v);
 }
 
 int main(int argc, char **argv)
 {
-    if (argc != 4) {
-        fprintf(stderr, "usage: %s frames.txt crc.txt prbs.txt\n", argv[0]);
+    if (argc != 3) {
+        fprintf(stderr, "usage: %s VECTOR_DIR prbs.txt\n", argv[0]);
         return 2;
     }
-    test_crc_vectors(argv[2]);
-    test_frame_vectors(argv[1]);
-    test_excitation(argv[3]);
-    test_hello_info();
-    test_bad_frames();
-    test_run_parameters();
-    test_experiments();
-    test_stop_and_host_timeout();
-    test_tx_overflow_and_overrun();
-    test_experiment_counters();
+    char path[512];
+#define VECTOR(file) (snprintf(path, sizeof path, "%s/%s", argv[1], file), path)
+    test_crc(VECTOR("crc.txt"), CRC16_INIT_V1);
+    test_crc(VECTOR("crc-v2.txt"), CRC16_INIT_V2);
+    test_leading_zeros();
+    test_frame_vectors(VECTOR("frames.txt"), CRC16_INIT_V1);
+    test_frame_vectors(VECTOR("frames-v2.txt"), CRC16_INIT_V2);
+    test_framing_rejects(VECTOR("framing-v2-rejects.txt"));
+    test_decoder_random();
+    test_excitation_signals(argv[2]);
+    test_excitation_definitions();
+    test_excitation_vectors(VECTOR("excitation-v2.txt"));
+    test_speed_loop_definition();
+    test_speed_loop_vectors(VECTOR("speed-loop-v2.txt"));
+    test_speed_loop_behaviour();
+    test_setpoint_ring();
+    prbs_case_t prbs = {first_prbs.order, first_prbs.taps, first_prbs.seed, first_prbs.clock,
+                        first_prbs.delay, first_prbs.low, first_prbs.high, first_prbs.n,
+                        first_prbs.u};
+    test_device(&prbs, VECTOR("frames-v2.txt"));
+#undef VECTOR
     printf("%d checks, %d failed\n", checks, failures);
     return failures ? 1 : 0;
 }
