@@ -4,6 +4,8 @@
 #   make size                 flash and RAM use (fails above 8 KB flash or 1 KB RAM)
 #   make flash PORT=/dev/ttyACM0   upload with avrdude through the Uno bootloader
 #   make test                 host unit tests of core/ (ASan + UBSan), protocol vectors
+#   make test-avr             the speed loop's vectors on a simulated ATmega328P (simavr), as
+#                             the Uno runs it (avr/speed_loop.S) and as core/speed_loop.c
 #   make sim                  build/uno-sim, the simavr harness (firmware in the loop)
 #
 # Hardware settings (reported to the host in INFO):
@@ -84,7 +86,7 @@ SIM_BIN := $(BUILD)/uno-sim
 SIM_CFLAGS := -std=gnu99 -O2 -Wall -Wextra -Werror -I/usr/include/simavr
 SIM_LIBS := -lsimavrparts -lsimavr -lpthread -lutil -lm
 
-.PHONY: all size flash test sim clean FORCE
+.PHONY: all size flash test test-avr sim clean FORCE
 
 all: $(ELF) $(HEX)
 
@@ -135,6 +137,38 @@ $(PRBS_VECTORS): test/prbs_vectors.py
 
 test: $(TEST_BIN) $(PRBS_VECTORS)
 	$(TEST_BIN) ../tests/vectors $(PRBS_VECTORS)
+
+AVR_TEST := $(BUILD)/avr-test
+SPEED_LOOP_VECTORS := ../tests/vectors/speed-loop-v2.txt
+
+$(AVR_TEST)/speed_loop_vectors.h: $(SPEED_LOOP_VECTORS) test/speed_loop_vectors.py
+	@mkdir -p $(dir $@)
+	$(PYTHON) test/speed_loop_vectors.py $< $@
+
+# the same vectors through the assembly (the Uno's) and through the C, both on the AVR
+$(AVR_TEST)/speed_loop_c.o: core/speed_loop.c $(HEADERS)
+	@mkdir -p $(dir $@)
+	$(CC) -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DPORTABLE_TICK -Dspeed_loop_step=speed_loop_step_c \
+	  -Dspeed_loop_start=speed_loop_start_c -Iavr -std=gnu99 -Os -Wall -Wextra -Werror -c $< -o $@
+
+$(AVR_TEST)/speed-loop-asm.elf: test/avr_speed_loop.c core/speed_loop.c avr/speed_loop.S $(HEADERS) $(AVR_TEST)/speed_loop_vectors.h $(AVR_TEST)/speed_loop_c.o
+	$(CC) -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DDIFFERENTIAL -Iavr -I$(AVR_TEST) -std=gnu99 -Os -Wall \
+	  -Wextra -Werror test/avr_speed_loop.c core/speed_loop.c avr/speed_loop.S \
+	  $(AVR_TEST)/speed_loop_c.o -o $@
+
+$(AVR_TEST)/speed-loop-c.elf: test/avr_speed_loop.c core/speed_loop.c $(HEADERS) $(AVR_TEST)/speed_loop_vectors.h
+	$(CC) -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DPORTABLE_TICK -Iavr -I$(AVR_TEST) -std=gnu99 -Os -Wall \
+	  -Wextra -Werror test/avr_speed_loop.c core/speed_loop.c -o $@
+
+test-avr: $(AVR_TEST)/speed-loop-asm.elf $(AVR_TEST)/speed-loop-c.elf
+	@for v in asm c; do \
+	  out=$$(timeout 120 simavr -m $(MCU) -f 16000000 $(AVR_TEST)/speed-loop-$$v.elf 2>&1 \
+	         | sed 's/\x1b\[[0-9;]*m//g' | tr '.' '\n'); \
+	  echo "$$out" | grep -a "on the AVR" | sed "s/^/$$v: /"; \
+	  echo "$$out" | grep -a "on the AVR" | grep -vq " 0 failed" && { echo "$$out" | grep -a "case \|trial "; exit 1; }; \
+	  echo "$$out" | grep -aq "vectors on the AVR: .* 0 failed" || exit 1; \
+	  [ $$v = c ] || echo "$$out" | grep -aq "assembly against C on the AVR: .* 0 failed" || exit 1; \
+	done
 
 $(SIM_BIN): sim/uno_sim.c sim/motor_plant.c sim/motor_plant.h sim/link.c sim/link.h
 	@mkdir -p $(dir $@)
