@@ -374,8 +374,11 @@ tick_body:
     sbci r31, hi8(-(dev_samples))
     clr r16
     ldd r0, Y+T_LOOP+LOOP_RUNAWAY
-    sbrc r0, 0
-    ldi r16, FAULT_RUNAWAY
+    sbrs r0, 0
+    rjmp 16f
+    ldi r16, FAULT_RUNAWAY          /* a runaway: this row records the 0 applied, then stop */
+    clr r24
+    clr r25
     rjmp 16f
 14: ldd r26, Y+T_LIMIT              /* open loop: the value within +-limit */
     ldd r27, Y+T_LIMIT+1
@@ -398,8 +401,8 @@ tick_body:
     tst r20
     brne 17f
     ldi r16, FAULT_OVERRUN
-17: tst r16
-    brne 18f
+17: cpi r16, FAULT_OVERRUN
+    breq 18f
     dec r20                         /* the row, with its duty, to the main loop now, or */
     std Y+T_FREE_ROWS, r20          /* with its current at the next tick */
     st Z, r24
@@ -409,6 +412,8 @@ tick_body:
     rjmp 19f
     ldi r21, 1
     std Y+T_ROW_PENDING, r21
+    tst r16
+    brne 22f
     ret
 19: ldd r20, Y+T_S_HEAD
     ldd r21, Y+T_ROW_BYTES
@@ -418,17 +423,25 @@ tick_body:
     rjmp 20f
     clr r20
 20: std Y+T_S_HEAD, r20
+    tst r16
+    brne 22f
     ret
 
-    /* a fault stops sampling, with output zero and no row for sample k */
-18: cpi r16, FAULT_OVERRUN
-    brne 21f
-    ldd r24, Y+T_OVERRUNS
+    /* a runaway's row is in: sampling stops, output zero */
+22: std Y+T_END_FAULT, r16
+    ldi r24, PHASE_ENDED
+    std Y+T_PHASE, r24
+    clr r24
+    clr r25
+    ret
+
+    /* an overrun stops sampling, with output zero and no row for sample k */
+18: ldd r24, Y+T_OVERRUNS
     ldd r25, Y+T_OVERRUNS+1
     adiw r24, 1
     std Y+T_OVERRUNS, r24
     std Y+T_OVERRUNS+1, r25
-21: std Y+T_END_FAULT, r16
+    std Y+T_END_FAULT, r16
     ldi r24, 1
     std Y+T_TICK_STOPPED, r24
     ldi r24, PHASE_ENDED

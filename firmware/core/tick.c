@@ -96,7 +96,8 @@ int16_t dev_tick(int16_t encoder_count, uint16_t current)
     } else if (flags & TICK_CLOSED_LOOP) {
         u = speed_loop_step(&t->loop, value, dcount);
         if (t->loop.runaway) {
-            fault = FAULT_RUNAWAY;
+            fault = FAULT_RUNAWAY; /* the sample's row records the 0 it applies, then it stops */
+            u = 0;
         }
     } else {
         u = duty_clamp(value, t->limit);
@@ -105,11 +106,9 @@ int16_t dev_tick(int16_t encoder_count, uint16_t current)
     if (free_rows == 0) {
         fault = FAULT_OVERRUN; /* the main loop fell a whole sample ring behind */
     }
-    if (fault != FAULT_NONE) {
+    if (fault == FAULT_OVERRUN) {
         /* stop rather than lose a sample silently: output zero, the main loop reports */
-        if (fault == FAULT_OVERRUN) {
-            t->overruns++;
-        }
+        t->overruns++;
         t->end_fault = fault;
         t->tick_stopped = 1;
         t->phase = PHASE_ENDED;
@@ -128,10 +127,14 @@ int16_t dev_tick(int16_t encoder_count, uint16_t current)
         p[at + 1u] = (uint8_t)((uint16_t)value >> 8);
     }
     if (flags & TICK_CURRENT) {
-        t->row_pending = 1; /* its current comes at the next tick */
+        t->row_pending = 1; /* its current comes at the next tick, or when the experiment ends */
     } else {
         h = (uint8_t)(h + t->row_bytes);
         t->s_head = h == t->ring_end ? 0 : h;
+    }
+    if (fault == FAULT_RUNAWAY) { /* sampling stops after this row */
+        t->end_fault = fault;
+        t->phase = PHASE_ENDED;
     }
     return u;
 }

@@ -13,12 +13,14 @@
  *      main loop clears the underrun bits as it sends the rows: a slot's bit is clear by the
  *      time its sample comes (the sample ring holds fewer than 64 rows);
  *   4. u = the speed loop's duty for the setpoint (closed loop) or the value clamped to
- *      +-limit (open loop); a runaway is FAULT_RUNAWAY;
- *   5. no free row (free_rows 0): FAULT_OVERRUN. A fault stops sampling (phase ENDED, the
+ *      +-limit (open loop); a runaway is FAULT_RUNAWAY, and u is 0;
+ *   5. no free row (free_rows 0): FAULT_OVERRUN. An overrun stops sampling (phase ENDED, the
  *      tick returns duty 0, end_fault and tick_stopped set) without a row for sample k;
  *   6. else the row (u, dcount, [current], [setpoint]) goes into the sample ring at s_head:
- *      to the main loop at once, or at the next tick with the current column;
- *   7. the tick returns u, which the port applies at once.
+ *      to the main loop at once, or at the next tick with the current column (or when the
+ *      experiment ends: the main loop waits for the conversion);
+ *   7. after a runaway's row, sampling stops (phase ENDED, end_fault set);
+ *   8. the tick returns u, which the port applies at once.
  * Any tick first counts itself in ticks.
  *
  * The layout is fixed (AVR offsets in the comments; checked in core/tick.c): a port's tick in

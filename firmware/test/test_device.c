@@ -676,6 +676,9 @@ static void check_closed_loop_rows(const experiment_t *e, const speed_gains_t *g
     int bad = -1;
     for (int k = 0; k < e->rows; k++) {
         int16_t u = reference_step(&ref, g, limit, e->setpoint[k], e->dcount[k]);
+        if (ref.runaway) {
+            u = 0; /* the sample that detects a runaway applies 0 */
+        }
         if ((u != e->u[k] || e->pwm_at[k] != u) && bad < 0) {
             bad = k;
         }
@@ -731,19 +734,36 @@ static void test_closed_loop(void)
     motor_speed = 0;
     run_experiment(&ex, &runaway, 2000, swapped_motor_model, NULL, NULL);
     CHECK(ex.got_done && done_reason(&ex) == DONE_FAULT, "runaway: no DONE(FAULT)");
-    /* the run of 25 saturated samples from sample 0: the 25th (24) trips, and has no row */
-    CHECK(ex.rows == 24, "runaway after %d samples", ex.rows);
+    /* the run of 25 saturated samples from sample 0: the 25th (24) trips; its row records
+     * the 0 it applied, and it is the last */
+    CHECK(ex.rows == 25 && done_n_samples(&ex) == 25, "runaway after %d samples", ex.rows);
     CHECK(ex.n_others >= 1 && ex.others[ex.n_others - 1].p[0] == MSG_FAULT
               && ex.others[ex.n_others - 1].p[1] == FAULT_RUNAWAY
-              && u32_at(ex.others[ex.n_others - 1].p + 2) == (uint32_t)(ex.rows + 1) * 1000u,
-          "no FAULT(RUNAWAY) at the tick of sample %d", ex.rows);
-    CHECK(ex.pwm_at[ex.rows] == 0 && fake_pwm == 0, "runaway: output %d", ex.pwm_at[ex.rows]);
+              && u32_at(ex.others[ex.n_others - 1].p + 2) == (uint32_t)ex.rows * 1000u,
+          "no FAULT(RUNAWAY) at the tick of sample %d", ex.rows - 1);
+    CHECK(ex.u[ex.rows - 1] == 0 && ex.pwm_at[ex.rows - 1] == 0 && fake_pwm == 0,
+          "runaway: output %d", ex.pwm_at[ex.rows - 1]);
     check_closed_loop_rows(&ex, &g, 400, "runaway");
     reference_loop_t ref = {0, 0, 0, false};
-    for (int k = 0; k < ex.rows; k++) {
+    for (int k = 0; k < ex.rows - 1; k++) {
         reference_step(&ref, &g, 400, ex.setpoint[k], ex.dcount[k]);
     }
     CHECK(!ref.runaway, "the loop saw a runaway before the last row");
+    reference_step(&ref, &g, 400, ex.setpoint[ex.rows - 1], ex.dcount[ex.rows - 1]);
+    CHECK(ref.runaway, "the loop saw no runaway at the last row");
+    /* with the current column: the tripping row waits for its conversion, like any last row */
+    start_device(FAULT_NONE);
+    send_control(g.kp, g.ki, g.shift, 0, 25, 5);
+    collect();
+    runaway.channels = CHANNEL_SETPOINT | CHANNEL_CURRENT;
+    motor_speed = 0;
+    run_experiment(&ex, &runaway, 2000, swapped_motor_model, current_wave, NULL);
+    int wrong = 0;
+    for (int k = 0; k < ex.rows; k++) {
+        wrong += ex.current[k] != ex.current_at[k];
+    }
+    CHECK(ex.rows == 25 && done_reason(&ex) == DONE_FAULT && wrong == 0 && ex.u[24] == 0,
+          "runaway with the current: %d rows, %d currents wrong", ex.rows, wrong);
     const uint8_t hello[] = {MSG_HELLO, 2};
     host_send(hello, sizeof hello);
     collect();
