@@ -18,6 +18,8 @@ a fault for a real reason skips with that reason (:func:`pytest.skip`, never ``r
                    opened with :class:`~motorid.transport.can.CanTransport`
 ``slcan``          the emulated slcan adapter (:class:`~motorid.emulator.slcan.SlcanAdapter`)
                    with that node behind it, on a pty, through python-can's slcan interface
+``emulator-v1``    the same emulator as a protocol-v1 device (v1 framing and layouts)
+``can-v1``         the emulated CAN node as a protocol-v1 node, on the virtual bus
 ``firmware``       the real ELF in simavr (``firmware/sim/harness.py``), over its pty
 ``hardware-serial``  ``MOTORID_TEST_PORT=/dev/ttyACM0`` (``MOTORID_TEST_BAUD``, default
                    1000000): a board running motorid firmware
@@ -29,6 +31,10 @@ a fault for a real reason skips with that reason (:func:`pytest.skip`, never ``r
 The hardware backends exist only when their variable is set; their device-side checks go
 through the device itself (a RUN it accepts is a RUN it was idle for; the state in the
 HEARTBEAT it answers or broadcasts), since nothing else can look at a real board's output.
+
+Where the plant is known (the sim, the emulated devices, the harness's motor), a rig can
+replay an applied input on the same plant from rest (:meth:`Rig.plant_current`), which is
+how the contract checks that a current channel carries the motor's current.
 """
 
 from __future__ import annotations
@@ -57,6 +63,7 @@ from motorid.emulator.can_node import BusNode, CanNode
 from motorid.emulator.device import DeviceFaults, EmulatedDevice
 from motorid.emulator.serial_pty import PtyDeviceServer
 from motorid.emulator.slcan import SlcanAdapter
+from motorid.motor import PAPER_MOTOR, DCMotor
 from motorid.protocol.can import CanCommand, CanFrame, arbitration_id, node_filter, unpack_frame
 from motorid.protocol.frames import StreamDecoder, encode_message
 from motorid.protocol.messages import (
@@ -67,6 +74,7 @@ from motorid.protocol.messages import (
     ProtocolError,
     decode_device_message,
 )
+from motorid.rig import MotorRig, RigOptions
 from motorid.signals import Step, volts_to_duty
 from motorid.transport import DeviceInfo, ExperimentRequest, Transport
 from motorid.transport.can import CanTransport, parse_channel
@@ -112,6 +120,7 @@ class Faults:
     ``stall_at``: the device stops streaming at this sample but stays running and answers.
     ``vanish``: the device vanishes halfway through the first experiment.
     ``protocol_version``: the version the device announces in INFO.
+    ``swap_encoder``: the encoder's A and B are swapped (the device counts backwards).
     """
 
     drop_block: int | None = None
@@ -119,6 +128,7 @@ class Faults:
     stall_at: int | None = None
     vanish: bool = False
     protocol_version: int | None = None
+    swap_encoder: bool = False
 
     def device_faults(self) -> DeviceFaults:
         """The :class:`DeviceFaults` of an emulated device."""
@@ -131,6 +141,8 @@ class Faults:
             kw["disconnect_after"] = 0  # halfway through the very first experiment
         if self.protocol_version is not None:
             kw["protocol_version"] = self.protocol_version
+        if self.swap_encoder:
+            kw["swap_encoder"] = True
         return DeviceFaults(**kw)
 
 
@@ -145,16 +157,36 @@ class Rig:
     vanished: Callable[[], float | None] = lambda: None
     delivers: Callable[[ExperimentRequest], tuple[int, int]] = \
         lambda request: (request.n_samples // 2, request.n_samples)
+    plant: Callable[[float], MotorRig] | None = None
+    """A fresh copy of the device's plant at a sample period, at rest (``None``: unknown)."""
+
+    def plant_current(self, u: np.ndarray, dt: float) -> np.ndarray:
+        """The armature current (A) at each instant when ``u`` (V) is applied from rest:
+        what a current channel must carry (before its sensor's quantisation)."""
+        if self.plant is None:
+            pytest.skip("this backend's plant is not known here, so its current cannot be "
+                        "compared with a model")
+        rig = self.plant(dt)
+        rig.start_experiment()
+        return rig.sample(u).i
 
     def transport(self, **options: Any) -> Transport:
         """A new, unopened transport to this device."""
         return self.make_transport(**options)
 
-    def assert_output_zero(self, transport: Transport, closed: bool = False) -> None:
+    latched: list[int] = field(default_factory=list)
+    """Faults the device is expected to have latched (set by a test before it checks)."""
+    current_slack_counts: float = 0.0
+    """ADC counts a current reading may differ from the plant's beyond its quantisation."""
+
+    def assert_output_zero(self, transport: Transport, closed: bool = False,
+                           fault: int | None = None) -> None:
         """Device-side: the device is not running and its output is 0 (waits for it).
 
-        ``closed`` says that the test has closed ``transport``.
+        ``closed`` says that the test has closed ``transport``; ``fault`` is a fault the
+        device itself zeroed its output for (RUNAWAY), else the host must have stopped it.
         """
+        self.latched[:] = [] if fault is None else [fault]
         self.output_zero(transport, closed)
 
     def assert_driving(self, transport: Transport, volts: float) -> None:
@@ -176,6 +208,15 @@ class Rig:
         return self.delivers(request)
 
 
+def _plant(motor: DCMotor, cpr: int, supply: float, pwm_max: int) -> Callable[[float], MotorRig]:
+    options = RigOptions(encoder_cpr=cpr, supply_voltage=supply, pwm_max=pwm_max)
+    return lambda dt: MotorRig(motor, dt, options)
+
+
+EMULATED_PLANT = _plant(PAPER_MOTOR, 16384, 12.0, 255)
+"""The plant of ``EmulatedDevice()``: the paper's motor, noise-free, with its encoder and PWM."""
+
+
 class Backend:
     """One way of reaching a device; :meth:`rig` starts one with the faults asked for."""
 
@@ -186,6 +227,9 @@ class Backend:
     """Whether the device speaks the wire protocol (has a version, a link, a heartbeat)."""
     version: int | None = 2
     """The protocol version the device speaks (``None``: whichever it was built with)."""
+    target_version: int | None = None
+    """The version the protocol-v2 behaviours expect (``None``: ``version``, or what the
+    device says)."""
 
     def __init__(self, request: pytest.FixtureRequest) -> None:
         self.request = request
@@ -203,10 +247,12 @@ def _skip_unsupported(faults: Faults, reasons: dict[str, str]) -> None:
 
 # -- sim ------------------------------------------------------------------------------------
 class SimBackend(Backend):
-    name, scheme, protocol = "sim", "sim", False
+    name, scheme, protocol, version = "sim", "sim", False, None
 
     @contextmanager
-    def rig(self, faults: Faults = Faults()) -> Iterator[Rig]:
+    def rig(self, faults: Faults = Faults(), encoder: bool = False) -> Iterator[Rig]:
+        """``encoder``: the rig of the emulated device (encoder, PWM) instead of the
+        paper's ideal one (speed measured exactly, voltage continuous)."""
         _skip_unsupported(faults, {
             "drop_block": "SimTransport yields its blocks from memory in-process: there is "
                           "no link on which a block could be lost and no hook to drop one",
@@ -225,19 +271,29 @@ class SimBackend(Backend):
         def driving(tr: Transport, volts: float) -> None:
             assert not tr.output_zeroed, "the sim is not driving its motor"
 
-        yield Rig(lambda **kw: SimTransport(seed=SEED), output_zero, driving)
+        options = (RigOptions(encoder_cpr=16384, supply_voltage=12.0, pwm_max=255) if encoder
+                   else RigOptions())
+        yield Rig(lambda **kw: SimTransport(seed=SEED, rig=options,
+                                            swap_encoder=faults.swap_encoder),
+                  output_zero, driving,
+                  plant=lambda dt: MotorRig(PAPER_MOTOR, dt, options))
 
 
 # -- emulated devices (serial pty, virtual CAN, slcan) --------------------------------------
-def _device_idle(device: EmulatedDevice, what: str) -> None:
+def _device_idle(device: EmulatedDevice, what: str, expected: list[int] | None = None) -> None:
     """The emulated device's output is zero: no experiment runs (the emulator applies its
     duty only while one does, and zeroes it when it ends) and nothing is scheduled; and it
     was the host that ended it, not the device's own host-silence watchdog (which would
-    have latched HOST_TIMEOUT)."""
+    have latched HOST_TIMEOUT) — unless the test expects a fault the device latched."""
     wait_until(lambda: not device.running, 2.0, f"the {what}'s device did not stop")
     assert device.next_event_time() is None, f"the {what}'s device still has events due"
-    assert device.latched_fault == FaultCode.NONE, \
-        f"the {what}'s device stopped on its own watchdog ({device.latched_fault.name}), " \
+    latched = device.latched_fault
+    if expected:
+        assert latched in (FaultCode.NONE, *expected), \
+            f"the {what}'s device latched {latched.name}, expected {expected}"
+        return
+    assert latched == FaultCode.NONE, \
+        f"the {what}'s device stopped on its own watchdog ({latched.name}), " \
         "not on a STOP from the host"
 
 
@@ -267,11 +323,12 @@ class EmulatorBackend(Backend):
     name, scheme = "emulator", "serial"
 
     @contextmanager
-    def rig(self, faults: Faults = Faults()) -> Iterator[Rig]:
+    def rig(self, faults: Faults = Faults(), encoder: bool = False) -> Iterator[Rig]:
         _skip_unsupported(faults, {
             "lose_sample": "the serial emulator has no CAN frames to lose",
         })
-        device = EmulatedDevice(faults=faults.device_faults())
+        device = EmulatedDevice(faults=faults.device_faults(), protocol_version=self.version)
+        expected: list[int] = []
         server = _WatchedPtyServer(device)
         stop = threading.Event()
         thread = threading.Thread(target=server.serve_forever, args=(stop,),
@@ -279,10 +336,10 @@ class EmulatorBackend(Backend):
         thread.start()
         try:
             yield Rig(lambda **kw: SerialTransport(server.path, **kw),
-                      lambda tr, closed: _device_idle(device, "emulator"),
+                      lambda tr, closed: _device_idle(device, "emulator", expected),
                       lambda tr, volts: _device_running(device, "emulator"),
                       vanished=lambda: server.vanished_at,
-                      delivers=_half_delivers)
+                      delivers=_half_delivers, plant=EMULATED_PLANT, latched=expected)
         finally:
             stop.set()
             thread.join(timeout=5)
@@ -309,19 +366,20 @@ class CanVirtualBackend(Backend):
     name, scheme = "can-virtual", "can"
 
     @contextmanager
-    def rig(self, faults: Faults = Faults()) -> Iterator[Rig]:
+    def rig(self, faults: Faults = Faults(), encoder: bool = False) -> Iterator[Rig]:
         channel = f"motorid-contract-{next(_channels)}"
         lose = frozenset() if faults.lose_sample is None else frozenset({faults.lose_sample})
-        device = EmulatedDevice(faults=faults.device_faults())
+        device = EmulatedDevice(faults=faults.device_faults(), protocol_version=self.version)
+        expected: list[int] = []
         bus = _WatchedBus(can.Bus(interface="virtual", channel=channel))
         node = BusNode(CanNode(device, CAN_NODE, lose_samples=lose), bus, own_bus=True)
         node.start()
         try:
             yield Rig(lambda **kw: CanTransport(f"virtual:{channel}", node=CAN_NODE, **kw),
-                      lambda tr, closed: _device_idle(device, "CAN node"),
+                      lambda tr, closed: _device_idle(device, "CAN node", expected),
                       lambda tr, volts: _device_running(device, "CAN node"),
                       vanished=lambda: bus.last_send if device.disconnected else None,
-                      delivers=_half_delivers)
+                      delivers=_half_delivers, plant=EMULATED_PLANT, latched=expected)
         finally:
             node.stop()
             assert node.error is None, f"the CAN node failed: {node.error!r}"
@@ -390,18 +448,19 @@ class SlcanBackend(Backend):
     name, scheme = "slcan", "can"
 
     @contextmanager
-    def rig(self, faults: Faults = Faults()) -> Iterator[Rig]:
+    def rig(self, faults: Faults = Faults(), encoder: bool = False) -> Iterator[Rig]:
         lose = frozenset() if faults.lose_sample is None else frozenset({faults.lose_sample})
         device = EmulatedDevice(faults=faults.device_faults())
+        expected: list[int] = []
         adapter = SlcanAdapter(CanNode(device, CAN_NODE, lose_samples=lose), 1_000_000)
         with SlcanPty(adapter) as pty:
             yield Rig(lambda **kw: CanTransport(f"slcan:{pty.path}", node=CAN_NODE,
                                                 bitrate=1_000_000, bus_options=NO_SLEEP,
                                                 **kw),
-                      lambda tr, closed: _device_idle(device, "slcan node"),
+                      lambda tr, closed: _device_idle(device, "slcan node", expected),
                       lambda tr, volts: _device_running(device, "slcan node"),
                       vanished=lambda: pty.last_node_frame if device.disconnected else None,
-                      delivers=_half_delivers)
+                      delivers=_half_delivers, plant=EMULATED_PLANT, latched=expected)
 
 
 # -- the firmware in simavr -----------------------------------------------------------------
@@ -432,10 +491,10 @@ def build_firmware(base: Path) -> tuple[Path, Path]:
 
 
 class FirmwareBackend(Backend):
-    name, scheme, version = "firmware", "serial", None
+    name, scheme, version, target_version = "firmware", "serial", None, 2
 
     @contextmanager
-    def rig(self, faults: Faults = Faults()) -> Iterator[Rig]:
+    def rig(self, faults: Faults = Faults(), encoder: bool = False) -> Iterator[Rig]:
         _skip_unsupported(faults, {
             "drop_block": "the simavr harness (firmware/sim/uno-sim, harness.UnoSim) has no "
                           "fault injection to lose a SAMPLES block on demand",
@@ -447,9 +506,14 @@ class FirmwareBackend(Backend):
                                 "setting or harness option, so no ELF announces another one",
         })
         harness = load_harness()
+        if faults.swap_encoder and "swap_encoder" not in getattr(harness.UnoSim,
+                                                                 "__dataclass_fields__", {}):
+            pytest.skip("the simavr harness (firmware/sim/uno-sim, harness.UnoSim) has no "
+                        "option to swap the encoder's A and B channels")
         elf, uno_sim = self.request.getfixturevalue("firmware_build")
         workdir = self.request.getfixturevalue("tmp_path") / "uno-sim"
-        sim = harness.UnoSim(elf, uno_sim, workdir)
+        sim = harness.UnoSim(elf, uno_sim, workdir,
+                             **({"swap_encoder": True} if faults.swap_encoder else {}))
         vanished: list[float] = []
 
         def duty_of(tr: Transport, volts: float) -> int:
@@ -507,7 +571,9 @@ class FirmwareBackend(Backend):
         try:
             yield Rig(lambda **kw: SerialTransport(sim.port, 1_000_000, **kw), output_zero,
                       driving, arm=arm, vanished=lambda: vanished[0] if vanished else None,
-                      delivers=delivers)
+                      delivers=delivers,
+                      plant=_plant(harness.PLANT, harness.ENCODER_CPR, harness.SUPPLY_VOLTAGE,
+                                   256), current_slack_counts=2.0)
         finally:
             for watcher in watchers:
                 watcher.join(timeout=10)
@@ -524,6 +590,7 @@ _HW_REASONS = {
               "in the middle of a run)",
     "protocol_version": "real hardware announces the protocol version it was flashed with; "
                         "it cannot be made to announce another",
+    "swap_encoder": "real hardware cannot swap its encoder's wires on demand",
 }
 
 
@@ -572,7 +639,7 @@ class HardwareSerialBackend(Backend):
     name, scheme, version = "hardware-serial", "serial", None
 
     @contextmanager
-    def rig(self, faults: Faults = Faults()) -> Iterator[Rig]:
+    def rig(self, faults: Faults = Faults(), encoder: bool = False) -> Iterator[Rig]:
         _skip_unsupported(faults, _HW_REASONS)
         port = os.environ["MOTORID_TEST_PORT"]
         baud = int(os.environ.get("MOTORID_TEST_BAUD") or 1_000_000)
@@ -592,7 +659,7 @@ class HardwareCanBackend(Backend):
     name, scheme, version = "hardware-can", "can", None
 
     @contextmanager
-    def rig(self, faults: Faults = Faults()) -> Iterator[Rig]:
+    def rig(self, faults: Faults = Faults(), encoder: bool = False) -> Iterator[Rig]:
         _skip_unsupported(faults, _HW_REASONS)
         spec = os.environ["MOTORID_TEST_CAN"]
         node = int(os.environ.get("MOTORID_TEST_CAN_NODE") or 0)
@@ -617,10 +684,20 @@ class _Entry:
     tags: frozenset[str] = field(default_factory=frozenset)
 
 
+class EmulatorV1Backend(EmulatorBackend):
+    name, version = "emulator-v1", 1
+
+
+class CanV1Backend(CanVirtualBackend):
+    name, version = "can-v1", 1
+
+
 BACKENDS: dict[str, _Entry] = {
     "sim": _Entry(SimBackend, ()),
     "emulator": _Entry(EmulatorBackend, ("serial",)),
+    "emulator-v1": _Entry(EmulatorV1Backend, ("serial",)),
     "can-virtual": _Entry(CanVirtualBackend, ("can",), tags=frozenset({"can"})),
+    "can-v1": _Entry(CanV1Backend, ("can",), tags=frozenset({"can"})),
     "slcan": _Entry(SlcanBackend, ("can",), tags=frozenset({"can"})),
     "firmware": _Entry(FirmwareBackend, ("firmware", "serial")),
     "hardware-serial": _Entry(HardwareSerialBackend, ("serial",), env="MOTORID_TEST_PORT"),

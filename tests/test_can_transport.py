@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import threading
 import time
+from dataclasses import replace
 
 import can
 import numpy as np
@@ -299,3 +300,58 @@ def test_bad_arguments_name_the_fix():
         CanTransport("virtual:x", node=64)
     with pytest.raises(ValueError, match="bitrate must be a positive"):
         CanTransport("virtual:x", bitrate=-5)
+
+
+# -- both protocol versions, and the DBC against captured frames -------------------------------
+@pytest.mark.parametrize("version", [2, 1])
+def test_a_node_of_either_version_runs_an_experiment(channel, version):
+    device = EmulatedDevice(MOTOR, encoder_cpr=65535, pwm_max=1000, supply_mv=24000,
+                            protocol_version=version)
+    with BusNode(CanNode(device, 5), can.Bus(interface="virtual", channel=channel),
+                 own_bus=True), CanTransport(f"virtual:{channel}", node=5) as tr:
+        assert tr.info.protocol_version == version
+        blocks = list(tr.run(_request(n=100)))
+        stats = tr.last_stats
+    assert sum(len(b) for b in blocks) == 100 and stats.done_reason == "complete"
+    assert stats.gaps == 0 and stats.link["bad_frames"] == 0
+    assert (stats.underruns is None) == (version == 1)
+
+
+def test_the_dbc_decodes_every_frame_captured_on_the_bus_in_a_v2_session(channel):
+    import cantools
+
+    from motorid.protocol.can import dbc
+    from motorid.speed_loop import SpeedLoopGains
+
+    db = cantools.database.load_string(dbc(5), "dbc")
+    captured: list[can.Message] = []
+    device = EmulatedDevice(MOTOR, encoder_cpr=65535, pwm_max=1000, supply_mv=24000,
+                            setpoint_buffer=64)
+    with BusNode(CanNode(device, 5), can.Bus(interface="virtual", channel=channel),
+                 own_bus=True), \
+            can.Bus(interface="virtual", channel=channel) as listener, \
+            CanTransport(f"virtual:{channel}", node=5) as tr:
+        notifier = can.Notifier(listener, [captured.append])
+        try:
+            list(tr.run(replace(_request(n=200), current=True)))
+            list(tr.run(ExperimentRequest(1, DT, 200, None, 20.0, 10,
+                                          source=iter(np.full(120, 9.0)))))
+            gains = SpeedLoopGains(kp=40, ki=2, shift=6, runaway_samples=100,
+                                   runaway_margin=10)
+            list(tr.run(ExperimentRequest(2, DT, 200, Step(30.0, delay=5), 20.0, 10,
+                                          mode="closed_loop", controller=gains,
+                                          current=True)))
+        finally:
+            notifier.stop()
+    seen = set()
+    for msg in captured:
+        frame = Frame(msg.arbitration_id, bytes(msg.data))
+        message = db.get_message_by_frame_id(frame.arbitration_id)
+        assert message.name == CanCommand(frame.command).name
+        _, ours = unpack_frame(frame)
+        theirs = message.decode(frame.data, decode_choices=False) if frame.data else {}
+        assert theirs == ours, message.name
+        seen.add(message.name)
+    assert {"SAMPLES", "SAMPLE", "SAMPLE_SETPOINT", "SAMPLES_UNDERRUNS", "SETPOINTS",
+            "CONTROL", "CONTROL_RUNAWAY", "INFO_CAPABILITIES", "INFO_CURRENT",
+            "HEARTBEAT_STREAM", "DONE_STATUS", "RUN_REPEAT"} <= seen

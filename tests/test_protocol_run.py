@@ -195,7 +195,7 @@ def test_a_streamed_run_starts_after_its_lead_and_keeps_blocks_small_for_its_buf
                                 underrun_voltage=-1.0)
     run = build_run(request, UNO_V2)
     assert (run.kind, run.delay, run.underrun_duty, run.n_samples) == (
-        ExcitationKind.STREAM, 100, -21, 0)  # 50 ms at 0.5 ms
+        ExcitationKind.STREAM, 200, -21, 0)  # 100 ms at 0.5 ms
     assert run.block_size == 32 == UNO_V2.setpoint_buffer // 4
 
 

@@ -20,8 +20,11 @@ from motorid.emulator.serial_pty import LinkFaults, PtyDeviceServer
 from motorid.motor import DCMotor
 from motorid.protocol.frames import StreamDecoder, encode_frame
 from motorid.protocol.messages import FaultCode
+from motorid.rig import CurrentSensor
 from motorid.signals import PRBS, Multisine, Step
+from motorid.speed_loop import SpeedLoopGains
 from motorid.transport import (
+    DeviceFault,
     DeviceNotFound,
     ExperimentRequest,
     HandshakeTimeout,
@@ -306,3 +309,160 @@ def test_leaving_an_experiment_early_stops_the_device():
 def test_bad_arguments_are_refused(kw, match):
     with pytest.raises(ValueError, match=match):
         SerialTransport(**kw)
+
+
+# -- both protocol versions ----------------------------------------------------------------
+class _Tap:
+    """A pty between the host and the emulated device that records what each side sent
+    (decoded, with the framing it passed) and can inject bytes towards the host."""
+
+    def __init__(self, device: EmulatedDevice) -> None:
+        self.server = PtyDeviceServer(device)
+        self.from_host = StreamDecoder(versions=(2, 1))
+        self.seen: list[tuple[int, bytes]] = []
+        original = self.server.decoder.feed
+
+        def feed(data: bytes) -> list[bytes]:
+            self.seen += self.from_host.feed_versioned(data)
+            return original(data)
+
+        self.server.decoder.feed = feed  # type: ignore[method-assign]
+
+    def inject(self, data: bytes) -> None:
+        os.write(self.server._master, data)
+
+
+@contextmanager
+def tapped(device: EmulatedDevice) -> Iterator[_Tap]:
+    tap = _Tap(device)
+    stop = threading.Event()
+    thread = threading.Thread(target=tap.server.serve_forever, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        yield tap
+    finally:
+        stop.set()
+        thread.join(timeout=2)
+        tap.server.close()
+
+
+@pytest.mark.parametrize("version", [2, 1])
+def test_the_host_negotiates_the_devices_version_and_then_speaks_only_it(version):
+    device = EmulatedDevice(UNO_MOTOR, encoder_cpr=4000, protocol_version=version)
+    with tapped(device) as tap, SerialTransport(tap.server.path) as tr:
+        assert tr.info.protocol_version == version == tr.protocol_version
+        blocks = list(tr.run(ExperimentRequest(1, 0.001, 100, Step(3.0), 10.0,
+                                               block_size=10)))
+        assert sum(len(b) for b in blocks) == 100 and tr.last_stats.done_reason == "complete"
+    hellos = [(v, p[1]) for v, p in tap.seen if p[0] == 0x01]
+    assert hellos[0] == (2, 2)  # HELLO(2) framed as v2 first
+    if version == 1:
+        assert hellos[:2] == [(2, 2), (1, 1)]  # then HELLO(1) framed as v1, 250 ms later
+    after = [v for v, p in tap.seen if p[0] != 0x01]
+    assert after and set(after) == {version}  # RUN, HEARTBEAT, STOP: the device's framing
+    # a v1 device answered the v2 HELLO it could not check with NACK(0, BAD_CRC) in v1
+    # framing, which the host ignored (counted nowhere as a message: it is a valid NACK)
+    assert tr.last_stats.link["crc_errors"] == 0
+
+
+def test_after_the_handshake_a_frame_of_the_other_version_is_a_crc_error():
+    device = EmulatedDevice(UNO_MOTOR, encoder_cpr=4000)
+    with tapped(device) as tap, SerialTransport(tap.server.path) as tr:
+        before = tr.decoder.counters.crc_errors
+        # a valid v1 frame (a FAULT) and the v1 defect: zero bytes before a v1-valid payload
+        tap.inject(encode_frame(bytes([0x12, 1, 0, 0, 0, 0]), 1))
+        zeros = bytes(3) + bytes([0x12, 1, 0, 0, 0, 0])
+        tap.inject(encode_frame(zeros, 1))
+        blocks = list(tr.run(ExperimentRequest(1, 0.001, 50, Step(3.0), 10.0, block_size=10)))
+        assert sum(len(b) for b in blocks) == 50  # neither frame was taken as a FAULT
+        assert tr.decoder.counters.crc_errors - before == 2
+        assert tr.bad_messages == 0  # rejected by the framing, not by the message layer
+
+
+def test_an_info_in_the_other_versions_framing_is_not_taken():
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    info1 = EmulatedDevice(protocol_version=1).info().pack(1)
+
+    def confused_device() -> None:  # answers every frame with a v1 INFO framed as v2
+        decoder = StreamDecoder(versions=(1, 2))
+        deadline = time.monotonic() + 3
+        while time.monotonic() < deadline:
+            if decoder.feed(os.read(master, 256)):
+                os.write(master, encode_frame(info1, 2))
+
+    thread = threading.Thread(target=confused_device, daemon=True)
+    thread.start()
+    try:
+        tr = SerialTransport(path, handshake_timeout=0.6)
+        with pytest.raises(HandshakeTimeout):
+            tr.open()
+        assert tr.bad_messages >= 1
+    finally:
+        os.close(slave)
+        thread.join(timeout=5)
+        os.close(master)
+
+
+def test_a_v2_request_to_a_v1_device_is_refused_before_anything_is_sent():
+    device = EmulatedDevice(UNO_MOTOR, encoder_cpr=4000, protocol_version=1)
+    with tapped(device) as tap, SerialTransport(tap.server.path) as tr:
+        sent = len(tap.seen)
+        with pytest.raises(UnsupportedRequest) as err:
+            list(tr.run(ExperimentRequest(1, 0.001, None, Step(3.0), 10.0)))
+        line = str(err.value)
+        assert "a continuous experiment" in line and "make -C firmware flash" in line
+        # the next experiment's RUN is the first RUN the device ever got
+        blocks = list(tr.run(ExperimentRequest(2, 0.001, 20, Step(3.0), 10.0, block_size=10)))
+        assert sum(len(b) for b in blocks) == 20
+        runs = [p for _, p in tap.seen[sent:] if p[0] == 0x03]
+        assert len(runs) == 1 and runs[0][1] == 2  # experiment_id 2
+
+
+def test_the_current_calibration_and_capabilities_reach_the_device_info():
+    device = EmulatedDevice(UNO_MOTOR, encoder_cpr=4000,
+                            current_sensor=CurrentSensor(1000.0, 0.0, 5000.0, 10,
+                                                         bidirectional=False),
+                            setpoint_buffer=100)
+    with served(device) as server, SerialTransport(server.path) as tr:
+        info = tr.info
+    assert info.capabilities == {"current", "stream", "closed_loop", "continuous"}
+    assert info.setpoint_buffer == 100
+    assert info.current_sensor == CurrentSensor(1000.0, 0.0, 5000.0, 10, bidirectional=False)
+    assert info.to_dict()["current_sensor"]["bidirectional"] is False
+
+
+def test_a_runaway_is_one_line_naming_the_swap_and_the_output_is_zero():
+    device = EmulatedDevice(UNO_MOTOR, encoder_cpr=4000, faults=DeviceFaults(swap_encoder=True))
+    gains = SpeedLoopGains(kp=200, ki=4, shift=6, runaway_samples=20, runaway_margin=1)
+    request = ExperimentRequest(1, 0.001, 2000, Step(50.0, delay=3), 10.0, mode="closed_loop",
+                                controller=gains)
+    with served(device) as server, SerialTransport(server.path) as tr:
+        with pytest.raises(DeviceFault) as err:
+            list(tr.run(request))
+        stats = tr.last_stats
+    assert "RUNAWAY" in str(err.value) and "encoder's A and B" in str(err.value)
+    assert stats.done_reason == "fault" and not device.running
+    assert stats.n_received < 100
+
+
+def test_a_busy_consumer_does_not_starve_a_streamed_experiment():
+    # the sender is paced by what the link's reader sees, not by the consumer: a consumer
+    # that sits on its first block for 1.2 s (longer than the device's 256-setpoint buffer)
+    # still finds every value applied
+    device = EmulatedDevice(UNO_MOTOR, encoder_cpr=4000)
+    values = np.tile(np.linspace(-3.0, 3.0, 50), 30)  # 1500 values
+    request = ExperimentRequest(1, 0.001, 1600, None, 10.0, source=iter(values.tolist()))
+    with served(device) as server, SerialTransport(server.path) as tr:
+        blocks = []
+        for block in tr.run(request):
+            if not blocks:
+                deadline = time.monotonic() + 1.2
+                while time.monotonic() < deadline:  # busy, holding no lock of the transport
+                    pass
+            blocks.append(block)
+        stats = tr.last_stats
+    assert stats.underruns == 0 and stats.done_reason == "complete"
+    u = np.concatenate([b.u for b in blocks])
+    np.testing.assert_allclose(u[100:1600], np.rint(values / 12.0 * 255) * 12.0 / 255)

@@ -1,4 +1,4 @@
-"""Excitation signals: the PRBS the firmware reproduces, multisine, chirp, step."""
+"""Excitation signals: the PRBS the firmware reproduces, square, ramp, multisine, chirp, step."""
 
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ from motorid.signals import (
     PRBS_TAPS,
     Chirp,
     Multisine,
+    Ramp,
+    Square,
     Step,
     duty_to_volts,
     excitation_from_dict,
@@ -89,3 +91,53 @@ def test_excitation_from_dict_names_the_allowed_parameters():
         excitation_from_dict({"kind": "step", "amplitude": 1.0, "width": 3})
     with pytest.raises(ValueError, match="chirp"):
         excitation_from_dict({"kind": "sawtooth"})
+
+
+# -- square, ramp, windows and repeats ---------------------------------------------------------
+def test_square_and_its_duty():
+    s = Square(high=6.0, low=-3.0, half_period=4, delay=2)
+    u = s.generate(14)
+    np.testing.assert_array_equal(u, [0, 0, 6, 6, 6, 6, -3, -3, -3, -3, 6, 6, 6, 6])
+    np.testing.assert_array_equal(s.duty(14, 12.0, 255), np.where(u > 0, 128, u * 255 / 12)
+                                  .round().astype(int))
+    assert s.peak == 6.0 and s.kind == "square"
+
+
+def test_ramp_volts_are_exact_and_its_duty_truncates_like_c():
+    r = Ramp(start=-1.0, end=2.0, length=3, delay=1)
+    np.testing.assert_allclose(r.generate(6), [0, -1, 0, 1, 2, 2])
+    # duty: start −21, end 42 counts (2 V is 42.5: rounded to even); then (63 · j) / 3
+    np.testing.assert_array_equal(r.duty(6, 12.0, 255), [0, -21, 0, 21, 42, 42])
+    down = Ramp(start=5.0, end=-5.0, length=7, delay=0)
+    np.testing.assert_array_equal(down.device_values(0, 4, int), [5, 4, 3, 1])  # -10/7→-1
+
+
+@pytest.mark.parametrize("signal", [Step(2.0, delay=3), PRBS(order=5, seed=3, delay=2),
+                                    Square(1.0, -1.0, 5, delay=1), Ramp(0.0, 1.0, 9, delay=4),
+                                    Multisine(period=16, n_tones=4), Chirp()])
+def test_a_window_is_the_same_stretch_of_the_whole_signal(signal):
+    whole = signal.generate(500, 0.01, repeat=70)
+    np.testing.assert_allclose(signal.window(123, 321, 0.01, repeat=70), whole[123:321])
+    if isinstance(signal, Multisine):
+        np.testing.assert_allclose(whole[:70], signal.generate(70, 0.01))
+    elif not isinstance(signal, Chirp):
+        # a repeat restarts from the delay: sample delay + 70 is sample delay again
+        d = getattr(signal, "delay", 0)
+        np.testing.assert_allclose(whole[d + 70:d + 140], whole[d:d + 70])
+
+
+def test_prbs_windows_far_into_a_continuous_run_cost_the_same_and_agree():
+    p = PRBS(order=16, clock_period=1, seed=0xACE1)
+    far = p.window(3_000_000, 3_000_100)
+    period = 2**16 - 1
+    np.testing.assert_array_equal(far, p.window(3_000_000 % period, 3_000_000 % period + 100))
+
+
+def test_square_and_ramp_refuse_bad_lengths():
+    with pytest.raises(ValueError, match="half_period must be an integer ≥ 1"):
+        Square(half_period=0)
+    with pytest.raises(ValueError, match="ramp length must be an integer ≥ 1"):
+        Ramp(length=0)
+    with pytest.raises(ValueError, match="continuous experiment needs repeat"):
+        Chirp().window(0, 10, 0.01)
+    assert excitation_from_dict({"kind": "ramp", "start": 1.0, "end": 3.0}) == Ramp(1.0, 3.0)

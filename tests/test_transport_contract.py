@@ -13,7 +13,24 @@ must show, through the public :class:`~motorid.transport.base.Transport` API:
 3. a device that is there (it answers heartbeats) but stops streaming raises StallTimeout;
 4. a device that vanishes raises LinkLost within 1 s, after every block it sent was yielded;
 5. a device of another protocol version is refused at open, naming both versions;
-6. the output is zero, seen from the device side, on close and on every way out of ``run``.
+6. the output is zero, seen from the device side, on close and on every way out of ``run``;
+
+and, for protocol v2 (a v1 device — ``emulator-v1``, ``can-v1`` — refuses each of these
+requests in one line that names the firmware update):
+
+7. the current channel carries the motor's current (the plant's, to within the sensor's
+   quantisation) beside u and y;
+8. a continuous experiment runs until its consumer stops iterating, then ends with
+   DONE(STOPPED) and the output zero;
+9. a streamed experiment takes its values from the host, and a source that runs dry is
+   counted as underruns, each of which applies the underrun voltage;
+10. a closed-loop experiment applies exactly the ``u`` that ``motorid.speed_loop`` computes
+    from the recorded setpoint and encoder counts;
+11. with the encoder wired the wrong way round, the speed loop's runaway detection trips at
+    the configured sample, zeroes the output and is reported naming the swap.
+
+The firmware's column of 7–11 is marked xfail (not strict) until the firmware that speaks v2
+lands ("needs firmware v2 (branch fw)").
 
 A backend that cannot show a behaviour for a real reason skips it with that reason
 (``pytest -rs`` lists them). Run it against a board with, for example::
@@ -28,6 +45,7 @@ import re
 import threading
 import time
 from contextlib import suppress
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -41,16 +59,23 @@ from backends import (
 )
 from can.interfaces.virtual import channels as virtual_channels
 
-from motorid.signals import PRBS, Step
+from motorid.protocol.messages import FaultCode
+from motorid.signals import PRBS, Square, Step
+from motorid.speed_loop import SpeedLoopGains, run_loop
 from motorid.transport import (
+    DeviceFault,
     DeviceInfo,
     ExperimentRequest,
     LinkLost,
     ProtocolMismatch,
     SampleBlock,
     StallTimeout,
+    Transport,
     TransportError,
+    UnsupportedRequest,
 )
+from motorid.transport.calibration import Calibration
+from motorid.transport.stream import stream_delay
 
 N = 400
 """Samples of an experiment that runs to its end (0.4 s at 1 kHz)."""
@@ -100,7 +125,7 @@ def nothing_leaked():
     assert not alive(), f"threads still running after the test: {alive()}"
 
 
-def plan(info: DeviceInfo, kind: str = "prbs", n: int = N) -> ExperimentRequest:
+def plan(info: DeviceInfo, kind: str = "prbs", n: int | None = N) -> ExperimentRequest:
     """The experiment a test asks for, within what the device says it supports.
 
     ``step`` starts at sample 5, ``drive`` at sample 0 (the output is on from the first
@@ -111,6 +136,8 @@ def plan(info: DeviceInfo, kind: str = "prbs", n: int = N) -> ExperimentRequest:
     block = min(BLOCK, info.max_block)
     if kind == "step":
         excitation = Step(amplitude=supply / 3, delay=5)
+    elif kind == "square":
+        excitation = Square(high=supply / 3, low=-supply / 4, half_period=25)
     elif kind == "drive":
         excitation = Step(amplitude=supply / 3, delay=0)
     else:
@@ -328,3 +355,191 @@ def test_the_output_is_zeroed_on_close_and_on_every_way_out(backend, way):
             tr.close()
         rig.assert_output_zero(tr, closed=True)
         tr.close()  # a second close is harmless
+
+
+# -- protocol v2 -----------------------------------------------------------------------------
+FIRMWARE_V2 = "needs firmware v2 (branch fw)"
+
+
+@pytest.fixture(params=backend_params())
+def v2_backend(request):
+    """A backend for a protocol-v2 behaviour; the firmware's column waits for its v2."""
+    if request.param == "firmware":
+        request.applymarker(pytest.mark.xfail(strict=False, reason=FIRMWARE_V2))
+    return make_backend(request.param, request)
+
+
+def refused_by_v1(backend, tr: Transport, request: ExperimentRequest) -> bool:
+    """A v1 device refuses a v2 request before anything runs, in one line naming the
+    firmware update; returns whether it was one. The firmware's column expects v2."""
+    version = backend.target_version or backend.version or tr.info.protocol_version
+    if version != 1:
+        return False
+    with pytest.raises(UnsupportedRequest) as err:
+        list(tr.run(request))
+    line = str(err.value)
+    assert "protocol v1" in line and "make -C firmware flash" in line and "\n" not in line
+    return True
+
+
+def concat(blocks: list[SampleBlock], column: str) -> np.ndarray:
+    """One column of ``blocks``, concatenated (each block must have it)."""
+    parts = [getattr(b, column) for b in blocks]
+    assert all(p is not None and len(p) == len(b) for p, b in zip(parts, blocks, strict=True)), \
+        f"a block lacks its {column} column"
+    return np.concatenate(parts)
+
+
+# -- 7 ---------------------------------------------------------------------------------------
+def test_the_current_channel_carries_the_motors_current(v2_backend):
+    with v2_backend.rig() as rig, rig.transport() as tr:
+        request = replace(plan(tr.info, "step"), current=True)
+        if refused_by_v1(v2_backend, tr, request):
+            return
+        blocks = list(tr.run(request))
+        stats = tr.last_stats
+        info = tr.info
+    assert stats.done_reason == "complete" and stats.n_received == request.n_samples
+    assert "current" in info.capabilities
+    i, u = concat(blocks, "i"), concat(blocks, "u")
+    expected = rig.plant_current(u, request.sample_period)
+    sensor = info.current_sensor
+    step = 0.0 if sensor is None else sensor.amps_per_count
+    # the reading of a current stands for the middle of its ADC code: half a count off
+    tolerance = step * (0.5 + rig.current_slack_counts) + 1e-9
+    error = np.abs(i - expected)
+    assert error.max() <= tolerance, f"current off by {error.max():.4g} A (> {tolerance:.3g})"
+    # and it is the physics: nothing before the step, then the motor draws current
+    assert np.abs(i[:5]).max() <= tolerance
+    assert i[5:].max() > 5 * max(tolerance, 1e-3)
+
+
+# -- 8 ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("stop", ["break", "close"])
+def test_a_continuous_run_ends_when_its_consumer_stops(v2_backend, stop):
+    with v2_backend.rig() as rig, rig.transport() as tr:
+        request = plan(tr.info, "drive", n=None)
+        if refused_by_v1(v2_backend, tr, request):
+            return
+        volts, got = request.excitation.amplitude, 0
+        if stop == "break":
+            for block in tr.run(request):
+                got += len(block)
+                if got >= 3 * N:
+                    rig.assert_driving(tr, volts)
+                    break
+        else:
+            run = tr.run(request)
+            for block in run:
+                got += len(block)
+                if got >= 3 * N:
+                    rig.assert_driving(tr, volts)
+                    run.close()
+        stats = tr.last_stats
+        rig.assert_output_zero(tr)
+    assert stats.n_expected is None and stats.done_reason == "stopped"
+    assert stats.n_received == got >= 3 * N and stats.gaps == 0
+    if v2_backend.protocol:
+        assert stats.link["device_samples"] >= got  # the device counted what it sent
+
+
+# -- 9 ---------------------------------------------------------------------------------------
+def test_a_starved_stream_counts_underruns_and_applies_the_underrun_voltage(v2_backend):
+    with v2_backend.rig() as rig, rig.transport() as tr:
+        info = tr.info
+        supply = info.supply_voltage or 12.0
+        values = np.where(np.arange(150) // 10 % 2 == 0, supply / 4, -supply / 5)
+        request = ExperimentRequest(EXPERIMENT, DT, N, None, supply / 2, BLOCK,
+                                    source=iter(values.tolist()),
+                                    underrun_voltage=-supply / 8)
+        if refused_by_v1(v2_backend, tr, request):
+            return
+        blocks = list(tr.run(request))
+        stats = tr.last_stats
+        rig.assert_output_zero(tr)
+    delay, m = stream_delay(DT), len(values)
+    cal = Calibration.of(info, DT)
+
+    def applied(volts):
+        return cal.volts(cal.duty(volts)) if info.pwm_max else np.asarray(volts, dtype=float)
+
+    u = concat(blocks, "u")
+    assert len(u) == N and stats.done_reason == "complete"
+    np.testing.assert_array_equal(u[:delay], 0.0)
+    np.testing.assert_allclose(u[delay:delay + m], applied(values), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(u[delay + m:], applied(-supply / 8), rtol=0, atol=1e-12)
+    assert stats.underruns == N - delay - m == blocks[-1].underruns
+    assert blocks[0].underruns == 0
+
+
+# -- 10, 11 ------------------------------------------------------------------------------------
+def closed_loop_plan(info: DeviceInfo, speed: float, n: int, runaway: int, margin: int
+                     ) -> tuple[ExperimentRequest, SpeedLoopGains, int]:
+    """A speed step at sample 5, with gains that drive the output to its limit at the step
+    (so that a runaway is seen from its first sample)."""
+    cal = Calibration.of(info, DT)
+    supply = info.supply_voltage
+    limit = int(cal.duty(supply / 2))
+    r = int(cal.setpoint(speed))
+    kp = min(32767, -(-2 * limit * 64 // r))
+    gains = SpeedLoopGains(kp=kp, ki=max(1, kp // 16), shift=6, runaway_samples=runaway,
+                           runaway_margin=margin)
+    request = ExperimentRequest(EXPERIMENT, DT, n, Step(speed, delay=5), supply / 2, BLOCK,
+                                mode="closed_loop", controller=gains)
+    return request, gains, limit
+
+
+def device_integers(info: DeviceInfo, blocks: list[SampleBlock]) -> tuple[np.ndarray, ...]:
+    """The device's own integers behind the blocks: duty, encoder counts, setpoint."""
+    cal = Calibration.of(info, DT)
+    u, y, r = concat(blocks, "u"), concat(blocks, "y"), concat(blocks, "r")
+    duty = np.rint(u / cal.volts(np.array([1.0]))[0]).astype(np.int64)
+    dcount = np.rint(y / cal.speed(np.array([1.0]))[0]).astype(np.int64)
+    setpoint = np.rint(r / cal.setpoint_speed(np.array([1.0]))[0]).astype(np.int64)
+    np.testing.assert_allclose(cal.volts(duty), u, rtol=0, atol=1e-12)  # integers, exactly
+    return duty, dcount, setpoint
+
+
+def test_the_closed_loop_applies_exactly_what_the_speed_loop_computes(v2_backend):
+    with v2_backend.rig(encoder=True) as rig, rig.transport() as tr:
+        request, gains, limit = closed_loop_plan(tr.info, 10.0, N, runaway=100, margin=5)
+        if refused_by_v1(v2_backend, tr, request):
+            return
+        blocks = list(tr.run(request))
+        stats = tr.last_stats
+        info = tr.info
+        rig.assert_output_zero(tr)
+    assert stats.done_reason == "complete" and stats.n_received == N and stats.gaps == 0
+    duty, dcount, setpoint = device_integers(info, blocks)
+    r = int(Calibration.of(info, DT).setpoint(10.0))
+    np.testing.assert_array_equal(setpoint, [0] * 5 + [r] * (N - 5))
+    trace = run_loop(gains, limit, setpoint, dcount)
+    assert trace.tripped_at is None
+    np.testing.assert_array_equal(duty, trace.u)
+    assert duty[5] == limit and dcount[-50:].mean() > 0  # full drive, and the motor follows
+
+
+def test_a_swapped_encoder_trips_the_runaway_detection_naming_the_swap(v2_backend):
+    runaway = 100
+    with v2_backend.rig(Faults(swap_encoder=True), encoder=True) as rig, \
+            rig.transport() as tr:
+        request, gains, limit = closed_loop_plan(tr.info, 10.0, 20 * N, runaway=runaway,
+                                                 margin=0)
+        if refused_by_v1(v2_backend, tr, request):
+            return
+        blocks: list[SampleBlock] = []
+        with pytest.raises(DeviceFault) as err:
+            for block in tr.run(request):
+                blocks.append(block)
+        stats = tr.last_stats
+        info = tr.info
+        rig.assert_output_zero(tr, fault=FaultCode.RUNAWAY)
+    line = str(err.value)
+    assert "RUNAWAY" in line and "swapped" in line and "\n" not in line
+    assert stats.done_reason == "fault"
+    duty, dcount, setpoint = device_integers(info, blocks)
+    trip = 5 + runaway - 1  # the first sample at which the detector may trip: it does
+    assert len(duty) == trip + 1 and duty[trip] == 0
+    np.testing.assert_array_equal(duty[5:trip], limit)
+    assert dcount[trip] < 0  # the shaft's counts run the wrong way
+    assert run_loop(gains, limit, setpoint, dcount).tripped_at == trip

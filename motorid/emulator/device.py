@@ -156,6 +156,9 @@ class _Experiment:
     """The next sample to compute (every sample before it has its row)."""
     block_k0: int = 0
     rows: list[list[np.ndarray]] = field(default_factory=lambda: [[], [], [], []])
+    """The open block's rows, by column (duty, dcount, current, setpoint), in chunks."""
+    ready: list[tuple[int, list[np.ndarray | None], int]] = field(default_factory=list)
+    """Blocks whose rows are all computed, not sent yet: ``(k0, columns, underruns)``."""
     seq: int = 0
     n_blocks: int = 0
     underruns: int = 0
@@ -188,12 +191,27 @@ class _Experiment:
         return min((self.block_k0 // size + 1) * size, self.last)
 
     def next_event_us(self) -> int:
-        """When the open block is complete; once all are sent, when DONE goes."""
+        """When the next block is complete; once all are sent, when DONE goes."""
+        if self.ready:
+            k0, cols, _ = self.ready[0]
+            return self.instant_us(k0 + len(cols[0]) - 1) + self.lag_us
         if self.next_k >= self.last and not self.rows[0]:
             if self.tripped_at is not None:
                 return self.instant_us(self.tripped_at) + self.lag_us
             return self.instant_us(self.n)
         return self.instant_us(self.block_end() - 1) + self.lag_us
+
+    def all_sent(self) -> bool:
+        return self.next_k >= self.last and not self.rows[0] and not self.ready
+
+    def seal(self) -> None:
+        """The open block's rows become a block of their own (complete, or the last)."""
+        rows = self.rows
+        if rows[0]:
+            cols = [np.concatenate(c) if c else None for c in rows]
+            self.ready.append((self.block_k0, cols, self.underruns))
+        self.rows = [[], [], [], []]
+        self.block_k0 = self.next_k
 
 
 class EmulatedDevice:
@@ -426,7 +444,7 @@ class EmulatedDevice:
             due = exp.next_event_us()
             if due > now_us or due > expiry:
                 break
-            if exp.next_k >= exp.last and not exp.rows[0]:
+            if exp.all_sent():
                 if exp.tripped_at is not None:
                     out.append(Fault(FaultCode.RUNAWAY, exp.instant_us(exp.tripped_at) % _U32))
                     out.append(self._finish(exp, DoneReason.FAULT))
@@ -568,10 +586,10 @@ class EmulatedDevice:
     def _compute(self, exp: _Experiment, k_end: int) -> None:
         """Compute the rows of samples ``next_k … k_end − 1`` (never past a block's end in
         one piece, so a block's rows are those of its own samples)."""
-        k_end = min(k_end, exp.last)
-        while exp.next_k < k_end and not exp.stalled and self._exp is exp:
+        while (exp.next_k < min(k_end, exp.last) and not exp.stalled
+               and self._exp is exp):
             k0 = exp.next_k
-            k1 = min(k_end, exp.block_end())
+            k1 = min(k_end, exp.block_end())  # the block end is within the last sample
             values, underrun = self._values(exp, k0, k1)
             run = exp.run
             if exp.loop is None:
@@ -594,6 +612,8 @@ class EmulatedDevice:
             if setpoint is not None:
                 rows[3].append(setpoint)
             exp.next_k = k1
+            if k1 >= exp.block_end():
+                exp.seal()
 
     def _closed_loop(self, exp: _Experiment, k0: int, values: np.ndarray,
                      underrun: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -616,10 +636,12 @@ class EmulatedDevice:
         return duty[:n], dcount[:n], current[:n], setpoint[:n]
 
     def _emit_block(self, exp: _Experiment) -> list[Message]:
-        """Complete the open block (computing its rows) and send it."""
+        """Send the next block (computing its rows first if they are not yet)."""
         run, faults = exp.run, self.faults
-        end = exp.block_end()
-        k0 = exp.block_k0
+        if exp.ready:
+            k0, end = exp.ready[0][0], exp.ready[0][0] + len(exp.ready[0][1][0])
+        else:
+            k0, end = exp.block_k0, exp.block_end()
         if (faults.disconnect_after is not None
                 and self.experiments_completed >= faults.disconnect_after
                 and end > (run.n_samples or exp.n) // 2):
@@ -629,17 +651,15 @@ class EmulatedDevice:
         if faults.stall_at is not None and k0 <= faults.stall_at < end:
             exp.stalled = True
             return []
-        self._compute(exp, end)
-        return self._close_block(exp)
+        if not exp.ready:
+            self._compute(exp, end)
+            exp.seal()
+        return self._send_block(exp)
 
-    def _close_block(self, exp: _Experiment) -> list[Message]:
-        rows = exp.rows
-        if not rows[0]:
+    def _send_block(self, exp: _Experiment) -> list[Message]:
+        if not exp.ready:
             return []
-        k0 = exp.block_k0
-        cols = [np.concatenate(c) if c else None for c in rows]
-        exp.rows = [[], [], [], []]
-        exp.block_k0 = exp.next_k
+        k0, cols, underruns = exp.ready.pop(0)
         seq = exp.seq
         exp.seq += 1
         exp.n_blocks += 1
@@ -650,7 +670,7 @@ class EmulatedDevice:
         if self.protocol_version >= 2:
             extra = dict(current=None if cols[2] is None else cols[2].astype(np.uint16),
                          setpoint=None if cols[3] is None else cols[3].astype(np.int16),
-                         underruns=_sat16(exp.underruns))
+                         underruns=_sat16(underruns))
         return [Samples(run.experiment_id, seq & _U16, exp.instant_us(k0) % _U32, k0 % _U32,
                         cols[0].astype(np.int16), cols[1].astype(np.int16), **extra)]
 
@@ -661,7 +681,9 @@ class EmulatedDevice:
         out: list[Message] = []
         if not exp.stalled:
             self._compute(exp, exp.samples_by(t_us))
-            out += self._close_block(exp)
+            exp.seal()
+            while exp.ready:
+                out += self._send_block(exp)
         if fault is not None:
             out.append(fault)
         out.append(self._finish(exp, reason))

@@ -636,8 +636,8 @@ class DeviceMessageAssembler:
 
     SAMPLE frames are gathered into :class:`~motorid.protocol.messages.Samples` blocks
     behind their SAMPLES header. A block is complete after ``block_size`` samples (fewer
-    for the last one), or when the next header, a DONE, or a sample that does not follow
-    on arrives: a lost frame splits a block, and the next block starts at the sample that
+    for the last one), or when the next header, a DONE, a FAULT, or a sample that does not
+    follow on arrives: a lost frame splits a block, and the next block starts at the sample that
     did arrive, so the gap shows as a jump of ``k0``. With the setpoint column a sample
     counts only once its SAMPLE_SETPOINT frame arrived. Call :meth:`expect` with every RUN
     sent, so the assembler knows the period, the block size, the columns and the
@@ -742,9 +742,11 @@ class DeviceMessageAssembler:
             except IncompleteMessage:
                 return out + self._bad("incomplete")
             return [*out, Done(**merged)]
-        if command in (CanCommand.ACK, CanCommand.NACK, CanCommand.FAULT):
-            return [{CanCommand.ACK: Ack, CanCommand.NACK: Nack,
-                     CanCommand.FAULT: Fault}[command](**values)]
+        if command == CanCommand.FAULT:
+            # the node ends the experiment: the block it was sending is as far as it gets
+            return [*self._close_block(), Fault(**values)]
+        if command in (CanCommand.ACK, CanCommand.NACK):
+            return [(Ack if command == CanCommand.ACK else Nack)(**values)]
         self._store.parts[command] = values  # a part of INFO or DONE
         return []
 

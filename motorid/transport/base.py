@@ -215,8 +215,8 @@ class ExperimentRequest:
     source : iterable, optional
         Host-streamed values (needs ``stream``): an iterable of numbers or of 1-D arrays,
         volts in open loop and rad/s in closed loop, for consecutive samples from the first
-        streamed one (the transport starts a streamed experiment with at least 50 ms at
-        zero, so that the first values arrive before they are due). When it is exhausted the
+        streamed one (the transport starts a streamed experiment with 100 ms at zero,
+        so that the first values arrive before they are due). When it is exhausted the
         samples after it are underruns.
     underrun_voltage : float
         What a streamed sample whose value has not arrived applies, V (the loop is bypassed).

@@ -109,6 +109,9 @@ DONE_GRACE = 0.5
 STOP_GRACE = 1.0
 """Seconds to wait for the DONE that a STOP brings, when the consumer stopped iterating."""
 
+FAULT_DONE_GRACE = 0.5
+"""Seconds to wait for the DONE(FAULT) that follows a FAULT, for its counts."""
+
 RUNAWAY_LINE = ("the measured speed ran away from the setpoint with full drive: the "
                 "encoder's A and B (or the motor's leads) are swapped; swap one pair and run "
                 "again")
@@ -546,13 +549,18 @@ class DeviceProtocolTransport(Transport):
                 self._send_control(request)
             if request.streamed:
                 self._pacer = StreamPacer(exp, period_us, max(info.setpoint_buffer, 1))
-            self._send(run)
-            self._await_ack(run)
-            heartbeat.start()
-            if self._pacer is not None:
                 convert = cal.setpoint if request.closed_loop else cal.duty
                 sender = SetpointSender(SetpointSource(request.source, convert), self._send,
                                         self._pacer, run.delay, n)
+            self._send(run)
+            if sender is not None:
+                try:
+                    sender.send_first()
+                except BaseException as err:  # the user's source failed
+                    sender.error = err
+            self._await_ack(run)
+            heartbeat.start()
+            if sender is not None:
                 sender.start()
             # the first block completes one period after RUN plus one block duration
             stalled = Deadline(stall + period)
@@ -601,6 +609,7 @@ class DeviceProtocolTransport(Transport):
                     self._take_done(msg, stats, version)
                     return
                 elif isinstance(msg, Fault):
+                    self._collect_done(exp, stats, version, FAULT_DONE_GRACE)
                     raise DeviceFault(
                         f"{self._link_name()} reported FAULT {fault_line(msg.code)} in "
                         f"experiment {request.experiment_id} before sample {next_k}; it zeroed "
@@ -641,13 +650,19 @@ class DeviceProtocolTransport(Transport):
     def _stop_and_collect(self, exp: int, stats: ExperimentStats, version: int) -> None:
         try:
             self._send(Stop())
-            deadline = Deadline(STOP_GRACE)
+        except TransportError:
+            return  # the link is gone: nothing to collect
+        self._collect_done(exp, stats, version, STOP_GRACE)
+
+    def _collect_done(self, exp: int, stats: ExperimentStats, version: int,
+                      seconds: float) -> None:
+        """Wait up to ``seconds`` for the experiment's DONE and record its counts."""
+        try:
+            deadline = Deadline(seconds)
             while not deadline.expired():
                 msg = self._recv(deadline.time_left())
                 if isinstance(msg, Done) and msg.experiment_id == exp:
                     self._take_done(msg, stats, version)
-                    return
-                if isinstance(msg, Fault):
                     return
         except TransportError:
             pass  # the link is gone: nothing to collect

@@ -25,8 +25,10 @@ from motorid.protocol.messages import DeviceHeartbeat, Samples, Setpoints
 __all__ = ["STREAM_LEAD", "SETPOINTS_CHUNK", "stream_delay", "SetpointSource", "StreamPacer",
            "SetpointSender"]
 
-STREAM_LEAD = 0.05
-"""Seconds at zero that start a streamed experiment, so that its first values arrive in time."""
+STREAM_LEAD = 0.1
+"""Seconds at zero that start a streamed experiment, so that its first values arrive in time
+(the first SETPOINTS follows RUN on the wire; the lead covers a device, a link or a host that
+is slow to get to it)."""
 
 SETPOINTS_CHUNK = 32
 """Most values the host puts in one SETPOINTS message."""
@@ -148,6 +150,20 @@ class SetpointSender(threading.Thread):
         """What the source raised, for the consumer's side to report."""
         self.messages = 0
         self._halt = threading.Event()
+
+    def send_first(self) -> None:
+        """Send the first SETPOINTS now, right behind RUN (before its ACK: the device takes
+        frames in order), so that the round trip of the ACK costs none of the lead."""
+        room = self.pacer.buffer - self.k_sent
+        if self.n_samples is not None:
+            room = min(room, self.n_samples - self.k_sent)
+        if room <= 0:
+            return
+        values = self.source.take(min(room, SETPOINTS_CHUNK))
+        if len(values):
+            self.send(Setpoints(self.pacer.experiment_id, self.k_sent % _U32, values))
+            self.k_sent += len(values)
+            self.messages += 1
 
     def run(self) -> None:
         pacer, end = self.pacer, self.n_samples
