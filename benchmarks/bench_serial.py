@@ -4,6 +4,8 @@
 ``motorid emulate --serial`` in a subprocess and runs, side by side in one run:
 
 - 10 kHz, blocks of 32, for ``--seconds`` (the target: 0 gaps);
+- 10 kHz, blocks of 32 with the current column (protocol v2's 6-byte rows), for
+  ``--other-seconds``;
 - 10 kHz, blocks of 8 (four times the frames), for ``--other-seconds``;
 - 1 kHz, blocks of 32, for ``--other-seconds``.
 
@@ -40,7 +42,7 @@ def cpu_seconds(pid: int) -> float:
 
 
 def run_variant(port: str, emulator_pid: int, rate: float, block: int, seconds: float,
-                first_id: int) -> dict:
+                first_id: int, current: bool = False) -> dict:
     period = 1.0 / rate
     total = round(seconds * rate)
     per_exp = min(50_000, total)
@@ -51,7 +53,8 @@ def run_variant(port: str, emulator_pid: int, rate: float, block: int, seconds: 
         left, exp_id = total, first_id
         while left > 0:
             n = min(per_exp, left)
-            request = ExperimentRequest(exp_id, period, n, EXCITATION, 10.0, block_size=block)
+            request = ExperimentRequest(exp_id, period, n, EXCITATION, 10.0, block_size=block,
+                                        current=current)
             for b in tr.run(request):
                 stats["samples"] += len(b)
             s = tr.last_stats
@@ -68,7 +71,7 @@ def run_variant(port: str, emulator_pid: int, rate: float, block: int, seconds: 
         wall = time.monotonic() - wall0
         stats["host_cpu"] = (time.process_time() - host0) / wall
         stats["emulator_cpu"] = (cpu_seconds(emulator_pid) - emu0) / wall
-    stats.update(wall=wall, rate=rate, block=block, planned=total)
+    stats.update(wall=wall, rate=rate, block=block, planned=total, current=current)
     return stats
 
 
@@ -85,13 +88,16 @@ def main(argv: list[str] | None = None) -> int:
                                 stdout=subprocess.PIPE, text=True)
     try:
         port = emulator.stdout.readline().strip()
-        variants = [(10_000, 32, args.seconds), (10_000, 8, args.other_seconds),
-                    (1_000, 32, args.other_seconds)]
+        variants = [(10_000, 32, args.seconds, False), (10_000, 32, args.other_seconds, True),
+                    (10_000, 8, args.other_seconds, False), (1_000, 32, args.other_seconds,
+                                                             False)]
         results = []
-        for i, (rate, block, seconds) in enumerate(variants):
-            r = run_variant(port, emulator.pid, rate, block, seconds, first_id=100 * i)
+        for i, (rate, block, seconds, current) in enumerate(variants):
+            r = run_variant(port, emulator.pid, rate, block, seconds, first_id=100 * i,
+                            current=current)
             results.append(r)
-            print(f"{rate / 1000:g} kHz, block {block}: {r['samples']:,} of {r['planned']:,} "
+            print(f"{rate / 1000:g} kHz, block {block}{' + current' if current else ''}: "
+                  f"{r['samples']:,} of {r['planned']:,} "
                   f"samples, {r['gaps']} gaps, host CPU {100 * r['host_cpu']:.1f} %, "
                   f"emulator CPU {100 * r['emulator_cpu']:.1f} %", flush=True)
     finally:
@@ -104,18 +110,21 @@ def main(argv: list[str] | None = None) -> int:
     for r in results:
         us = r["host_cpu"] * r["wall"] / max(r["samples"], 1) * 1e6
         table.append(
-            f"| {r['rate'] / 1000:g} kHz, blocks of {r['block']} | {r['wall']:.1f} | "
+            f"| {r['rate'] / 1000:g} kHz, blocks of {r['block']}"
+            f"{' with the current' if r['current'] else ''} | {r['wall']:.1f} | "
             f"{r['samples']:,} / {r['planned']:,} | {r['gaps']} | {r['missing']} | "
             f"{r['link_errors']} | {100 * r['host_cpu']:.1f} % | {us:.2f} | "
             f"{100 * r['emulator_cpu']:.1f} % |")
-    main_r, small, slow = results
-    ratios = (f"host CPU, 10 kHz blocks of 8 / blocks of 32: "
-              f"{small['host_cpu'] / main_r['host_cpu']:.2f}; 10 kHz / 1 kHz (blocks of 32): "
-              f"{main_r['host_cpu'] / slow['host_cpu']:.2f}")
+    main_r, with_current, small, slow = results
+    ratios = (f"host CPU, 10 kHz with the current / without: "
+              f"{with_current['host_cpu'] / main_r['host_cpu']:.2f}; blocks of 8 / blocks of "
+              f"32: {small['host_cpu'] / main_r['host_cpu']:.2f}; 10 kHz / 1 kHz (blocks of "
+              f"32): {main_r['host_cpu'] / slow['host_cpu']:.2f}")
     print("\n".join(table))
     print(ratios)
-    verdict = ("0 gaps at 10 kHz: target met" if main_r["gaps"] == 0
-               else f"{main_r['gaps']} gaps at 10 kHz: target NOT met")
+    gaps = main_r["gaps"] + with_current["gaps"]
+    verdict = ("0 gaps at 10 kHz, with and without the current: target met" if gaps == 0
+               else f"{gaps} gaps at 10 kHz: target NOT met")
     body = (
         "`python benchmarks/bench_serial.py`: `motorid emulate --serial` in a subprocess "
         "streams PRBS experiments (≤ 50,000 samples each, back to back) over a pseudo-terminal "

@@ -485,12 +485,13 @@ _alias_init(Nack, "rejected_type", "rejected")
 
 
 _HEADER = {1: struct.Struct("<HHIHB"), 2: struct.Struct("<HHIIBBH")}
-_ROW_WORDS = {0: 2, 1: 3, 2: 3, 3: 4}  # int16 words per row, by channels
+_ROW_WORDS = (2, 3, 3, 4)  # int16 words per row, by channels
+_CURRENT, _SETPOINT = 1, 2  # Channel bits as plain ints (IntFlag arithmetic is slow)
 
 
 def row_bytes(channels: int) -> int:
     """Bytes of one SAMPLES row with these :class:`Channel` bits (4, 6 or 8)."""
-    return 2 * _ROW_WORDS[channels & 3]
+    return 2 * _ROW_WORDS[int(channels) & 3]
 
 
 def max_rows(version: int, channels: int = 0) -> int:
@@ -498,6 +499,9 @@ def max_rows(version: int, channels: int = 0) -> int:
     if version == 1:
         return MAX_SAMPLES_PER_BLOCK
     return (MAX_PAYLOAD - 1 - SAMPLES_HEADER_BYTES[2]) // row_bytes(channels)
+
+
+_MAX_ROWS = {(v, c): max_rows(v, c) for v in (1, 2) for c in range(4)}
 
 
 @dataclass(frozen=True, eq=False)
@@ -577,7 +581,7 @@ class Samples(_Message):
             if channels > 3:
                 raise ProtocolError(f"SAMPLES channels 0x{channels:02x} has unknown bits")
         words = _ROW_WORDS[channels]
-        if not 0 < n <= max_rows(version, channels) or len(body) != size + 2 * words * n:
+        if not 0 < n <= _MAX_ROWS[version, channels] or len(body) != size + 2 * words * n:
             raise ProtocolError(f"SAMPLES body is {len(body)} bytes for n = {n}")
         # read-only int16 views into the body: decoding copies nothing per sample
         flat = np.frombuffer(body, dtype="<i2", offset=size)
@@ -586,12 +590,10 @@ class Samples(_Message):
             u, dcount = flat[0::2], flat[1::2]
         else:
             u, dcount = flat[0::words], flat[1::words]
-            col = 2
-            if channels & Channel.CURRENT:
-                current = np.frombuffer(body, dtype="<u2", offset=size)[col::words]
-                col += 1
-            if channels & Channel.SETPOINT:
-                setpoint = flat[col::words]
+            if channels & _CURRENT:
+                current = flat[2::words].view("<u2")
+            if channels & _SETPOINT:
+                setpoint = flat[words - 1::words]
         msg = cls.__new__(cls)
         msg.__dict__.update(experiment_id=exp, seq=seq, t0_us=t0, k0=k0, u=u, dcount=dcount,
                             current=current, setpoint=setpoint, underruns=underruns)
