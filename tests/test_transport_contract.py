@@ -29,9 +29,6 @@ requests in one line that names the firmware update):
 11. with the encoder wired the wrong way round, the speed loop's runaway detection trips at
     the configured sample, zeroes the output and is reported naming the swap.
 
-The firmware's column of 7–11 is marked xfail (not strict) until the firmware that speaks v2
-lands ("needs firmware v2 (branch fw)").
-
 A backend that cannot show a behaviour for a real reason skips it with that reason
 (``pytest -rs`` lists them). Run it against a board with, for example::
 
@@ -358,14 +355,9 @@ def test_the_output_is_zeroed_on_close_and_on_every_way_out(backend, way):
 
 
 # -- protocol v2 -----------------------------------------------------------------------------
-FIRMWARE_V2 = "needs firmware v2 (branch fw)"
-
-
 @pytest.fixture(params=backend_params())
 def v2_backend(request):
-    """A backend for a protocol-v2 behaviour; the firmware's column waits for its v2."""
-    if request.param == "firmware":
-        request.applymarker(pytest.mark.xfail(strict=False, reason=FIRMWARE_V2))
+    """A backend for a protocol-v2 behaviour."""
     return make_backend(request.param, request)
 
 
