@@ -39,6 +39,7 @@ from motorid.protocol.messages import Hello, Message, Run
 from motorid.transport.base import DeviceInfo, DeviceNotFound, LinkLost
 from motorid.transport.deadline import Deadline
 from motorid.transport.device import DeviceProtocolTransport
+from motorid.transport.slcan import SlcanError, create_bus
 
 __all__ = ["CanTransport", "parse_channel", "SILENCE_TIMEOUT"]
 
@@ -237,7 +238,9 @@ class CanTransport(DeviceProtocolTransport):
         if not self._software_filter:
             config["can_filters"] = [node_filter(self.node)]
         try:
-            self._bus = can.Bus(**config)
+            self._bus = create_bus(config)  # motorid's chunked reader for slcan
+        except SlcanError as exc:  # a port that is not an slcan adapter, a refused bitrate
+            raise DeviceNotFound(f"cannot open CAN channel {where}: {exc}") from None
         except can.CanInterfaceNotImplementedError as exc:
             raise DeviceNotFound(
                 f"CAN interface {interface} is not usable on this machine ({exc}); install "
