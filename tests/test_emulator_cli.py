@@ -1,15 +1,20 @@
-"""``motorid emulate --serial``: the pty path first on stdout, then served until killed."""
+"""``motorid emulate``: the pty path first on stdout, then served until a signal stops it."""
 
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
 from motorid.emulator.cli import add_arguments, device_from_args
 from motorid.motor import PAPER_MOTOR
+from motorid.signals import PRBS
+from motorid.transport import ExperimentRequest, LinkLost
 from motorid.transport.serial import SerialTransport
 
 
@@ -46,12 +51,16 @@ def test_bad_option_values_are_refused(capsys):
         device_from_args(parse("--serial", "--supply", "70"))
 
 
-def test_emulate_serial_prints_the_pty_path_first_and_serves_until_killed():
-    proc = subprocess.Popen([sys.executable, "-m", "motorid.emulator.cli", "--serial",
-                             "--encoder-cpr", "1000"],
+def _emulate(*argv: str) -> tuple[subprocess.Popen, str]:
+    """``motorid emulate`` in a process of its own, and the pty path it printed first."""
+    proc = subprocess.Popen([sys.executable, "-m", "motorid.emulator.cli", *argv],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return proc, proc.stdout.readline().strip()
+
+
+def test_emulate_serial_prints_the_pty_path_first_and_serves_until_killed():
+    proc, path = _emulate("--serial", "--encoder-cpr", "1000")
     try:
-        path = proc.stdout.readline().strip()
         assert path.startswith("/dev/pts/")
         for _ in range(2):  # two hosts one after the other
             with SerialTransport(path) as tr:
@@ -60,21 +69,87 @@ def test_emulate_serial_prints_the_pty_path_first_and_serves_until_killed():
     finally:
         proc.terminate()
         out, err = proc.communicate(timeout=5)
-    assert proc.returncode == 0
+    assert proc.returncode == 143  # 128 + SIGTERM: stopped by the signal, cleanly
     assert out == ""
     assert f"serving on {path}" in err
+    assert err.splitlines()[-1] == "motorid emulator: stopped by SIGTERM"
 
 
 def test_emulate_slcan_is_dispatched_to_the_can_adapter():
-    proc = subprocess.Popen([sys.executable, "-m", "motorid.emulator.cli", "--slcan",
-                             "--node", "3"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # the emulator writes its stderr line before the path: once the path is read, the
+    # line is in the pipe, however soon the signal follows
+    proc, path = _emulate("--slcan", "--node", "3")
     try:
-        assert proc.stdout.readline().strip().startswith("/dev/pts/")
+        assert path.startswith("/dev/pts/")
     finally:
         proc.terminate()
         _, err = proc.communicate(timeout=5)
-    assert "node 3" in err
+    assert proc.returncode == 143
+    assert f"slcan adapter on {path}, node 3 at 1000000 bit/s" in err
+
+
+@pytest.mark.parametrize("mode", ["--serial", "--slcan"])
+@pytest.mark.parametrize("sig, status", [(signal.SIGTERM, 143), (signal.SIGHUP, 129),
+                                         (signal.SIGINT, 130)])
+def test_a_signal_stops_the_emulator_cleanly_with_128_plus_its_number(mode, sig, status):
+    proc, path = _emulate(mode)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=5)
+    assert proc.returncode == status
+    assert out == ""  # the path was the only line
+    lines = err.splitlines()
+    assert lines[-1] == f"motorid emulator: stopped by {sig.name}"
+    assert "Traceback" not in err and len(lines) == 2
+    assert not os.path.exists(path) or _pty_is_closed(path)
+
+
+def _pty_is_closed(path: str) -> bool:
+    """Whether the pty at ``path`` no longer belongs to a live master (its reads fail)."""
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except OSError:
+        return True
+    try:
+        os.read(fd, 1)
+    except BlockingIOError:
+        return False  # open and quiet: someone still serves it
+    except OSError:
+        return True
+    finally:
+        os.close(fd)
+    return True
+
+
+def test_sigterm_mid_run_is_link_lost_at_the_host_within_a_second_with_every_block_before():
+    proc, path = _emulate("--serial")
+    request = ExperimentRequest(1, 0.001, 5000, PRBS(high=6.0, low=-6.0), 10.0, 20)
+    received, signalled = 0, None
+    try:
+        with SerialTransport(path) as tr, pytest.raises(LinkLost) as lost:
+            for block in tr.run(request):
+                assert block.k0 == received  # nothing skipped before the signal
+                received += len(block)
+                if received >= 500 and signalled is None:
+                    proc.send_signal(signal.SIGTERM)
+                    signalled = time.monotonic()
+        assert time.monotonic() - signalled < 1.0
+    finally:
+        _, err = proc.communicate(timeout=5)
+    assert proc.returncode == 143 and "stopped by SIGTERM" in err
+    assert "\n" not in str(lost.value)
+    assert tr.last_stats.n_received == received >= 500
+
+
+def test_fault_rate_is_a_probability_and_only_for_the_serial_link(capsys):
+    with pytest.raises(SystemExit):
+        parse("--serial", "--fault-rate", "1.5")
+    assert "--fault-rate: expected a number in 0..1, got 1.5" in capsys.readouterr().err
+    assert parse("--serial", "--fault-rate", "1e-4").fault_rate == 1e-4
+    proc = subprocess.run([sys.executable, "-m", "motorid.emulator.cli", "--slcan",
+                           "--fault-rate", "0.01"], capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr == ("motorid emulate: --fault-rate is a fault of the serial link; use "
+                           "it with --serial (with --slcan, --lose-sample loses CAN frames)\n")
 
 
 def test_node_out_of_range_is_refused():

@@ -3,8 +3,9 @@
 ``motorid emulate --slcan`` (or ``python -m motorid.emulator.slcan``) opens a
 pseudo-terminal that behaves like a CANable-style adapter plugged into a bus on which one
 emulated node (:class:`~motorid.emulator.can_node.CanNode`) sits; it prints the pty path as
-the first line of stdout and serves until killed. ``motorid run --can slcan:<pty>`` then
-drives it through python-can's own slcan interface.
+the first line of stdout and serves until SIGINT, SIGTERM or SIGHUP (exit status 130, 143,
+129). ``motorid run --can slcan:<pty>`` then drives it through motorid's slcan reader
+(:mod:`motorid.transport.slcan`), or python-can's own slcan interface.
 
 Commands understood (each ends with CR; the answer is CR for success, BEL for an error):
 
@@ -25,17 +26,22 @@ open and its bitrate is the node's (as on a real bus, a wrong bitrate lets nothi
 from __future__ import annotations
 
 import argparse
+import binascii
 import os
 import select
 import sys
+import threading
 import time
 import tty
 from collections.abc import Iterable
 
+import numpy as np
+
 from motorid.emulator.can_node import CanNode
 from motorid.protocol.can import CanFrame
 
-__all__ = ["BITRATE_COMMANDS", "SlcanAdapter", "encode_frame", "serve", "main", "add_can_arguments"]
+__all__ = ["BITRATE_COMMANDS", "SlcanAdapter", "encode_frame", "encode_frames", "serve", "main",
+           "add_can_arguments"]
 
 BITRATE_COMMANDS: dict[str, int] = {
     "S0": 10_000, "S1": 20_000, "S2": 50_000, "S3": 100_000, "S4": 125_000,
@@ -59,6 +65,42 @@ def encode_frame(frame: CanFrame, timestamp_ms: int | None = None) -> bytes:
     if timestamp_ms is not None:
         line += f"{timestamp_ms % 60000:04X}"
     return line.encode("ascii") + OK
+
+
+def encode_frames(frames: list[CanFrame], timestamp_ms: int | None = None) -> bytes:
+    """The slcan lines of ``frames``, as :func:`encode_frame` writes them, in order.
+
+    Runs of eight-byte frames of one id (a block's SAMPLE frames) are formatted together,
+    as one array of lines, so that the adapter keeps up with a saturated bus.
+    """
+    out: list[bytes] = []
+    i, n = 0, len(frames)
+    while i < n:
+        can_id, data = frames[i]
+        j = i + 1
+        if len(data) == 8:
+            while j < n and frames[j][0] == can_id and len(frames[j][1]) == 8:
+                j += 1
+        if j - i < 4:
+            out += [encode_frame(f, timestamp_ms) for f in frames[i:j]]
+        else:
+            out.append(_encode_run(can_id, b"".join(f[1] for f in frames[i:j]), j - i,
+                                   timestamp_ms))
+        i = j
+    return b"".join(out)
+
+
+def _encode_run(can_id: int, data: bytes, count: int, timestamp_ms: int | None) -> bytes:
+    """``count`` lines ``tIII8`` + 16 hex digits [+ stamp] + CR, for 8·count bytes of data."""
+    head = f"t{can_id:03X}8".encode("ascii")
+    tail = (b"" if timestamp_ms is None else f"{timestamp_ms % 60000:04X}".encode("ascii")) + OK
+    width = len(head) + 16 + len(tail)
+    lines = np.empty((count, width), dtype=np.uint8)
+    lines[:, :len(head)] = np.frombuffer(head, dtype=np.uint8)
+    lines[:, len(head):len(head) + 16] = np.frombuffer(
+        binascii.hexlify(data).upper(), dtype=np.uint8).reshape(count, 16)
+    lines[:, len(head) + 16:] = np.frombuffer(tail, dtype=np.uint8)
+    return lines.tobytes()
 
 
 def _is_hex(text: str) -> bool:
@@ -118,7 +160,7 @@ class SlcanAdapter:
             return b""
         stamp = int(now * 1000) if self.timestamps else None
         self.counters["frames_to_host"] += len(frames)
-        return b"".join(encode_frame(f, stamp) for f in frames)
+        return encode_frames(frames, stamp)
 
     def command(self, line: str, now: float) -> bytes:
         """Execute one command line (without its CR) and return the answer."""
@@ -197,13 +239,15 @@ class SlcanAdapter:
         return answer + self.to_host(replies, now)
 
 
-def serve(args: argparse.Namespace) -> int:
-    """Serve an slcan adapter with an emulated node on a new pty until killed.
+def serve(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
+    """Serve an slcan adapter with an emulated node on a new pty until ``stop`` is set.
 
     ``args`` are the ``motorid emulate`` options (:mod:`motorid.emulator.cli`: the motor,
     the rig, the device faults) plus, where present, ``node`` (default 0), ``bitrate``
     (default 1,000,000) and ``lose_sample`` (sample indices whose SAMPLE frame is lost).
-    Prints the pty path as the first line of stdout.
+    Writes one line naming the pty to stderr, then the pty path as the first line of
+    stdout (in that order: a program that has read the path has the stderr line too).
+    Signals are the caller's (``motorid emulate`` stops on SIGINT, SIGTERM and SIGHUP).
     """
     from motorid.emulator.options import device_from_args
 
@@ -213,33 +257,33 @@ def serve(args: argparse.Namespace) -> int:
     node = CanNode(device_from_args(args), node_id, lose_samples=lose)
     adapter = SlcanAdapter(node, bitrate)
     master, slave = os.openpty()
-    tty.setraw(slave)
-    os.set_blocking(master, False)
-    print(os.ttyname(slave), flush=True)
-    print(f"motorid emulator: slcan adapter on {os.ttyname(slave)}, node {node_id} at "
-          f"{bitrate} bit/s", file=sys.stderr, flush=True)
     try:
-        _serve_pty(master, adapter)
-    except KeyboardInterrupt:
-        return 0
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+        path = os.ttyname(slave)
+        print(f"motorid emulator: slcan adapter on {path}, node {node_id} at {bitrate} bit/s",
+              file=sys.stderr, flush=True)
+        print(path, flush=True)
+        _serve_pty(master, adapter, stop or threading.Event())
     finally:
         os.close(slave)
         os.close(master)
     return 0
 
 
-def _serve_pty(fd: int, adapter: SlcanAdapter) -> None:
-    """Serve ``adapter`` on the pty master ``fd`` (non-blocking) until interrupted.
+def _serve_pty(fd: int, adapter: SlcanAdapter, stop: threading.Event) -> None:
+    """Serve ``adapter`` on the pty master ``fd`` (non-blocking) until ``stop`` is set.
 
     Host bytes are read before the node is polled, so a busy link never delays the host's
     heartbeat. Frames for the host wait in a transmit buffer of :data:`TX_BUFFER` bytes, as
     in a USB adapter; when the host does not read fast enough, frames that do not fit are
-    dropped (``adapter.counters["tx_overflow"]``), and the host sees the gap.
+    dropped (``adapter.counters["tx_overflow"]``), and the host sees the gap. When ``stop``
+    is set, what the buffer holds is still written for up to 0.2 s.
     """
     node, out = adapter.node, bytearray()
     adapter.counters["tx_overflow"] = 0
     t0 = time.monotonic()
-    while True:
+    while not stop.is_set():
         wait = min(max(node.next_event_time() - (time.monotonic() - t0), 0.0), 0.05)
         readable, writable, _ = select.select([fd], [fd] if out else [], [], wait)
         if readable:
@@ -248,16 +292,28 @@ def _serve_pty(fd: int, adapter: SlcanAdapter) -> None:
             except (BlockingIOError, InterruptedError):
                 data = b""
             out += adapter.feed(data, time.monotonic() - t0)
-        for line in adapter.poll(time.monotonic() - t0).splitlines(keepends=True):
-            if len(out) + len(line) > TX_BUFFER:
-                adapter.counters["tx_overflow"] += 1
-            else:
-                out += line
+        lines = adapter.poll(time.monotonic() - t0)
+        if len(out) + len(lines) <= TX_BUFFER:
+            out += lines
+        else:  # the host lags: keep the lines that fit, drop (and count) the others
+            for line in lines.splitlines(keepends=True):
+                if len(out) + len(line) > TX_BUFFER:
+                    adapter.counters["tx_overflow"] += 1
+                else:
+                    out += line
         if out and (writable or not readable):
-            try:
-                del out[:os.write(fd, out)]
-            except (BlockingIOError, InterruptedError):
-                pass
+            _write_some(fd, out)
+    flushed = time.monotonic() + 0.2
+    while out and time.monotonic() < flushed:
+        if select.select([], [fd], [], 0.02)[1]:
+            _write_some(fd, out)
+
+
+def _write_some(fd: int, out: bytearray) -> None:
+    try:
+        del out[:os.write(fd, out)]
+    except (BlockingIOError, InterruptedError):
+        pass
 
 
 def add_can_arguments(parser: argparse.ArgumentParser) -> None:
@@ -283,7 +339,9 @@ def main(argv: list[str] | None = None) -> int:
     add_arguments(parser)
     add_can_arguments(parser)
     args = parser.parse_args([*(sys.argv[1:] if argv is None else argv), "--slcan"])
-    return serve(args)
+    from motorid.emulator.cli import main as emulate
+
+    return emulate(args)
 
 
 if __name__ == "__main__":
