@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from motorid.argtypes import count, positive_int
+from motorid.argtypes import count, positive_int, probability
 from motorid.emulator.device import DeviceFaults, EmulatedDevice
 from motorid.motor import PAPER_MOTOR, DCMotor
 
@@ -66,6 +66,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="vanish halfway through the experiment after N complete ones")
     faults.add_argument("--protocol-version", type=count, default=None, metavar="V",
                         help="announce this protocol version in INFO")
+    faults.add_argument("--fault-rate", type=probability, default=0.0, metavar="R",
+                        help="--serial: drop, duplicate or corrupt each byte sent with "
+                             "probability R (a noisy link; each experiment's damage is "
+                             "reported on stderr)")
     faults.add_argument("--fault-seed", type=int, default=0,
                         help="seed of the byte-fault generator (default 0)")
 
