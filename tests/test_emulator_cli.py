@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -93,31 +94,33 @@ def test_emulate_slcan_is_dispatched_to_the_can_adapter():
                                          (signal.SIGINT, 130)])
 def test_a_signal_stops_the_emulator_cleanly_with_128_plus_its_number(mode, sig, status):
     proc, path = _emulate(mode)
-    proc.send_signal(sig)
-    out, err = proc.communicate(timeout=5)
+    host = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)  # a host has it open
+    try:
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=5)
+        # the emulator closed its side: the host's end hangs up (end of file or EIO)
+        assert select.select([host], [], [], 1.0)[0]
+        assert _hung_up(host)
+    finally:
+        os.close(host)
     assert proc.returncode == status
     assert out == ""  # the path was the only line
     lines = err.splitlines()
+    assert lines[0].startswith("motorid emulator: s") and path in lines[0]
     assert lines[-1] == f"motorid emulator: stopped by {sig.name}"
-    assert "Traceback" not in err and len(lines) == 2
-    assert not os.path.exists(path) or _pty_is_closed(path)
+    assert "Traceback" not in err and len(lines) == (2 if mode == "--serial" else 3)
+    if mode == "--slcan":  # what the adapter passed on and dropped
+        assert lines[1].startswith("motorid emulator: slcan adapter: 0 frames of the node")
 
 
-def _pty_is_closed(path: str) -> bool:
-    """Whether the pty at ``path`` no longer belongs to a live master (its reads fail)."""
+def _hung_up(fd: int) -> bool:
+    """Whether the pty ``fd`` lost its other side: a read gives end of file or EIO."""
     try:
-        fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-    except OSError:
-        return True
-    try:
-        os.read(fd, 1)
+        return os.read(fd, 1) == b""
     except BlockingIOError:
-        return False  # open and quiet: someone still serves it
+        return False
     except OSError:
         return True
-    finally:
-        os.close(fd)
-    return True
 
 
 def test_sigterm_mid_run_is_link_lost_at_the_host_within_a_second_with_every_block_before():

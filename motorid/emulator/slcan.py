@@ -52,6 +52,10 @@ BITRATE_COMMANDS: dict[str, int] = {
 TX_BUFFER = 16384
 """Bytes an adapter holds for a host that does not read (about 750 frames)."""
 
+TX_STALL = 0.1
+"""Seconds without a byte taken by the host before a full transmit buffer drops frames (a
+saturated 1 Mbit/s bus fills :data:`TX_BUFFER` in about 90 ms)."""
+
 OK = b"\r"
 ERROR = b"\a"
 _HEX = frozenset("0123456789abcdefABCDEF")
@@ -265,6 +269,11 @@ def serve(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
               file=sys.stderr, flush=True)
         print(path, flush=True)
         _serve_pty(master, adapter, stop or threading.Event())
+        c = adapter.counters
+        print(f"motorid emulator: slcan adapter: {c['frames_to_host']} frames of the node "
+              f"for the host, {c['tx_overflow']} of them dropped (transmit buffer full: the "
+              f"host did not read in time); {c['frames_dropped_closed']} more while the "
+              "channel was closed", file=sys.stderr, flush=True)
     finally:
         os.close(slave)
         os.close(master)
@@ -276,13 +285,17 @@ def _serve_pty(fd: int, adapter: SlcanAdapter, stop: threading.Event) -> None:
 
     Host bytes are read before the node is polled, so a busy link never delays the host's
     heartbeat. Frames for the host wait in a transmit buffer of :data:`TX_BUFFER` bytes, as
-    in a USB adapter; when the host does not read fast enough, frames that do not fit are
-    dropped (``adapter.counters["tx_overflow"]``), and the host sees the gap. When ``stop``
-    is set, what the buffer holds is still written for up to 0.2 s.
+    in a USB adapter; when it is full and the host has taken no byte for :data:`TX_STALL`
+    seconds, frames that do not fit are dropped (``adapter.counters["tx_overflow"]``), and
+    the host sees the gap. While the host does take bytes the buffer may hold four times
+    as much: frames that fell due together because the emulator itself was not scheduled
+    are not the host's lag. When ``stop`` is set, what the buffer holds is still written
+    for up to 0.2 s.
     """
     node, out = adapter.node, bytearray()
     adapter.counters["tx_overflow"] = 0
     t0 = time.monotonic()
+    taken = t0  # when the host last took bytes, or had nothing left to take
     while not stop.is_set():
         wait = min(max(node.next_event_time() - (time.monotonic() - t0), 0.0), 0.05)
         readable, writable, _ = select.select([fd], [fd] if out else [], [], wait)
@@ -292,28 +305,35 @@ def _serve_pty(fd: int, adapter: SlcanAdapter, stop: threading.Event) -> None:
             except (BlockingIOError, InterruptedError):
                 data = b""
             out += adapter.feed(data, time.monotonic() - t0)
-        lines = adapter.poll(time.monotonic() - t0)
-        if len(out) + len(lines) <= TX_BUFFER:
+        now = time.monotonic()
+        lines = adapter.poll(now - t0)
+        room = TX_BUFFER if now - taken >= TX_STALL else 4 * TX_BUFFER
+        if len(out) + len(lines) <= room:
             out += lines
         else:  # the host lags: keep the lines that fit, drop (and count) the others
             for line in lines.splitlines(keepends=True):
-                if len(out) + len(line) > TX_BUFFER:
+                if len(out) + len(line) > room:
                     adapter.counters["tx_overflow"] += 1
                 else:
                     out += line
-        if out and (writable or not readable):
-            _write_some(fd, out)
+        if out and (writable or not readable) and _write_some(fd, out):
+            taken = now
+        if not out:
+            taken = now
     flushed = time.monotonic() + 0.2
     while out and time.monotonic() < flushed:
         if select.select([], [fd], [], 0.02)[1]:
             _write_some(fd, out)
 
 
-def _write_some(fd: int, out: bytearray) -> None:
+def _write_some(fd: int, out: bytearray) -> int:
+    """Write what the pty takes of ``out`` now; return the number of bytes taken."""
     try:
-        del out[:os.write(fd, out)]
+        n = os.write(fd, out)
     except (BlockingIOError, InterruptedError):
-        pass
+        return 0
+    del out[:n]
+    return n
 
 
 def add_can_arguments(parser: argparse.ArgumentParser) -> None:

@@ -64,7 +64,7 @@ from can.util import CAN_FD_DLC, len2dlc
 
 from motorid.transport.deadline import Deadline
 
-__all__ = ["SlcanBus", "SlcanDecoder", "SlcanError", "SlcanBitrateError", "create_bus",
+__all__ = ["SlcanBus", "SlcanDecoder", "SlcanError", "SlcanOptionError", "create_bus",
            "BITRATE_COMMANDS", "READER_OPTION", "READERS"]
 
 BITRATE_COMMANDS: dict[int, str] = {
@@ -97,8 +97,8 @@ class SlcanError(can.CanInitializationError):
     """The adapter could not be set up; the message is one line naming the fix."""
 
 
-class SlcanBitrateError(SlcanError, ValueError):
-    """A bitrate the slcan protocol cannot set."""
+class SlcanOptionError(SlcanError, ValueError):
+    """An option the reader cannot use: a bitrate slcan cannot set, an unknown reader."""
 
 
 class SlcanDecoder:
@@ -136,6 +136,7 @@ class SlcanDecoder:
         self.counters = {"frames": 0, "filtered": 0, "answers": 0, "bel": 0,
                          "bad_lines": 0, "garbage_bytes": 0}
         self._partial = b""
+        self._overlong = False  # skipping the rest of a line longer than any slcan line
         self._filters: tuple[tuple[int, int, bool | None], ...] = ()
 
     def set_filters(self, filters: can.typechecking.CanFilters | None) -> None:
@@ -147,6 +148,7 @@ class SlcanDecoder:
     def reset(self) -> None:
         """Forget the unfinished line, the frames and the answers held."""
         self._partial = b""
+        self._overlong = False
         self.messages.clear()
         self.answers.clear()
 
@@ -160,8 +162,19 @@ class SlcanDecoder:
             buf = buf.replace(b"\a", b"\a\r")
         lines = buf.split(b"\r")
         partial = lines.pop()
-        if len(partial) > _MAX_LINE:
-            self._bad(partial)
+        if self._overlong and lines:  # the rest of a line already counted as bad
+            self._overlong = False
+            rest = lines[0]
+            self.counters["garbage_bytes"] += len(rest) - rest.endswith(b"\a")
+            lines[0] = b"\a" if rest.endswith(b"\a") else None
+            if lines[0] is None:
+                del lines[0]
+        if len(partial) > _MAX_LINE:  # no line is this long: count it once, skip to its CR
+            if self._overlong:
+                self.counters["garbage_bytes"] += len(partial)
+            else:
+                self._bad(partial)
+                self._overlong = True
             partial = b""
         self._partial = partial
         messages, answers, filters = self.messages, self.answers, self._filters
@@ -342,7 +355,7 @@ class SlcanBus(can.BusABC):
     SlcanError
         The port does not open, is not an slcan adapter, or the adapter refuses a bitrate or
         the channel; one line naming the fix.
-    SlcanBitrateError
+    SlcanOptionError
         A bitrate the slcan protocol cannot set (a ``ValueError`` too).
     """
 
@@ -363,7 +376,7 @@ class SlcanBus(can.BusABC):
             channel, baud = channel.rsplit("@", 1)
             tty_baudrate = int(baud)
         if timing is None and bitrate is not None and int(bitrate) not in BITRATE_COMMANDS:
-            raise SlcanBitrateError(
+            raise SlcanOptionError(
                 f"bitrate {bitrate} bit/s cannot be set on an slcan adapter; use one of "
                 f"{', '.join(str(b) for b in sorted(BITRATE_COMMANDS))} (--bitrate)"
             )
@@ -574,8 +587,8 @@ class SlcanBus(can.BusABC):
         if timing is not None:
             timing = can.util.check_or_adjust_timing_clock(timing, valid_clocks=[8_000_000])
             self._command(f"s{timing.btr0:02X}{timing.btr1:02X}",
-                          f"bit timing of {timing.nom_bitrate} bit/s", replug)
-            self.bitrate = timing.nom_bitrate
+                          f"bit timing of {timing.bitrate} bit/s", replug)
+            self.bitrate = timing.bitrate
         elif self.bitrate is not None:
             self._command(BITRATE_COMMANDS[self.bitrate], f"bitrate {self.bitrate} bit/s",
                           replug)
@@ -637,13 +650,14 @@ def create_bus(config: dict[str, Any]) -> can.BusABC:
 
     Raises
     ------
-    ValueError
-        An unknown :data:`READER_OPTION`.
+    SlcanOptionError
+        An unknown :data:`READER_OPTION` (a ``ValueError`` too).
     """
     config = dict(config)
     reader = config.pop(READER_OPTION, "motorid")
     if reader not in READERS:
-        raise ValueError(f"{READER_OPTION} must be one of {', '.join(READERS)}, got {reader!r}")
+        raise SlcanOptionError(f"{READER_OPTION} must be one of {', '.join(READERS)}, got "
+                               f"{reader!r}; fix it in CAN_CONFIG or the bus options")
     if config.get("interface") == "slcan" and reader == "motorid":
         config.pop("interface")
         return SlcanBus(**config)
