@@ -25,6 +25,7 @@ from motorid.emulator.serial_pty import (
     SampleDigest,
 )
 from motorid.protocol.frames import StreamDecoder, encode_frame
+from motorid.protocol.messages import Done, Samples
 from motorid.signals import PRBS
 from motorid.transport import ExperimentRequest, SampleBlock
 from motorid.transport.serial import SerialTransport
@@ -126,6 +127,37 @@ def test_every_damaged_block_is_a_gap_and_every_other_sample_arrives_as_sent():
     # and what arrived is what the device sent, sample for sample
     assert host_digest(blocks, tr, request.sample_period).hexdigest() == report.digest
     assert report.bytes_dropped + report.bytes_duplicated + report.bytes_corrupted > 0
+
+
+class _LosesTheEnd(PtyDeviceServer):
+    """A link that loses an experiment's last block and its DONE (one fault can: the block's
+    delimiter), so only the device's later heartbeat answers say that it has finished."""
+
+    n_samples = 0
+
+    def _send(self, messages):
+        super()._send([m for m in messages if not isinstance(m, Done) and not (
+            isinstance(m, Samples) and m.k0 + len(m.u) >= self.n_samples)])
+
+
+def test_a_lost_last_block_and_done_are_a_counted_gap_not_a_stall():
+    request = ExperimentRequest(2, 0.001, 300, PRBS(high=6.0, low=-6.0), 10.0, 32)
+    server = _LosesTheEnd(EmulatedDevice())
+    server.n_samples = request.n_samples
+    stop = threading.Event()
+    thread = threading.Thread(target=server.serve_forever, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        with SerialTransport(server.path) as tr:
+            blocks = list(tr.run(request))  # no StallTimeout: the device says it is idle
+            stats = tr.last_stats
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        server.close()
+    assert blocks[-1].k0 + len(blocks[-1]) == 288
+    assert (stats.n_received, stats.gaps, stats.missing_samples) == (288, 1, 12)
+    assert stats.link["done_lost"] == 1 and stats.done_reason is None
 
 
 def test_the_report_line_reads_back():

@@ -43,6 +43,8 @@ import numpy as np
 from motorid.protocol.messages import (
     PROTOCOL_VERSION,
     Ack,
+    DeviceHeartbeat,
+    DeviceState,
     Done,
     DoneReason,
     ErrorCode,
@@ -458,6 +460,16 @@ class DeviceProtocolTransport(Transport):
                         f"experiment {request.experiment_id} before sample {next_k}; it zeroed "
                         "its output"
                     )
+                elif isinstance(msg, DeviceHeartbeat) and msg.state != DeviceState.RUNNING:
+                    # sent after the experiment ended: its DONE (or FAULT) was lost on the way
+                    if msg.state == DeviceState.FAULT:
+                        raise DeviceFault(
+                            f"{self._link_name()} stopped experiment {request.experiment_id} "
+                            f"on a fault before sample {next_k} (its FAULT message was lost); "
+                            "it zeroed its output"
+                        )
+                    stats.link["done_lost"] = 1
+                    return
         finally:
             stop_heartbeat.set()
             if heartbeat.is_alive():
