@@ -90,6 +90,7 @@ class Totals:
     unaccounted_gaps: int = 0
     aborted: int = 0
     aborted_samples: int = 0
+    unexplained_errors: int = 0
     errors: dict[str, int] = field(default_factory=dict)
 
 
@@ -142,21 +143,24 @@ def run_experiment(tr: SerialTransport, exp_id: int, n: int, totals: Totals,
     except TransportError as exc:
         error = type(exc).__name__
         totals.errors[error] = totals.errors.get(error, 0) + 1
+        print(f"experiment {exp_id}: {error}: {exc}", flush=True)
     stats = tr.last_stats
     report = reports.take(exp_id & 0xFFFF)
+    if error is not None:
+        print(f"  the emulator's {report.line()}", flush=True)
     totals.experiments += 1
     totals.planned += n
     totals.frames_damaged += report.frames_damaged
     totals.bytes_faulted += report.bytes_dropped + report.bytes_duplicated + report.bytes_corrupted
     totals.host_discarded += sum(stats.link.get(k, 0)
                                  for k in ("crc_errors", "cobs_errors", "oversize"))
-    if error is not None and stats.n_blocks == 0:
-        # the run ended before its first block: ACK of RUN lost (the device ran anyway)
+    if error is not None and stats.n_blocks == 0 and report.ack_damaged:
+        # the ACK of RUN was lost: the transport gave up, the device ran (until STOP)
         totals.aborted += 1
         totals.aborted_samples += n
-        if not report.ack_damaged:
-            totals.digest_mismatches += 1  # an abort the link does not explain
         return
+    if error is not None:
+        totals.unexplained_errors += 1
     totals.received += stats.n_received
     totals.missing += stats.missing_samples
     totals.gaps += stats.gaps
@@ -254,8 +258,11 @@ def main(argv: list[str] | None = None) -> int:
         f"| experiments ended by a lost ACK of RUN (their samples) | {t.aborted} "
         f"({t.aborted_samples:,}) |",
         f"| transport errors | {', '.join(f'{k} {v}' for k, v in t.errors.items()) or 'none'} |",
+        f"| errors the link damage does not explain | {t.unexplained_errors} |",
     ]
-    ok = t.digest_mismatches == 0 and t.unaccounted_gaps == 0 and t.missing == t.samples_damaged
+    ok = (t.digest_mismatches == 0 and t.unaccounted_gaps == 0 and t.unexplained_errors == 0
+          and t.missing == t.samples_damaged
+          and t.received + t.missing + t.aborted_samples == t.planned)
     verdict = ("every sample received was the one sent, and every lost block a counted gap"
                if ok else "CHECK FAILED: samples wrong or gaps not accounted for")
     print("\n".join(counts))

@@ -33,9 +33,22 @@ from motorid.protocol.frames import StreamDecoder, encode_message
 from motorid.protocol.messages import Ack, Done, DoneReason, Message, MessageType, Samples
 
 __all__ = ["LinkFaults", "PtyDeviceServer", "ByteFaults", "ExperimentLinkReport",
-           "SampleDigest"]
+           "SampleDigest", "late_by", "LATE_ARRIVAL"]
 
 _MAX_WAIT = 0.05
+
+LATE_ARRIVAL = 0.1
+"""Seconds by which host bytes read late (the emulator was not scheduled) count as earlier:
+at most one host heartbeat interval."""
+
+
+def late_by(elapsed: float, wait: float) -> float:
+    """How much earlier than now bytes read after a wait may have arrived (s, wall clock).
+
+    ``elapsed`` is the wall time since the loop last looked, ``wait`` what it meant to
+    wait; anything beyond (the process was not scheduled) up to :data:`LATE_ARRIVAL`.
+    """
+    return min(max(elapsed - wait - 0.01, 0.0), LATE_ARRIVAL)
 
 
 @dataclass(frozen=True)
@@ -375,26 +388,34 @@ class PtyDeviceServer:
         return b.dropped, b.duplicated, b.corrupted + self.frames_corrupted
 
     def serve_forever(self, stop: threading.Event | None = None) -> None:
-        """Serve until ``stop`` is set, the process is killed, or the device disconnects."""
+        """Serve until ``stop`` is set, the process is killed, or the device disconnects.
+
+        Host bytes that waited because this process was not scheduled (a loaded machine)
+        are handed to the device as having arrived up to :data:`LATE_ARRIVAL` earlier, so a
+        host whose heartbeats were on time does not trip the device's watchdog.
+        """
         device = self.device
+        woke = time.monotonic()
         try:
             while not (stop is not None and stop.is_set()) and not device.disconnected:
                 nxt = device.next_event_time()
                 wait = _MAX_WAIT if nxt is None else min(max(self._wall_until(nxt), 0.0),
                                                          _MAX_WAIT)
                 readable, _, _ = select.select([self._master], [], [], wait)
+                slept, woke = woke, time.monotonic()
                 if readable:
                     try:
                         data = os.read(self._master, 4096)
                     except OSError:  # no host has the slave open right now
                         data = b""
                     if data:
+                        arrival = self.now() - self.time_scale * late_by(woke - slept, wait)
                         before = self.decoder.counters.crc_errors
                         payloads = self.decoder.feed(data)
                         for _ in range(self.decoder.counters.crc_errors - before):
-                            self._send(device.receive_bad_crc(self.now()))
+                            self._send(device.receive_bad_crc(arrival))
                         for payload in payloads:
-                            self._send(device.receive_payload(payload, self.now()))
+                            self._send(device.receive_payload(payload, arrival))
                 self._send(device.poll(self.now()))
         finally:
             if device.disconnected:

@@ -38,6 +38,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from motorid.emulator.can_node import CanNode
+from motorid.emulator.serial_pty import late_by
 from motorid.protocol.can import CanFrame
 
 __all__ = ["BITRATE_COMMANDS", "SlcanAdapter", "encode_frame", "encode_frames", "serve", "main",
@@ -295,16 +296,18 @@ def _serve_pty(fd: int, adapter: SlcanAdapter, stop: threading.Event) -> None:
     node, out = adapter.node, bytearray()
     adapter.counters["tx_overflow"] = 0
     t0 = time.monotonic()
-    taken = t0  # when the host last took bytes, or had nothing left to take
+    taken = woke = t0  # when the host last took bytes, or had nothing left to take
     while not stop.is_set():
         wait = min(max(node.next_event_time() - (time.monotonic() - t0), 0.0), 0.05)
         readable, writable, _ = select.select([fd], [fd] if out else [], [], wait)
+        slept, woke = woke, time.monotonic()
         if readable:
             try:
                 data = os.read(fd, 4096)
             except (BlockingIOError, InterruptedError):
                 data = b""
-            out += adapter.feed(data, time.monotonic() - t0)
+            # bytes read late (this process was not scheduled) arrived earlier
+            out += adapter.feed(data, woke - t0 - late_by(woke - slept, wait))
         now = time.monotonic()
         lines = adapter.poll(now - t0)
         room = TX_BUFFER if now - taken >= TX_STALL else 4 * TX_BUFFER
