@@ -48,6 +48,16 @@ __all__ = [
     "min_fit_length",
     "PAPER_RESULTS",
     "LABELS",
+    "RunningEstimates",
+    "running_estimates",
+    "Validation",
+    "HeldOutExperiment",
+    "holdout_validation",
+    "frequency_response",
+    "frequency_band",
+    "poles_zeros",
+    "StudyViews",
+    "study_views",
 ]
 
 PAPER_RESULTS: dict[str, dict[str, Any]] = {
@@ -597,3 +607,337 @@ def _crb(result: StudyResult, data: list, true: Any) -> dict[str, Any] | None:
             "covariance": cov.tolist(), "n_experiments": len(result.experiment_ids),
             "note": "bound on the covariance of the pooled OE estimate; the OE row's "
                     "covariance should be close to it"}
+
+
+# -- what the plots and the viewer show ----------------------------------------------------
+
+RUNNING_POINTS = 30
+"""Experiment counts at which :func:`running_estimates` fits the pooled estimators."""
+
+HOLDOUT_SHARE = 0.2
+"""Share of the experiments :func:`holdout_validation` keeps out of the fit (at least one)."""
+
+
+@dataclass
+class RunningEstimates:
+    """Every estimator's estimate pooled over the first ``n`` experiments.
+
+    Attributes
+    ----------
+    n : ndarray of int, shape (m,)
+        Experiments pooled, at each checkpoint.
+    experiment_ids : ndarray of int, shape (m,)
+        Id of the last experiment pooled at each checkpoint.
+    theta, std : dict of str → ndarray, shape (m, p)
+        Estimate and its standard deviation (from the estimator's covariance; for
+        ``"mean"`` the standard error of the mean). NaN where a fit failed.
+    truth : ndarray, shape (p,), optional
+        The true parameters (simulated rigs).
+    crb_std : ndarray, shape (m, p), optional
+        √diag of the Cramér–Rao bound of the first ``n`` experiments at the truth.
+    """
+
+    n: np.ndarray
+    experiment_ids: np.ndarray
+    theta: dict[str, np.ndarray]
+    std: dict[str, np.ndarray]
+    truth: np.ndarray | None = None
+    crb_std: np.ndarray | None = None
+
+    def error(self, name: str) -> np.ndarray:
+        """‖θ̂_n − θ₀‖ of one estimator at each checkpoint (needs the truth)."""
+        if self.truth is None:
+            raise ValueError("no true parameters: the error is defined for simulated rigs")
+        return np.linalg.norm(self.theta[name] - self.truth, axis=1)
+
+    def crb_error(self) -> np.ndarray | None:
+        """√trace of the Cramér–Rao bound: the smallest RMS error ‖θ̂ − θ₀‖ of an
+        unbiased estimator, at each checkpoint."""
+        if self.crb_std is None:
+            return None
+        return np.sqrt(np.sum(self.crb_std**2, axis=1))
+
+
+def _checkpoints(n_total: int, points: int) -> np.ndarray:
+    if n_total <= points:
+        return np.arange(1, n_total + 1)
+    small = np.arange(1, min(10, points // 3) + 1)
+    rest = np.geomspace(small[-1] + 1, n_total, points - len(small))
+    return np.unique(np.r_[small, np.rint(rest).astype(int), n_total])
+
+
+def _true_reference(result: StudyResult) -> ident.Model | None:
+    if result.true is None:
+        return None
+    m = result.true["model"]
+    return m if (m.na, m.nb, m.nk) == (result.na, result.nb, result.nk) else None
+
+
+def running_estimates(records: Sequence[ExperimentRecord], result: StudyResult,
+                      points: int = RUNNING_POINTS) -> RunningEstimates:
+    """Each estimator of ``result`` re-fitted on the first n experiments, for growing n.
+
+    Parameters
+    ----------
+    records : sequence of ExperimentRecord
+        The study's experiments, in order, with their per-experiment fits (as after
+        :func:`analyse`).
+    result : StudyResult
+        Gives the orders, the pooled methods, the truth and the noise variance.
+    points : int
+        At most this many checkpoints (every n up to 10, then geometrically spaced).
+
+    Returns
+    -------
+    RunningEstimates
+    """
+    na, nb, nk, dt = result.na, result.nb, result.nk, result.dt
+    p = na + nb
+    fitcfg = FitConfig(na, nb, nk, tuple(result.methods))
+    min_len = min_fit_length(fitcfg)
+    per_exp = [pieces_to_experiments(r.pieces_kt, dt, min_len) for r in records]
+    usable = [i for i, ps in enumerate(per_exp) if ps]
+    ns = _checkpoints(len(usable), points) if usable else np.zeros(0, dtype=int)
+    ids = np.array([int(records[usable[n - 1]].experiment_id) for n in ns], dtype=int)
+    theta: dict[str, np.ndarray] = {}
+    std: dict[str, np.ndarray] = {}
+    if len(result.experiment_ids) > 1 and result.ok.any():
+        th = result.thetas
+        mean = np.full((len(ns), p), np.nan)
+        sem = np.full((len(ns), p), np.nan)
+        pos = {int(e): i for i, e in enumerate(result.experiment_ids)}
+        for j, n in enumerate(ns):
+            rows = [pos[int(records[i].experiment_id)] for i in usable[:n]]
+            sel = th[rows][result.ok[rows]]
+            if len(sel):
+                mean[j] = sel.mean(axis=0)
+            if len(sel) > 1:
+                sem[j] = sel.std(axis=0, ddof=1) / math.sqrt(len(sel))
+        theta["mean"], std["mean"] = mean, sem
+    for method in result.methods:
+        if method not in result.models:
+            continue
+        est = np.full((len(ns), p), np.nan)
+        sd = np.full((len(ns), p), np.nan)
+        for j, n in enumerate(ns):
+            data = [x for i in usable[:n] for x in per_exp[i]]
+            try:
+                with np.errstate(all="ignore"):
+                    m = ident.fit(data, method=method, na=na, nb=nb, nk=nk)
+            except (ValueError, RuntimeError, np.linalg.LinAlgError):
+                continue
+            est[j], sd[j] = m.theta, m.theta_std
+        theta[method], std[method] = est, sd
+    out = RunningEstimates(ns, ids, theta, std)
+    ref = _true_reference(result)
+    if ref is not None:
+        out.truth = np.asarray(ref.theta, dtype=float)
+        sigma2 = (result.crb or {}).get("noise_variance")
+        if sigma2 and sigma2 > 0 and len(ns):
+            out.crb_std = _running_crb(ref, [per_exp[i] for i in usable], ns, math.sqrt(sigma2))
+    return out
+
+
+def _running_crb(model: ident.Model, per_exp: list[list[ident.Experiment]], ns: np.ndarray,
+                 sigma: float) -> np.ndarray | None:
+    from motorid.ident import crb
+
+    infos = [crb.fisher_information(model, [np.asarray(e.u) for e in ps], sigma)
+             for ps in per_exp]
+    cum = np.cumsum(np.array(infos), axis=0)
+    out = np.full((len(ns), model.n_params), np.nan)
+    for j, n in enumerate(ns):
+        info = cum[n - 1]
+        scale = np.sqrt(np.diag(info))
+        if np.any(scale == 0):
+            continue
+        s = info / np.outer(scale, scale)
+        if np.linalg.cond(s) > 1e12:
+            continue
+        cov = np.linalg.inv(s) / np.outer(scale, scale)
+        out[j] = np.sqrt(np.clip(np.diag(cov), 0, None))
+    return out
+
+
+@dataclass
+class HeldOutExperiment:
+    """One validation record: its samples and every model's simulation of it."""
+
+    experiment_id: int
+    t: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    y_sim: dict[str, np.ndarray]
+    scored_from: int = 0
+    """First sample the fit % counts (0, or the start of a held-out tail of one record)."""
+
+
+@dataclass
+class Validation:
+    """Models fitted without the held-out experiments, scored on them.
+
+    Attributes
+    ----------
+    training_ids, held_out_ids : list of int
+        The experiments of each part (one record is split in time: ``held_out_ids`` is
+        then that record, scored on its tail).
+    models : dict of str → Model
+        The estimators re-fitted on the training part (``"mean"``: of its experiments).
+    records : list of HeldOutExperiment
+    fit_percent : dict of str → float
+        NRMSE fit (100 % = perfect) of each model's simulation on the held-out samples.
+    whiteness, cross : dict of str → CorrelationTest
+        Autocorrelation of each model's simulation error on the held-out data, and its
+        cross-correlation with u, with their confidence bands.
+    """
+
+    training_ids: list[int]
+    held_out_ids: list[int]
+    models: dict[str, Any]
+    records: list[HeldOutExperiment]
+    fit_percent: dict[str, float]
+    whiteness: dict[str, Any] = field(default_factory=dict)
+    cross: dict[str, Any] = field(default_factory=dict)
+    note: str = ""
+
+
+def holdout_validation(records: Sequence[ExperimentRecord], result: StudyResult,
+                       share: float = HOLDOUT_SHARE, lags: int = 20) -> Validation | None:
+    """Fit every estimator without the last ``share`` of the experiments and score it there.
+
+    With one record, its first two thirds are fitted and the whole record is simulated,
+    scored on its last third. Returns ``None`` when there is too little data to hold any
+    out.
+    """
+    na, nb, nk, dt = result.na, result.nb, result.nk, result.dt
+    fitcfg = FitConfig(na, nb, nk, tuple(result.methods))
+    min_len = min_fit_length(fitcfg)
+    usable = [r for r in records if pieces_to_experiments(r.pieces_kt, dt, min_len)]
+    if not usable:
+        return None
+    if len(usable) >= 2:
+        n_out = max(1, int(round(share * len(usable))))
+        train, test = usable[:-n_out], usable[-n_out:]
+        train_data = [x for r in train for x in pieces_to_experiments(r.pieces_kt, dt, min_len)]
+        test_pieces = [(r.experiment_id, piece) for r in test for piece in r.pieces_kt
+                       if len(piece[0]) > min_len]
+        scored_from = 0
+        note = (f"fitted on experiments {train[0].experiment_id}–{train[-1].experiment_id}, "
+                f"validated on {len(test)} held-out experiment(s)")
+    else:
+        rec = usable[0]
+        piece = max(rec.pieces_kt, key=lambda p: len(p[0]))
+        cut = (2 * len(piece[0])) // 3
+        if cut <= min_len or len(piece[0]) - cut < 2:
+            return None
+        k, t, u, y = piece
+        train_data = [ident.Experiment(u[:cut], y[:cut], dt)]
+        test_pieces = [(rec.experiment_id, piece)]
+        train, test = [rec], [rec]
+        scored_from = cut
+        note = f"fitted on the first {cut} samples, validated on the last {len(k) - cut}"
+    models: dict[str, Any] = {}
+    if len(train) > 1:
+        thetas = [r.model.theta for r in train if r.model is not None]
+        if thetas:
+            models["mean"] = ident.average([ident.Model(th, na, nb, nk, dt, method="arx")
+                                            for th in thetas])
+    for method in result.methods:
+        try:
+            with np.errstate(all="ignore"):
+                models[method] = ident.fit(train_data, method=method, na=na, nb=nb, nk=nk)
+        except (ValueError, RuntimeError, np.linalg.LinAlgError):
+            continue
+    ref = result.true["model"] if result.true is not None else None
+    if ref is not None:
+        models = {"true": ref, **models}
+    held = []
+    for e, (_k, t, u, y) in test_pieces:
+        sims = {name: np.asarray(m.simulate(u), dtype=float) for name, m in models.items()}
+        held.append(HeldOutExperiment(int(e), t, u, y, sims, scored_from))
+    fits: dict[str, float] = {}
+    white: dict[str, Any] = {}
+    cross: dict[str, Any] = {}
+    first = max(na, nb + nk - 1)
+    for name in models:
+        ys = np.concatenate([h.y[h.scored_from:] for h in held])
+        yh = np.concatenate([h.y_sim[name][h.scored_from:] for h in held])
+        try:
+            fits[name] = float(metrics.fit_percent(ys, yh))
+        except ValueError:  # a constant held-out output: no fit % to give
+            fits[name] = float("nan")
+        start = max(first, 0)
+        res = [(h.y - h.y_sim[name])[max(start, h.scored_from):] for h in held]
+        us = [h.u[max(start, h.scored_from):] for h in held]
+        n_lags = min(lags, min(len(x) for x in res) - 1)
+        if n_lags >= 1:
+            try:
+                white[name] = metrics.whiteness_test(res, lags=n_lags)
+                cross[name] = metrics.cross_correlation_test(res, us, lags=n_lags)
+            except ValueError:
+                pass
+    return Validation([int(r.experiment_id) for r in train], [int(r.experiment_id) for r in test],
+                      models, held, fits, white, cross, note)
+
+
+def frequency_response(model: Any, omega: np.ndarray) -> np.ndarray:
+    """Complex ``G(e^{jωh})`` of a model at angular frequencies ``omega`` (rad/s)."""
+    z1 = np.exp(-1j * np.asarray(omega, dtype=float) * model.dt)  # z^-1
+    num = np.polyval(np.asarray(model.b, dtype=float)[::-1], z1)
+    den = np.polyval(np.asarray(model.a, dtype=float)[::-1], z1)
+    return num / den
+
+
+def frequency_band(model: Any, omega: np.ndarray, draws: int = 300, seed: int = 0,
+                   level: float = 0.95) -> tuple[np.ndarray, np.ndarray] | None:
+    """Band of ``|G|`` (and of the phase, deg) that the parameter covariance implies.
+
+    Draws ``θ ~ N(θ̂, P)`` (seeded) and returns, per frequency, the ``level`` interval of
+    the magnitude and of the phase: ``(mag_lo_hi, phase_lo_hi)`` with shape (2, len(ω))
+    each. ``None`` without a covariance.
+    """
+    cov = getattr(model, "covariance", None)
+    if cov is None or not np.all(np.isfinite(cov)):
+        return None
+    rng = np.random.default_rng(seed)
+    try:
+        thetas = rng.multivariate_normal(np.asarray(model.theta), np.asarray(cov), size=draws,
+                                         check_valid="ignore", method="eigh")
+    except np.linalg.LinAlgError:
+        return None
+    z1 = np.exp(-1j * np.asarray(omega, dtype=float) * model.dt)
+    na, nk = model.na, model.nk
+    powers = z1[None, :] ** np.arange(1, na + 1)[:, None]
+    den = 1.0 + thetas[:, :na] @ powers
+    bpow = z1[None, :] ** (nk + np.arange(model.nb))[:, None]
+    num = thetas[:, na:] @ bpow
+    g = num / den
+    q = [(1 - level) / 2 * 100, (1 + level) / 2 * 100]
+    mag = np.percentile(np.abs(g), q, axis=0)
+    phase = np.percentile(np.unwrap(np.angle(g), axis=1) * 180 / np.pi, q, axis=0)
+    return mag, phase
+
+
+def poles_zeros(model: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Discrete poles and zeros (z-plane) of a model's ``B(z)/A(z)``."""
+    num, den = model._z_polynomials()
+    nz = np.flatnonzero(np.abs(num) > 0)
+    num = num[nz[0]:] if len(nz) else np.zeros(1)
+    zeros = np.roots(num) if len(num) > 1 else np.zeros(0, dtype=complex)
+    return np.roots(den) if len(den) > 1 else np.zeros(0, dtype=complex), zeros
+
+
+@dataclass
+class StudyViews:
+    """What the report's plots and the recording's model views show beyond the fits."""
+
+    running: RunningEstimates | None = None
+    validation: Validation | None = None
+
+
+def study_views(records: Sequence[ExperimentRecord], result: StudyResult) -> StudyViews:
+    """:func:`running_estimates` and :func:`holdout_validation` of a study, computed once."""
+    if not records:
+        return StudyViews()
+    running = running_estimates(records, result) if len(records) > 1 else None
+    return StudyViews(running, holdout_validation(records, result))

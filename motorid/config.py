@@ -8,6 +8,7 @@ A config has four tables (``[report]`` is optional)::
     [fit]         na nb nk methods
     [sim]         motor parameters J b R L K1 K2, seed, and rig options: noise_std
                   noise_percent encoder_cpr supply_voltage pwm_max friction, [sim.load]
+    [can]         bitrate: the CAN bus of the node (optional)
 
 Every error is a :class:`ConfigError` whose message is one line naming the file, the key,
 the value and what is allowed. Configs shipped with motorid (``configs/*.toml``, installed as
@@ -39,6 +40,7 @@ __all__ = [
     "FitConfig",
     "SimConfig",
     "ReportConfig",
+    "CanConfig",
     "Config",
     "load_config",
     "config_from_dict",
@@ -109,6 +111,18 @@ class ReportConfig:
 
 
 @dataclass(frozen=True)
+class CanConfig:
+    """``[can]``: the CAN bus a study's node sits on.
+
+    ``bitrate`` (bit/s) is the bus's; ``motorid run --can`` opens the interface at it
+    (``--bitrate`` overrides it), and an slcan adapter opens its channel only with one.
+    ``None`` leaves it to python-can's configuration.
+    """
+
+    bitrate: int | None = None
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole study configuration."""
 
@@ -117,6 +131,7 @@ class Config:
     fit: FitConfig
     sim: SimConfig
     report: ReportConfig = field(default_factory=ReportConfig)
+    can: CanConfig = field(default_factory=CanConfig)
     excitation_tables: dict[str, dict[str, Any]] = field(default_factory=dict)
     name: str = "config"
     source: str | None = None
@@ -144,6 +159,7 @@ class Config:
             "fit": {**dataclasses.asdict(self.fit), "methods": list(self.fit.methods)},
             "sim": sim,
             "report": dataclasses.asdict(self.report),
+            "can": {} if self.can.bitrate is None else {"bitrate": self.can.bitrate},
         }
 
     def with_overrides(self, *, experiments: int | None = None, excitation: str | None = None,
@@ -217,7 +233,10 @@ def load_config(name_or_path: str | Path = "paper") -> Config:
     return config_from_dict(data, name=name, source=str(path))
 
 
-_TABLES = ("experiment", "excitation", "fit", "sim", "report")
+_TABLES = ("experiment", "excitation", "fit", "sim", "report", "can")
+CAN_BITRATES = (10_000, 20_000, 50_000, 83_300, 100_000, 125_000, 250_000, 500_000,
+                750_000, 800_000, 1_000_000)
+"""Bit rates CAN interfaces offer (the slcan ``S0``–``S8`` set, 83.3k and 800k)."""
 _EXPERIMENT_KEYS = {f.name for f in dataclasses.fields(ExperimentConfig)}
 _FIT_KEYS = {"na", "nb", "nk", "methods"}
 _MOTOR_KEYS = ("J", "b", "R", "L", "K1", "K2")
@@ -292,9 +311,18 @@ def config_from_dict(data: dict[str, Any], name: str = "config",
     if not isinstance(paper, bool):
         raise ConfigError(f"{where}: [report] paper must be true or false, got {paper!r}")
 
+    can_d = dict(data.get("can", {}))
+    _check_keys(where, "can", can_d, {"bitrate"})
+    bitrate = can_d.get("bitrate")
+    if bitrate is not None:
+        _check_int(f"{where}: [can] bitrate", bitrate, 1, 8_000_000)
+        if bitrate not in CAN_BITRATES:
+            raise ConfigError(f"{where}: [can] bitrate = {bitrate} is not a CAN bit rate; "
+                              f"allowed {', '.join(str(b) for b in CAN_BITRATES)}")
+
     cfg = Config(experiment=experiment, excitation=excitation, fit=fit, sim=sim,
-                 report=ReportConfig(paper=paper), excitation_tables=tables, name=name,
-                 source=source)
+                 report=ReportConfig(paper=paper), can=CanConfig(bitrate=bitrate),
+                 excitation_tables=tables, name=name, source=source)
     _check_limit(cfg, where)
     return cfg
 

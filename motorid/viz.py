@@ -3,21 +3,30 @@
 One :class:`rerun.RecordingStream` per session (a fresh recording id), always writing
 ``recording.rrd``; optionally also a spawned viewer (``viewer=True``, only where there is a
 display) or a running viewer (``connect=URL``). Everything is sent with ``send_columns``:
-per block while an experiment runs, and the parameter estimates in batches.
+per block while an experiment runs, the estimates in batches, the model views at the end.
 
 Entities (signal first, then experiment, so one view overlays all experiments)::
 
     u/exp0003, y/exp0003            input (V) and speed (rad/s) of experiment 3 (the first
                                     OVERLAY_LIMIT experiments)
-    y_model/exp0003                 that experiment's fitted model simulated on its input
-    residual/exp0003                one-step prediction error of that model
-    u/session, y/session            every sample, one experiment after another
-    theta/<name>/{experiment,mean,upper,lower,rls,true}   estimates converging
-    step/{true,mean,arx,iv,sriv,oe,...}                    final step responses (paper Fig. 4–5)
+    u/session/exp0003, y/session/exp0003   every sample of experiment 3 on the device
+                                    clock (one series per experiment: no line across a rest)
+    theta/<p>/{experiment,mean,rls,true}        live: each experiment's LS, the running
+                                                mean (the paper), recursive LS, the truth
+    theta/<p>/<method>, theta/<p>/<method>_band/{upper,lower}, theta/<p>/crb/{upper,lower}
+                                    at the end: every estimator pooled over the first n
+                                    experiments, its ± band, the Cramér–Rao band
+    y_model/exp0003, residual/exp0003   the featured estimate simulated on experiment 3's
+                                    input, and the simulation error (MODEL_VIEW_EXPERIMENTS)
+    step/{true,continuous,mean,arx,iv,sriv,oe,...}   unit-step responses (paper Fig. 4–5)
 
-Timelines: ``t_exp`` (time since the experiment's first sample: overlays experiments and
-the step responses), ``time`` (device clock: the session one experiment after another) and
-``experiment`` (the estimates converging).
+Rerun 0.41 plots every view against the one active timeline, so every view is on one:
+``t`` (s) is the time since the experiment's start for the experiment views and since
+the step for the step responses, and the device clock for the session and the estimates
+(an estimate is placed at the end of the last experiment it pools). The estimates are
+also on the ``experiment`` sequence. Each view fixes its own x range, so all of them
+show their data when the recording opens. Colours are :mod:`motorid.colors`' (the
+PNGs' too). :func:`update_model_views` rewrites a recording's model views after a re-fit.
 """
 
 from __future__ import annotations
@@ -33,9 +42,11 @@ from urllib.parse import urlparse
 
 import numpy as np
 
+from motorid.colors import EXPERIMENT_CYCLE, rgb
 from motorid.sink import SinkBase
 
-__all__ = ["RerunSink", "default_blueprint", "OVERLAY_LIMIT", "ViewerUnreachable",
+__all__ = ["RerunSink", "default_blueprint", "log_model_views", "update_model_views",
+           "OVERLAY_LIMIT", "MODEL_VIEW_EXPERIMENTS", "TIMELINE", "ViewerUnreachable",
            "has_display", "probe_viewer", "rerun_executable"]
 
 OVERLAY_LIMIT = 50
@@ -111,36 +122,234 @@ def _td(seconds: np.ndarray) -> np.ndarray:
         "timedelta64[ns]")
 
 
-def default_blueprint(param_names: list[str], methods: list[str]) -> Any:
-    """The views a session opens with (stored inside the ``.rrd``)."""
+TIMELINE = "t"
+"""The timeline every view plots against (see the module docstring)."""
+
+MODEL_VIEW_EXPERIMENTS = 4
+"""Experiments the "model vs measurement" tab pairs with their model output."""
+
+
+def _range(lo: float, hi: float) -> Any:
     import rerun.blueprint as rrb
 
+    hi = hi if hi > lo else lo + 1.0
+    return rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=lo),
+                                                 end=rrb.TimeRangeBoundary.absolute(seconds=hi)))
+
+
+def default_blueprint(param_names: list[str], methods: list[str], *,
+                      experiment_seconds: float = 3.2, session: tuple[float, float] = (0.0, 1.0),
+                      step_seconds: float | None = None,
+                      model_experiments: list[int] | None = None) -> Any:
+    """The views a session opens with (stored inside the ``.rrd``).
+
+    Parameters
+    ----------
+    param_names, methods : list of str
+        The parameters (one estimates view each) and the pooled estimators.
+    experiment_seconds : float
+        Duration of one experiment: the x range of the experiment views.
+    session : (float, float)
+        Device-clock span of the session: the x range of the session and estimates views.
+    step_seconds : float, optional
+        x range of the step responses (default: one experiment).
+    model_experiments : list of int, optional
+        Experiments the "model vs measurement" tab shows (default: the first few).
+    """
+    import rerun.blueprint as rrb
+
+    exp_x = _range(0.0, experiment_seconds)
+    ses_x = _range(*session)
+    no_legend = rrb.PlotLegend(visible=False)
+    corner = rrb.PlotLegend(corner="RightBottom")
     experiments = rrb.Vertical(
-        rrb.TimeSeriesView(origin="u", name="input u (V), by experiment"),
-        rrb.TimeSeriesView(origin="y", name="speed y (rad/s), by experiment"),
+        rrb.TimeSeriesView(origin="u", name="input u (V) of each experiment", axis_x=exp_x,
+                           plot_legend=no_legend, contents=["+ /u/**", "- /u/session/**"]),
+        rrb.TimeSeriesView(origin="y", name="speed y (rad/s) of each experiment, x: time since "
+                           "its start (s)", axis_x=exp_x, plot_legend=no_legend,
+                           contents=["+ /y/**", "- /y/session/**"]),
         name="experiments",
     )
+    chosen = model_experiments if model_experiments is not None else list(
+        range(MODEL_VIEW_EXPERIMENTS))
+    pairs = [f"+ /{what}/exp{e:04d}" for e in chosen for what in ("y", "y_model")]
     model = rrb.Vertical(
-        rrb.TimeSeriesView(name="model vs measurement",
-                           contents=["+ /y/**", "+ /y_model/**"]),
-        rrb.TimeSeriesView(origin="residual", name="residuals (rad/s)"),
+        rrb.TimeSeriesView(name="model (line) vs measurement (dots), rad/s; one colour per "
+                           "experiment", contents=pairs or ["+ /y_model/**"], axis_x=exp_x,
+                           plot_legend=corner),
+        rrb.TimeSeriesView(name="simulation error y − model (rad/s)", axis_x=exp_x,
+                           contents=[f"+ /residual/exp{e:04d}" for e in chosen]
+                           or ["+ /residual/**"], plot_legend=no_legend),
         name="model vs measurement",
     )
-    estimates = rrb.Grid(
-        *[rrb.TimeSeriesView(origin=f"theta/{p}", name=f"{p} over experiments")
-          for p in param_names],
-        name="estimates (timeline: experiment)",
+    estimates = rrb.Vertical(
+        rrb.TextDocumentView(origin="estimates_key", name="colours"),
+        rrb.Grid(*[rrb.TimeSeriesView(origin=f"theta/{p}", name=f"{p}: estimate after each "
+                                      "experiment, x: device time (s)", axis_x=ses_x,
+                                      plot_legend=no_legend)
+                   for p in param_names]),
+        row_shares=[1, 9],
+        name="estimates",
     )
-    step = rrb.TimeSeriesView(origin="step", name="step response: true vs estimated")
-    session = rrb.Vertical(
-        rrb.TimeSeriesView(contents=["+ /u/session"], name="u (V), device time"),
-        rrb.TimeSeriesView(contents=["+ /y/session"], name="y (rad/s), device time"),
-        name="session (timeline: time)",
+    step = rrb.TimeSeriesView(origin="step", name="unit-step response, speed per volt "
+                              "((rad/s)/V), x: time since the step (s)",
+                              axis_x=_range(0.0, step_seconds or experiment_seconds),
+                              plot_legend=corner)
+    session_tab = rrb.Vertical(
+        rrb.TimeSeriesView(contents=["+ /u/session/**"], name="u (V), device time (s)",
+                           axis_x=ses_x, plot_legend=no_legend),
+        rrb.TimeSeriesView(contents=["+ /y/session/**"], name="y (rad/s), device time (s)",
+                           axis_x=ses_x, plot_legend=no_legend),
+        name="session",
     )
     return rrb.Blueprint(
-        rrb.Tabs(experiments, model, estimates, step, session),
-        rrb.TimePanel(timeline="t_exp"),
+        rrb.Tabs(experiments, model, estimates, rrb.Vertical(step, name="step response"),
+                 session_tab),
+        rrb.TimePanel(timeline=TIMELINE, play_state="paused"),
     )
+
+
+def _lines(rec: Any, entity: str, name: str, rgb_color: list[int], width: float = 1.5,
+           step: bool = False) -> None:
+    import rerun as rr
+
+    kw = {"interpolation_mode": "StepAfter"} if step else {}
+    rec.log(entity, rr.SeriesLines(names=[name], colors=[rgb_color], widths=[width], **kw),
+            static=True)
+
+
+def _points(rec: Any, entity: str, name: str, rgb_color: list[int], size: float = 2.0) -> None:
+    import rerun as rr
+
+    rec.log(entity, rr.SeriesPoints(names=[name], colors=[rgb_color], markers=["circle"],
+                                    marker_sizes=[size]), static=True)
+
+
+def _send(rec: Any, entity: str, t: np.ndarray, values: np.ndarray,
+          sequence: np.ndarray | None = None) -> None:
+    import rerun as rr
+
+    ok = np.isfinite(values)
+    if not ok.any():
+        return
+    idx = [rr.TimeColumn(TIMELINE, duration=_td(np.asarray(t)[ok]))]
+    if sequence is not None:
+        idx.append(rr.TimeColumn("experiment", sequence=np.asarray(sequence, dtype=np.int64)[ok]))
+    rec.send_columns(entity, indexes=idx, columns=_scalars(np.asarray(values)[ok]))
+
+
+def _session_span(ctx: Any) -> tuple[float, float]:
+    ex = ctx.config.experiment
+    return 0.0, ex.experiments * (ex.samples * ex.sample_period + ex.rest)
+
+
+def _experiment_color(e: int) -> list[int]:
+    return rgb(EXPERIMENT_CYCLE[e % len(EXPERIMENT_CYCLE)])
+
+
+ESTIMATES_KEY = (
+    "**blue** output error (OE, the default, ± σ thin) · **orange** IV · **pink** SRIV · "
+    "**purple** pooled LS · **green** mean of LS (the paper) · **red** true ± √CRB · "
+    "**grey dots** one experiment's LS · **olive** recursive LS (live). Estimators pooled "
+    "over the first n experiments, placed at the end of the n-th; hover a line for its name."
+)
+"""The colour key of the estimates tab (the same colours as estimates.png)."""
+
+
+def log_model_views(rec: Any, result: Any, records: list[Any], views: Any,
+                    param_names: list[str]) -> list[int]:
+    """Log what the fits show: running estimates, model outputs, step responses.
+
+    Parameters
+    ----------
+    rec : rerun.RecordingStream
+        The recording.
+    result : StudyResult
+        The fits.
+    records : list of ExperimentRecord
+        The experiments (their device times place the estimates on ``t``).
+    views : StudyViews
+        The running estimates (and the held-out validation).
+    param_names : list of str
+        ``a1 … b_nb``.
+
+    Returns
+    -------
+    list of int
+        The experiments paired with their model output.
+    """
+    import rerun as rr
+
+    from motorid.report import featured_estimator
+
+    end_time = {int(r.experiment_id): float(r.t[-1]) for r in records if len(r.t)}
+    start_time = {int(r.experiment_id): float(r.t[0]) - int(r.k[0]) * result.dt
+                  for r in records if len(r.t)}
+    featured = featured_estimator(result)
+    running = getattr(views, "running", None)
+    if running is not None and len(running.n):
+        t_end = np.array([end_time.get(int(e), np.nan) for e in running.experiment_ids])
+        for j, p in enumerate(param_names):
+            for name, est in running.theta.items():
+                if name == "mean":
+                    continue  # the live running mean is there already, at every experiment
+                label = f"{p}, {result.label(name)}, first n"
+                _lines(rec, f"theta/{p}/{name}", label, rgb(name),
+                       2.5 if name == featured else 1.5)
+                _send(rec, f"theta/{p}/{name}", t_end, est[:, j], running.experiment_ids)
+                if name == featured:
+                    sd = running.std[name][:, j]
+                    for side, sign in (("upper", 1), ("lower", -1)):
+                        _lines(rec, f"theta/{p}/{name}_band/{side}",
+                               f"{p}, {name.upper()} {'+' if sign > 0 else '−'} σ",
+                               rgb(name), 0.8)
+                        _send(rec, f"theta/{p}/{name}_band/{side}", t_end, est[:, j] + sign * sd,
+                              running.experiment_ids)
+            if running.truth is not None and running.crb_std is not None:
+                for side, sign in (("upper", 1), ("lower", -1)):
+                    _lines(rec, f"theta/{p}/crb/{side}",
+                           f"{p}, true {'+' if sign > 0 else '−'} √CRB", rgb("true"), 0.8)
+                    _send(rec, f"theta/{p}/crb/{side}", t_end,
+                          running.truth[j] + sign * running.crb_std[:, j], running.experiment_ids)
+    rec.log("estimates_key", rr.TextDocument(ESTIMATES_KEY, media_type="text/markdown"),
+            static=True)
+    chosen: list[int] = []
+    model = result.models.get(featured) if featured else None
+    if model is not None:
+        for r in records[:MODEL_VIEW_EXPERIMENTS]:
+            e = int(r.experiment_id)
+            t0 = start_time.get(e)
+            if t0 is None:
+                continue
+            chosen.append(e)
+            c = _experiment_color(e)
+            _lines(rec, f"y_model/exp{e:04d}", f"model ({featured.upper()}), exp {e}", c, 2.0)
+            _lines(rec, f"residual/exp{e:04d}", f"y − model, exp {e}", c, 1.2)
+            for _k, tt, u, y in r.pieces_kt:
+                ysim = model.simulate(u)
+                _send(rec, f"y_model/exp{e:04d}", tt - t0, ysim)
+                _send(rec, f"residual/exp{e:04d}", tt - t0, y - ysim)
+    steps = result.step_responses()
+    tt = steps.pop("t")
+    for name, y in steps.items():
+        _lines(rec, f"step/{name}", result.label(name), rgb(name),
+               3.0 if name == featured else (2.2 if name == "true" else 1.5))
+        _send(rec, f"step/{name}", tt, y)
+    if result.continuous_step is not None:
+        tc, yc = result.continuous_step
+        _lines(rec, "step/continuous", result.label("continuous"), rgb("continuous"), 1.0)
+        _send(rec, "step/continuous", tc, yc)
+    return chosen
+
+
+def _model_blueprint(result: Any, records: list[Any], chosen: list[int]) -> Any:
+    times = [float(x) for r in records if len(r.t) for x in (r.t[0], r.t[-1])]
+    session = (min(times), max(times)) if times else (0.0, 1.0)
+    longest = max((len(r.t) for r in records), default=2)
+    return default_blueprint(result.param_names, list(result.methods),
+                             experiment_seconds=longest * result.dt, session=session,
+                             step_seconds=(max(result.step_samples, 2) - 1) * result.dt,
+                             model_experiments=chosen)
 
 
 class RerunSink(SinkBase):
@@ -156,6 +365,12 @@ class RerunSink(SinkBase):
         Also stream to the viewer at this gRPC URL (probed first).
     overlay_limit : int
         Experiments logged as their own series (the rest only in ``*/session``).
+
+    Attributes
+    ----------
+    views : StudyViews or None
+        After :meth:`finish`: the running estimates and the held-out validation it logged
+        (the report plots the same, without computing them again).
     """
 
     def __init__(self, path: str | Path, *, viewer: bool = False, connect: str | None = None,
@@ -166,11 +381,12 @@ class RerunSink(SinkBase):
         self.overlay_limit = overlay_limit
         self.notes: list[str] = []
         self.rec: Any = None
-        self._session_t: list[np.ndarray] = []
-        self._session_u: list[np.ndarray] = []
-        self._session_y: list[np.ndarray] = []
+        self.views: Any = None
+        self.records: list[Any] = []
+        self._session: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._session_styled: set[int] = set()
         self._buffered = 0
-        self._est_rows: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = []
+        self._est_rows: list[tuple[int, float, np.ndarray, np.ndarray, np.ndarray | None]] = []
         self._last_flush = time.monotonic()
         self._t0: dict[int, float] = {}
         self.param_names: list[str] = []
@@ -178,14 +394,17 @@ class RerunSink(SinkBase):
 
     # -- runner sink API ---------------------------------------------------------------------
     def start(self, ctx: Any) -> None:
-        """Open the recording and its sinks; log static styling and the true parameters."""
+        """Open the recording and its sinks; log static styling."""
         import rerun as rr
 
         t = time.perf_counter()
         self.ctx = ctx
         self.param_names = list(ctx.param_names)
         self.rec = rr.RecordingStream("motorid", recording_id=uuid.uuid4())
-        bp = default_blueprint(self.param_names, list(ctx.methods))
+        ex = ctx.config.experiment
+        bp = default_blueprint(self.param_names, list(ctx.methods),
+                               experiment_seconds=ex.samples * ex.sample_period,
+                               session=_session_span(ctx))
         sinks: list[Any] = [rr.FileSink(str(self.path))]
         if self.connect:
             probe_viewer(self.connect)
@@ -199,71 +418,40 @@ class RerunSink(SinkBase):
                                   "recording later with `motorid view SESSION`")
         self.rec.set_sinks(*sinks, default_blueprint=bp)
         for p in self.param_names:
-            self.rec.log(f"theta/{p}/experiment", rr.SeriesPoints(names=[f"{p}, one experiment"],
-                                                                   markers=["circle"],
-                                                                   marker_sizes=[1.5]),
-                         static=True)
-            for what, name, color, width in (
-                ("mean", f"{p}, mean of experiments (paper)", [0, 120, 255], 2.0),
-                ("upper", f"{p}, mean + std", [150, 180, 255], 1.0),
-                ("lower", f"{p}, mean − std", [150, 180, 255], 1.0),
-                ("rls", f"{p}, recursive LS (live)", [255, 140, 0], 1.5),
-                ("true", f"{p}, true", [0, 170, 0], 1.5),
-            ):
-                self.rec.log(f"theta/{p}/{what}",
-                             rr.SeriesLines(names=[name], colors=[color], widths=[width]),
-                             static=True)
+            _points(self.rec, f"theta/{p}/experiment", f"{p}, one experiment's LS",
+                    rgb("experiment"), 1.5)
+            _lines(self.rec, f"theta/{p}/mean", f"{p}, mean of LS (paper)", rgb("mean"), 2.0)
+            _lines(self.rec, f"theta/{p}/rls", f"{p}, recursive LS (live)", rgb("rls"), 1.2)
+            _lines(self.rec, f"theta/{p}/true", f"{p}, true", rgb("true"), 1.5)
         self.logging_seconds += time.perf_counter() - t
 
     def block(self, block: Any) -> None:
         """Log one block: its experiment's series and the session series."""
-        import rerun as rr
-
         t = time.perf_counter()
         e = block.experiment_id
         if e not in self._t0:
             self._t0[e] = float(block.t[0]) - block.k0 * self.ctx.sample_period
+            if e < self.overlay_limit:
+                c = _experiment_color(e)
+                _lines(self.rec, f"u/exp{e:04d}", f"u, exp {e}", c, 1.0, step=True)
+                _points(self.rec, f"y/exp{e:04d}", f"y, exp {e}", c, 1.5)
         if e < self.overlay_limit:
-            idx = [rr.TimeColumn("t_exp", duration=_td(block.t - self._t0[e])),
-                   rr.TimeColumn("time", duration=_td(block.t))]
-            self.rec.send_columns(f"u/exp{e:04d}", indexes=idx,
-                                  columns=_scalars(block.u))
-            self.rec.send_columns(f"y/exp{e:04d}", indexes=idx,
-                                  columns=_scalars(block.y))
-        self._session_t.append(block.t)
-        self._session_u.append(block.u)
-        self._session_y.append(block.y)
+            _send(self.rec, f"u/exp{e:04d}", block.t - self._t0[e], block.u)
+            _send(self.rec, f"y/exp{e:04d}", block.t - self._t0[e], block.y)
+        self._session.append((e, block.t, block.u, block.y))
         self._buffered += len(block)
         if self._buffered >= _SESSION_BUFFER or self.ctx.realtime:
             self._send_session()
         self.logging_seconds += time.perf_counter() - t
 
     def experiment_end(self, record: Any, live: Any) -> None:
-        """Log the experiment's model output and residuals, and the estimates so far."""
-        import rerun as rr
-
+        """Log the estimates so far; break the session lines at the rest that follows."""
         t = time.perf_counter()
-        e = record.experiment_id
-        if record.model is not None and e < self.overlay_limit and len(record.k):
-            t0 = self._t0.get(e, float(record.t[0]))
-            for piece in record.pieces_kt:
-                k, tt, u, y = piece
-                if len(k) <= self.ctx.first_row:
-                    continue
-                ysim = record.model.simulate(u)
-                ypred = record.model.predict(u, y)
-                idx = [rr.TimeColumn("t_exp", duration=_td(tt - t0)),
-                       rr.TimeColumn("time", duration=_td(tt))]
-                self.rec.send_columns(f"y_model/exp{e:04d}", indexes=idx,
-                                      columns=_scalars(ysim))
-                r = self.ctx.first_row
-                idx_r = [rr.TimeColumn("t_exp", duration=_td(tt[r:] - t0)),
-                         rr.TimeColumn("time", duration=_td(tt[r:]))]
-                self.rec.send_columns(f"residual/exp{e:04d}", indexes=idx_r,
-                                      columns=_scalars((y - ypred)[r:]))
+        self.records.append(record)
         theta = record.model.theta if record.model is not None else np.full(
             len(self.param_names), np.nan)
-        self._est_rows.append((e, theta, live.mean.copy(), live.std.copy(),
+        t_end = float(record.t[-1]) if len(record.t) else np.nan
+        self._est_rows.append((record.experiment_id, t_end, theta, live.mean.copy(),
                                None if live.rls is None else live.rls.copy()))
         if self.ctx.realtime:
             # a live viewer and a reader of the file see each experiment as it ends
@@ -277,35 +465,15 @@ class RerunSink(SinkBase):
         self.logging_seconds += time.perf_counter() - t
 
     def finish(self, result: Any) -> None:
-        """Log the final step comparison and close the recording."""
-        import rerun as rr
+        """Log the model views (running estimates, model outputs, step) and close."""
+        from motorid.analysis import study_views
 
         t = time.perf_counter()
         self._send_estimates()
         self._send_session()
-        steps = result.step_responses()
-        tt = _td(steps["t"])
-        colors = {"true": [0, 170, 0], "continuous": [120, 120, 120], "mean": [0, 120, 255],
-                  "first": [0, 0, 0], "arx": [200, 0, 200], "iv": [255, 140, 0],
-                  "sriv": [220, 40, 40], "oe": [0, 180, 180]}
-        for name, y in steps.items():
-            if name == "t":
-                continue
-            label = result.label(name)
-            self.rec.log(f"step/{name}", rr.SeriesLines(names=[label],
-                                                         colors=[colors.get(name, [90, 90, 90])],
-                                                         widths=[2.0 if name == "true" else 1.5]),
-                         static=True)
-            self.rec.send_columns(f"step/{name}", indexes=[rr.TimeColumn("t_exp", duration=tt)],
-                                  columns=_scalars(y))
-        if result.continuous_step is not None:
-            tc, yc = result.continuous_step
-            self.rec.log("step/continuous", rr.SeriesLines(names=[result.label("continuous")],
-                                                            colors=[colors["continuous"]],
-                                                            widths=[1.0]), static=True)
-            self.rec.send_columns("step/continuous",
-                                  indexes=[rr.TimeColumn("t_exp", duration=_td(tc))],
-                                  columns=_scalars(yc))
+        self.views = study_views(self.records, result)
+        chosen = log_model_views(self.rec, result, self.records, self.views, self.param_names)
+        self.rec.send_blueprint(_model_blueprint(result, self.records, chosen))
         self._close()
         self.logging_seconds += time.perf_counter() - t
 
@@ -327,49 +495,102 @@ class RerunSink(SinkBase):
             self.rec = None
 
     def _send_session(self) -> None:
-        import rerun as rr
-
         if not self._buffered:
             return
-        t = np.concatenate(self._session_t)
-        idx = [rr.TimeColumn("time", duration=_td(t))]
-        self.rec.send_columns("u/session", indexes=idx,
-                              columns=_scalars(np.concatenate(self._session_u)))
-        self.rec.send_columns("y/session", indexes=idx,
-                              columns=_scalars(np.concatenate(self._session_y)))
-        self._session_t.clear()
-        self._session_u.clear()
-        self._session_y.clear()
+        by_exp: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+        for e, t, u, y in self._session:
+            by_exp.setdefault(e, []).append((t, u, y))
+        for e, parts in by_exp.items():
+            # one series per experiment: no line is drawn across the rest between two
+            if e not in self._session_styled:
+                self._session_styled.add(e)
+                _lines(self.rec, f"u/session/exp{e:04d}", "u", [90, 90, 90], 1.0, step=True)
+                _lines(self.rec, f"y/session/exp{e:04d}", "y", [0, 0, 0], 1.0)
+            t = np.concatenate([x[0] for x in parts])
+            _send(self.rec, f"u/session/exp{e:04d}", t, np.concatenate([x[1] for x in parts]))
+            _send(self.rec, f"y/session/exp{e:04d}", t, np.concatenate([x[2] for x in parts]))
+        self._session.clear()
         self._buffered = 0
 
     def _send_estimates(self) -> None:
-        import rerun as rr
-
         if not self._est_rows:
             return
         seq = np.array([r[0] for r in self._est_rows], dtype=np.int64)
-        theta = np.array([r[1] for r in self._est_rows], dtype=float)
-        mean = np.array([r[2] for r in self._est_rows], dtype=float)
-        std = np.array([r[3] for r in self._est_rows], dtype=float)
+        t_end = np.array([r[1] for r in self._est_rows], dtype=float)
+        theta = np.array([r[2] for r in self._est_rows], dtype=float)
+        mean = np.array([r[3] for r in self._est_rows], dtype=float)
         has_rls = self._est_rows[-1][4] is not None
         rls = (np.array([r[4] if r[4] is not None else np.full(len(self.param_names), np.nan)
                          for r in self._est_rows]) if has_rls else None)
-        idx = [rr.TimeColumn("experiment", sequence=seq)]
         true = self.ctx.true_theta
+        ok_t = np.isfinite(t_end)
         for j, p in enumerate(self.param_names):
-            series = {"experiment": theta[:, j], "mean": mean[:, j],
-                      "upper": mean[:, j] + std[:, j], "lower": mean[:, j] - std[:, j]}
+            series = {"experiment": theta[:, j], "mean": mean[:, j]}
             if rls is not None:
                 series["rls"] = rls[:, j]
             if true is not None and j < len(true):
                 series["true"] = np.full(len(seq), true[j])
             for what, values in series.items():
-                ok = np.isfinite(values)
-                if not ok.any():
-                    continue
-                self.rec.send_columns(
-                    f"theta/{p}/{what}",
-                    indexes=[rr.TimeColumn("experiment", sequence=seq[ok])] if not ok.all()
-                    else idx,
-                    columns=_scalars(values[ok]))
+                _send(self.rec, f"theta/{p}/{what}", t_end[ok_t], values[ok_t], seq[ok_t])
         self._est_rows.clear()
+
+
+def update_model_views(path: str | Path, result: Any, records: list[Any], views: Any) -> Path:
+    """Rewrite a session's recording with the model views of a new fit.
+
+    The measured samples (``u/*``, ``y/*``) are copied from the recording as they are; the
+    estimates (per experiment, running mean, recursive LS and every pooled estimator), the
+    model outputs and the step responses are logged again from ``result``, and the
+    blueprint is replaced. The new file is written beside the old one and renamed over it.
+    """
+    import rerun as rr
+
+    from motorid import ident
+
+    path = Path(path)
+    reader = rr.chunk.RrdReader(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    rec = rr.RecordingStream("motorid", recording_id=uuid.uuid4())
+    try:
+        rec.save(str(tmp))
+        rec.send_chunks(reader.stream().filter(content=["+ /u/**", "+ /y/**"]))
+        names = result.param_names
+        for p in names:
+            _points(rec, f"theta/{p}/experiment", f"{p}, one experiment's LS", rgb("experiment"))
+            _lines(rec, f"theta/{p}/mean", f"{p}, mean of LS (paper)", rgb("mean"), 2.0)
+            _lines(rec, f"theta/{p}/rls", f"{p}, recursive LS", rgb("rls"), 1.2)
+            _lines(rec, f"theta/{p}/true", f"{p}, true", rgb("true"), 1.5)
+        rows = []
+        rls = ident.RecursiveLeastSquares(result.na, result.nb, result.nk)
+        ok_thetas = []
+        for r, theta, ok in zip(records, result.thetas, result.ok, strict=False):
+            if not len(r.t):
+                continue
+            for _k, _t, u, y in r.pieces_kt:
+                rls.new_experiment()
+                rls.update(u, y)
+            if ok:
+                ok_thetas.append(theta)
+            mean = np.mean(ok_thetas, axis=0) if ok_thetas else np.full(len(names), np.nan)
+            rows.append((int(r.experiment_id), float(r.t[-1]), theta, mean,
+                         np.asarray(rls.theta, dtype=float)))
+        if rows:
+            seq = np.array([x[0] for x in rows])
+            t_end = np.array([x[1] for x in rows])
+            true = np.asarray(result.true["theta"]) if result.true is not None and len(
+                result.true["theta"]) == len(names) else None
+            for j, p in enumerate(names):
+                series = {"experiment": np.array([x[2][j] for x in rows]),
+                          "mean": np.array([x[3][j] for x in rows]),
+                          "rls": np.array([x[4][j] for x in rows])}
+                if true is not None:
+                    series["true"] = np.full(len(rows), true[j])
+                for what, values in series.items():
+                    _send(rec, f"theta/{p}/{what}", t_end, values, seq)
+        chosen = log_model_views(rec, result, records, views, names)
+        rec.send_blueprint(_model_blueprint(result, records, chosen))
+        rec.flush()
+    finally:
+        rec.disconnect()
+    tmp.replace(path)
+    return path

@@ -1,13 +1,14 @@
-"""The ``motorid`` command: run, fit, view, sessions, ports, emulate.
+"""The ``motorid`` command: run, fit, view, sessions, ports, config, emulate.
 
 One module per subcommand (:mod:`motorid.cli.run`, :mod:`~motorid.cli.fit`,
 :mod:`~motorid.cli.view`, :mod:`~motorid.cli.sessions`, :mod:`~motorid.cli.ports`); each
 adds its parser and runs it. The commands only parse arguments, wire the parts together
 (transports, runner, sinks, analysis, report) and print; the work is done by those parts.
 
-Exit codes: 0 success; 1 a device or link failed (the session is kept, marked aborted);
-2 bad input (config, options, files, an unwritable folder); 130 interrupted with Ctrl+C
-(output zeroed, session marked aborted, every sample so far on disk).
+Exit codes: 0 success; 1 a device or link failed (the session is kept, marked aborted),
+or a long run was not confirmed; 2 bad input (config, options, files, an unwritable
+folder); 130 interrupted with Ctrl+C (output zeroed, session marked aborted, every sample so
+far on disk); ``view`` exits 143 on SIGTERM and 129 on SIGHUP, its viewer ended.
 """
 
 from __future__ import annotations
@@ -18,11 +19,12 @@ import sys
 
 import motorid
 from motorid.cli import common, fit, ports, run, sessions, view
+from motorid.cli import config as config_cmd
 from motorid.cli.common import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError, err
 
 __all__ = ["main", "build_parser", "UsageError"]
 
-COMMANDS = (run, fit, view, sessions, ports)
+COMMANDS = (run, fit, view, sessions, ports, config_cmd)
 """Subcommand modules, in the order ``--help`` lists them (``emulate`` comes last)."""
 
 
@@ -47,7 +49,8 @@ def build_parser(emulator: bool = True) -> argparse.ArgumentParser:
 
 
 def _add_emulate(sub: argparse._SubParsersAction, emulator: bool) -> None:
-    emulate_help = "run a simulated device on a pty or a CAN bus"
+    emulate_help = ("serve a simulated device on a pseudo-terminal: the serial protocol "
+                    "(--serial) or an slcan CAN adapter with a node behind it (--slcan)")
     if not emulator:
         em = sub.add_parser("emulate", help=emulate_help, add_help=False)
         em.set_defaults(func=None)
@@ -60,8 +63,11 @@ def _add_emulate(sub: argparse._SubParsersAction, emulator: bool) -> None:
         em.set_defaults(func=common.unavailable(f"the device emulator cannot be loaded ({e})"))
         return
     em = sub.add_parser("emulate", help=emulate_help,
-                        description="Run a simulated motorid device that speaks the wire "
-                                    "protocol (see docs/protocol.md).")
+                        description="Run a simulated motorid device on a pseudo-terminal: "
+                                    "--serial speaks the serial protocol (docs/protocol.md), "
+                                    "--slcan presents an slcan USB-CAN adapter with a motorid "
+                                    "CAN node behind it (docs/protocol-can.md). Its path is "
+                                    "the first line of stdout.")
     emulate_arguments(em)
     em.set_defaults(func=_emulate)
 

@@ -15,8 +15,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     """Add ``fit`` and its options."""
     f = sub.add_parser(
         "fit", help="re-fit a session, or fit a CSV file",
-        description="Re-fit a session from its samples.csv (rewrites models.json, models.mat "
-                    "and report.md), or fit someone else's data with --csv.")
+        description="Re-fit a session from its samples.csv (rewrites models.json, models.mat, "
+                    "report.md and the recording's model views; estimates of the same orders "
+                    "that this fit does not compute are kept, a models.json of other orders "
+                    "is kept as models-<time>.json), or fit someone else's data with --csv.")
     f.add_argument("session", nargs="?", help="session folder (sessions/<id>)")
     f.add_argument("--method", nargs="+", metavar="M",
                    help="estimators to run: arx iv sriv oe (default: the config's [fit] methods)")
@@ -57,17 +59,37 @@ def _fit_csv(args: argparse.Namespace) -> int:
 
 
 def _refit(args: argparse.Namespace) -> int:
-    from motorid.analysis import refit_session, session_config, with_orders
-    from motorid.report import print_results, write_results
+    from motorid.analysis import (
+        fit_records,
+        refit_session,
+        session_config,
+        session_records,
+        study_views,
+        with_orders,
+    )
+    from motorid.report import keep_earlier_estimates, print_results, write_results
     from motorid.session import load_session, update_summary
+    from motorid.viz import update_model_views
 
     data = load_session(args.session)
     cfg = session_config(data.meta)
-    result = refit_session(data, with_orders(cfg.fit, args.orders, args.method), config=cfg)
-    write_results(data.path, result, data.meta, plots=not args.no_plots)
+    fit = with_orders(cfg.fit, args.orders, args.method)
+    result = refit_session(data, fit, config=cfg)
+    kept = keep_earlier_estimates(data.path, result)
+    records = session_records(data)
+    fit_records(records, fit, data.sample_period)
+    views = study_views(records, result)
+    write_results(data.path, result, data.meta, plots=not args.no_plots, records=records,
+                  views=views)
     update_summary(data.path, data.meta, result.summary())
+    rrd = data.path / "recording.rrd"
+    if rrd.is_file():
+        update_model_views(rrd, result, records, views)
     print_results(result)
-    print(f"re-fitted {args.session}: models.json, models.mat and report.md rewritten")
+    if kept:
+        print(kept)
+    print(f"re-fitted {args.session}: models.json, models.mat, report.md"
+          f"{' and the recording' if rrd.is_file() else ''} rewritten")
     return EXIT_OK
 
 

@@ -16,7 +16,8 @@ from motorid.cli.common import (
     load_study_config,
 )
 
-__all__ = ["add_parser", "cmd", "make_transport", "EXCITATIONS"]
+__all__ = ["add_parser", "cmd", "make_transport", "planned_seconds", "EXCITATIONS",
+           "CONFIRM_SECONDS"]
 
 EXCITATIONS = ("step", "prbs", "multisine", "chirp")
 
@@ -41,7 +42,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="serial baud rate (default 1000000; the firmware also speaks 115200)")
     r.add_argument("--node", type=count, default=0, help="CAN node id, 0..63 (default 0)")
     r.add_argument("--bitrate", type=positive_int, default=None,
-                   help="CAN bit rate in bit/s (default: the interface's own)")
+                   help="CAN bit rate in bit/s (default: the config's [can] bitrate, e.g. "
+                        "1000000 in the can config; else python-can's configuration)")
     r.add_argument("--config", metavar="FILE", default=None,
                    help="study config: a TOML file or the name of a shipped config "
                         "(paper, uno, can); default paper (the paper's study)")
@@ -69,7 +71,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "rerun+http://127.0.0.1:9876/proxy")
     r.add_argument("--no-plots", action="store_true",
                    help="write report.md without its PNG plots (faster)")
-    r.add_argument("--quiet", action="store_true", help="no progress bar and no table")
+    r.add_argument("--quiet", action="store_true",
+                   help="print nothing but errors (no progress bar, no table, no paths)")
+    r.add_argument("--yes", "-y", action="store_true",
+                   help="start a real-time run longer than 5 minutes without asking")
     r.set_defaults(func=cmd)
 
 
@@ -89,8 +94,9 @@ def make_transport(args: argparse.Namespace, cfg: Any) -> tuple[str, Any]:
         if not args.can.strip():
             raise ValueError("--can is empty; give a channel such as can0 or INTERFACE:CHANNEL "
                              "such as socketcan:can0 or slcan:/dev/ttyACM0")
+        bitrate = args.bitrate if args.bitrate is not None else cfg.can.bitrate
         return "can", create_transport("can", channel=args.can, node=args.node,
-                                       bitrate=args.bitrate)
+                                       bitrate=bitrate)
     return "sim", create_transport("sim", config=cfg, realtime=args.realtime)
 
 
@@ -120,6 +126,15 @@ def cmd(args: argparse.Namespace) -> int:
         err(f"the {('serial' if args.port is not None else 'CAN')} transport cannot be loaded "
             f"({e})")
         return EXIT_USAGE
+    realtime = args.realtime or args.port is not None or args.can is not None
+    seconds = planned_seconds(cfg)
+    if not args.quiet:
+        print(planned_line(cfg, seconds, realtime), file=sys.stderr)
+    if realtime and seconds > CONFIRM_SECONDS and not args.yes and _interactive():
+        if not _confirm(f"this run takes {_duration(seconds)}; start it? [y/N] "):
+            transport.close()
+            print("not started (pass --yes to skip this question)", file=sys.stderr)
+            return EXIT_FAILED
     if args.connect:
         try:
             probe_viewer(args.connect)
@@ -147,7 +162,8 @@ def cmd(args: argparse.Namespace) -> int:
     show = not args.quiet
     sinks: list[Any] = [session, rerun] + ([ProgressBar()] if show else [])
     runner = Runner(transport, cfg, sinks=sinks)
-    print(f"session {session.path}", file=sys.stderr)
+    if show:
+        print(f"session {session.path}", file=sys.stderr)
     try:
         with transport:
             result = runner.run()
@@ -162,12 +178,56 @@ def cmd(args: argparse.Namespace) -> int:
     except ValueError as e:  # a request the config let through but the runner refused
         err(str(e))
         return EXIT_USAGE
-    for note in rerun.notes:
+    for note in rerun.notes if show else ():
         print(f"note: {note}", file=sys.stderr)
     from motorid.report import print_results, write_results
 
-    write_results(session.path, result, session.meta, plots=not args.no_plots)
+    write_results(session.path, result, session.meta, plots=not args.no_plots,
+                  records=runner.records, views=rerun.views)
     if show:
         print_results(result)
-    print(f"session complete: {session.path}")
+        print(f"session complete: {session.path}")
     return EXIT_OK
+
+
+CONFIRM_SECONDS = 300.0
+"""A real-time run planned longer than this asks before it starts (on a terminal)."""
+
+
+def planned_seconds(cfg: Any) -> float:
+    """Device time a study takes: every experiment's samples and the rests between them."""
+    ex = cfg.experiment
+    n = ex.experiments
+    return n * ex.samples * ex.sample_period + max(n - 1, 0) * ex.rest
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    if h:
+        return f"{h} h {m:02d} min"
+    if m:
+        return f"{m} min {s:02d} s"
+    return f"{s} s"
+
+
+def planned_line(cfg: Any, seconds: float, realtime: bool) -> str:
+    """One line: the study's size and how long it runs."""
+    ex = cfg.experiment
+    what = (f"planned: {ex.experiments} experiments × {ex.samples} samples at "
+            f"{ex.sample_period:g} s, {ex.rest:g} s rests: {_duration(seconds)}")
+    return what + ("" if realtime else " of simulated time (it runs as fast as it can)")
+
+
+def _interactive() -> bool:
+    return sys.stdin.isatty() and sys.stderr.isatty()
+
+
+def _confirm(question: str) -> bool:
+    print(question, end="", file=sys.stderr, flush=True)
+    try:
+        answer = sys.stdin.readline()
+    except (EOFError, KeyboardInterrupt):
+        return False
+    return answer.strip().lower() in ("y", "yes")

@@ -1,30 +1,154 @@
-"""``motorid view``: open a session's recording in the Rerun viewer (or serve the web viewer)."""
+"""``motorid view``: open a session's recording in the Rerun viewer (or serve the web viewer).
+
+The viewer runs as a child process. It is ended on every way out of the command: Ctrl+C,
+SIGTERM, SIGHUP, an error of its own, and (on Linux) even when this process is killed,
+through the kernel's parent-death signal. ``--web`` takes free ports where the asked ones
+are taken, waits until the server answers, and prints the address that opens the
+recording (``?url=`` names the gRPC server), not Rerun's welcome page.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
 import signal
+import socket
 import subprocess
+import sys
+import tempfile
+import time
 from pathlib import Path
+from typing import Any
+from urllib.parse import quote
 
 from motorid.argtypes import positive_int
-from motorid.cli.common import EXIT_INTERRUPTED, EXIT_USAGE, err
+from motorid.cli.common import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, err
 
-__all__ = ["add_parser", "cmd"]
+__all__ = ["add_parser", "cmd", "viewer_url", "free_port", "EXIT_TERMINATED", "EXIT_HANGUP"]
+
+EXIT_TERMINATED, EXIT_HANGUP = 128 + signal.SIGTERM, 128 + signal.SIGHUP
+START_TIMEOUT = 60.0
+"""Seconds the web viewer may take to answer before ``view --web`` gives up."""
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Add ``view`` and its options."""
     v = sub.add_parser("view", help="open a session's recording in the Rerun viewer",
-                       description="Open recording.rrd of a session in the Rerun viewer.")
+                       description="Open recording.rrd of a session in the Rerun viewer, or "
+                                   "with --web serve it on 127.0.0.1 and print the address "
+                                   "that opens it in a browser. Ctrl+C (or SIGTERM) stops "
+                                   "the viewer.")
     v.add_argument("session", help="session folder")
     v.add_argument("--web", action="store_true",
                    help="serve the web viewer on 127.0.0.1 instead of opening a window")
     v.add_argument("--port", type=positive_int, default=9090,
-                   help="--web: HTTP port of the web viewer (default 9090)")
+                   help="--web: HTTP port of the web viewer (default 9090; a free one if "
+                        "taken)")
     v.add_argument("--grpc-port", type=positive_int, default=9876,
-                   help="--web: port of the gRPC server the web viewer reads (default 9876)")
+                   help="--web: port of the gRPC server the web viewer reads (default 9876; "
+                        "a free one if taken)")
     v.set_defaults(func=cmd)
+
+
+def viewer_url(web_port: int, grpc_port: int, host: str = "127.0.0.1") -> str:
+    """The web viewer's address that opens the recording served on ``grpc_port``."""
+    return f"http://{host}:{web_port}/?url=" + quote(f"rerun+http://{host}:{grpc_port}/proxy",
+                                                      safe="")
+
+
+def _port_free(port: int, host: str = "127.0.0.1") -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port(host: str = "127.0.0.1", avoid: tuple[int, ...] = ()) -> int:
+    """A TCP port nothing listens on now (chosen by the kernel)."""
+    while True:
+        with socket.socket() as s:
+            s.bind((host, 0))
+            port = s.getsockname()[1]
+        if port not in avoid:
+            return port
+
+
+class _Stop(Exception):
+    """SIGTERM or SIGHUP arrived: leave, ending the viewer."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_stop(signum: int, frame: Any) -> None:
+    raise _Stop(signum)
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+    """Linux: the child gets SIGTERM when this process dies, even by SIGKILL."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _end(proc: subprocess.Popen) -> None:
+    """Stop the viewer: SIGTERM to its process group, SIGKILL after 5 s."""
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    try:
+        proc.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait()
+
+
+def _wait_listening(proc: subprocess.Popen, port: int, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            return False
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return True
+        except OSError:
+            time.sleep(0.1)
+    return False
+
+
+def _last_line(log: Any) -> str:
+    log.seek(0)
+    lines = [ln.strip() for ln in log.read().decode("utf-8", "replace").splitlines() if ln.strip()]
+    return lines[-1] if lines else "no output"
+
+
+def _ports(args: argparse.Namespace) -> tuple[int, int, list[str]]:
+    notes = []
+    web, grpc = args.port, args.grpc_port
+    if web == grpc:
+        raise ValueError(f"--port and --grpc-port are both {web}; give two different ports")
+    if not _port_free(web):
+        new = free_port(avoid=(grpc,))
+        notes.append(f"port {web} is taken; the web viewer uses {new} instead")
+        web = new
+    if not _port_free(grpc):
+        new = free_port(avoid=(web,))
+        notes.append(f"port {grpc} is taken; the gRPC server uses {new} instead")
+        grpc = new
+    return web, grpc, notes
 
 
 def cmd(args: argparse.Namespace) -> int:
@@ -35,25 +159,54 @@ def cmd(args: argparse.Namespace) -> int:
     if not rrd.is_file():
         err(f"{rrd} not found; give a session folder made by `motorid run`")
         return EXIT_USAGE
-    cmd = rerun_executable()
+    command = rerun_executable()
+    url = None
     if args.web:
-        cmd += ["--serve-web", "--bind", "127.0.0.1", "--port", str(args.grpc_port),
-                "--web-viewer-port", str(args.port), str(rrd)]
-        print(f"serving the web viewer on http://127.0.0.1:{args.port} (Ctrl+C to stop)")
+        try:
+            web, grpc, notes = _ports(args)
+        except ValueError as e:
+            err(str(e))
+            return EXIT_USAGE
+        for note in notes:
+            print(f"note: {note}", file=sys.stderr)
+        command += ["--serve-web", "--bind", "127.0.0.1", "--port", str(grpc),
+                    "--web-viewer-port", str(web), str(rrd)]
+        url = (web, viewer_url(web, grpc))
     else:
         if not has_display():
             err("no display here to open the viewer; use `motorid view --web SESSION` and "
-                 "open the printed address in a browser")
+                "open the printed address in a browser")
             return EXIT_USAGE
-        cmd.append(str(rrd))
-    proc = subprocess.Popen(cmd)
-    try:
-        return proc.wait()
-    except KeyboardInterrupt:
-        proc.send_signal(signal.SIGINT)  # the viewer may not share our terminal
+        command.append(str(rrd))
+    previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGTERM, signal.SIGHUP)}
+    proc = None
+    with tempfile.TemporaryFile() as log:
         try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        return EXIT_INTERRUPTED
+            proc = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log,
+                                    stderr=subprocess.STDOUT, start_new_session=True,
+                                    preexec_fn=_die_with_parent if sys.platform == "linux"
+                                    else None)
+            if url is not None:
+                if not _wait_listening(proc, url[0], START_TIMEOUT):
+                    err(f"the web viewer did not start: {_last_line(log)}")
+                    return EXIT_FAILED
+                print(f"web viewer: {url[1]}", flush=True)
+                print("open that address in a browser; Ctrl+C stops the viewer",
+                      file=sys.stderr, flush=True)
+            code = proc.wait()
+            if code != 0:
+                err(f"the viewer ended with exit code {code}: {_last_line(log)}")
+                return EXIT_FAILED
+            return EXIT_OK
+        except KeyboardInterrupt:
+            return EXIT_INTERRUPTED
+        except _Stop as stop:
+            return EXIT_TERMINATED if stop.signum == signal.SIGTERM else EXIT_HANGUP
+        except OSError as e:
+            err(f"the viewer cannot be started: {e}")
+            return EXIT_FAILED
+        finally:
+            if proc is not None:
+                _end(proc)
+            for s, handler in previous.items():
+                signal.signal(s, handler)

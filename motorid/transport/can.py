@@ -203,6 +203,10 @@ class CanTransport(DeviceProtocolTransport):
             return (f"the bus reported {self._error_frames} error frames ({self._last_error}): "
                     "check that every node uses the same bitrate and that the bus is "
                     "terminated (120 Ω at both ends)")
+        if "bitrate" not in (self._bus_config or self._requested):
+            return (f"no bit rate was set: give --bitrate (or [can] bitrate in the config, or "
+                    f"CAN_BITRATE), since an slcan adapter does not open its channel without "
+                    f"one; also check that node {self.node} is powered and on this bus")
         return (f"check that node {self.node} is powered and on this bus, its node id, and "
                 "the bitrate (--bitrate)")
 
