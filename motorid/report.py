@@ -300,7 +300,8 @@ def plot_step(result: StudyResult, path: Path) -> Path:
 
 
 def _estimate_limits(values: list[np.ndarray]) -> tuple[float, float]:
-    v = np.concatenate([np.ravel(x) for x in values if x is not None and np.size(x)])
+    parts = [np.ravel(x) for x in values if x is not None and np.size(x)]
+    v = np.concatenate(parts) if parts else np.zeros(0)
     v = v[np.isfinite(v)]
     if not len(v):
         return -1.0, 1.0

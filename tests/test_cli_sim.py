@@ -98,7 +98,7 @@ def test_paper_report_and_exports(paper_session):
     mat = loadmat(folder / "models.mat")
     oe = mat["oe"][0, 0]
     models = load_models(folder)
-    np.testing.assert_allclose(oe["A"].ravel(), models["oe"].a, rtol=1e-15)
+    np.testing.assert_allclose(oe["F"].ravel(), models["oe"].a, rtol=1e-15)  # B/F form
     np.testing.assert_allclose(oe["B"].ravel(), models["oe"].b, rtol=1e-15)
     assert float(oe["Ts"].ravel()[0]) == 0.1
     tf = transfer_function(folder, "oe")
@@ -115,10 +115,11 @@ def test_paper_recording_matches_the_csv(paper_session):
     assert reader.recordings()[0].application_id == "motorid"
     paths = set(reader.store().schema().entity_paths())
     for e in range(N_PAPER):
-        assert {f"/u/exp{e:04d}", f"/y/exp{e:04d}", f"/y_model/exp{e:04d}",
-                f"/residual/exp{e:04d}"} <= paths
+        assert {f"/u/exp{e:04d}", f"/y/exp{e:04d}", f"/y/session/exp{e:04d}"} <= paths
+    for e in range(4):  # a few experiments paired with the featured model's output
+        assert {f"/y_model/exp{e:04d}", f"/residual/exp{e:04d}"} <= paths
     assert {"/step/true", "/step/oe", "/step/continuous", "/theta/a1/mean",
-            "/theta/b2/rls"} <= paths
+            "/theta/b2/rls", "/theta/a1/oe", "/theta/a1/iv", "/theta/a1/sriv"} <= paths
 
     def column(entity, timeline):
         ts, vs = [], []
@@ -131,12 +132,13 @@ def test_paper_recording_matches_the_csv(paper_session):
         order = np.argsort(t, kind="stable")
         return t[order], v[order]
 
-    t, y = column("/y/session", "time")
+    parts = [column(f"/y/session/exp{e:04d}", "t") for e in range(N_PAPER)]
+    t, y = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
     assert len(y) == len(rows)
     np.testing.assert_array_equal(y, rows[:, 4])
     np.testing.assert_array_equal(t, np.rint(rows[:, 2] * 1e9).astype(np.int64))
     for e in (0, N_PAPER - 1):
-        t, u = column(f"/u/exp{e:04d}", "t_exp")
+        t, u = column(f"/u/exp{e:04d}", "t")
         sel = rows[rows[:, 0] == e]
         assert len(u) == len(sel) == 32
         np.testing.assert_array_equal(u, sel[:, 3])
@@ -164,6 +166,8 @@ def test_fit_on_the_session_reproduces_models_json(paper_session, tmp_path):
     other = json.loads((copy / "models.json").read_text())
     assert other["orders"] == {"na": 1, "nb": 1, "nk": 1}
     assert set(other["models"]) == {"first", "mean", "arx", "oe"}
+    kept = list(copy.glob("models-*.json"))  # the estimates of orders 2 2 1, kept whole
+    assert len(kept) == 1 and json.loads(kept[0].read_text()) == before
 
 
 def test_sessions_table_lists_the_run(paper_session, capsys):
@@ -311,49 +315,194 @@ def test_ports_prints_the_table(capsys):
 def test_version_and_help(capsys):
     import motorid
 
-    for cmd in ([], ["run"], ["fit"], ["view"], ["sessions"], ["ports"], ["emulate"]):
+    for cmd in ([], ["run"], ["fit"], ["view"], ["sessions"], ["ports"], ["config"],
+                ["emulate"]):
         with pytest.raises(SystemExit) as info:
             main([*cmd, "--help"])
         assert info.value.code == 0
     out = capsys.readouterr().out
     for option in ("--sim", "--port", "--can", "--experiments", "--excitation", "--seed",
-                   "--realtime", "--no-viewer", "--connect", "--orders", "--csv", "--web"):
+                   "--realtime", "--no-viewer", "--connect", "--orders", "--csv", "--web",
+                   "--yes", "--quiet", "--slcan", "config show NAME"):
         assert option in out
     with pytest.raises(SystemExit):
         main(["--version"])
     assert motorid.__version__ in capsys.readouterr().out
 
 
-def test_view_web_serves_the_recording_on_localhost(paper_session):
-    import socket
-    import urllib.request
-
-    folder, _ = paper_session
-    ports = []
-    for _ in range(2):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            ports.append(s.getsockname()[1])
+def _start_view(folder: Path, *ports: int) -> tuple[subprocess.Popen, str]:
     proc = subprocess.Popen([sys.executable, "-m", "motorid", "view", "--web", "--port",
                              str(ports[0]), "--grpc-port", str(ports[1]), str(folder)],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
+    line = proc.stdout.readline()  # printed once the server answers
+    assert line.startswith("web viewer: http://127.0.0.1:"), (line, proc.stderr.read())
+    return proc, line.split(": ", 1)[1].strip()
+
+
+def _stop(proc: subprocess.Popen, sig: int) -> int:
+    proc.send_signal(sig)
     try:
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{ports[0]}/", timeout=1) as r:
-                    assert r.status == 200
-                    break
-            except OSError:
-                assert proc.poll() is None and time.monotonic() < deadline
-                time.sleep(0.2)
+        return proc.wait(timeout=20)
     finally:
-        os.killpg(proc.pid, signal.SIGINT)  # Ctrl+C reaches the whole process group
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
+        if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
         proc.stdout.close()
-    assert proc.returncode in (0, 130, -signal.SIGINT)
+        proc.stderr.close()
+
+
+def _free_ports(n: int) -> list[int]:
+    import socket
+
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def _bindable(port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129),
+                                       (signal.SIGINT, 130)])
+def test_view_web_prints_the_recordings_url_and_ends_its_server_on_every_signal(
+        paper_session, sig, code):
+    import urllib.request
+    from urllib.parse import quote
+
+    folder, _ = paper_session
+    web, grpc = _free_ports(2)
+    proc, url = _start_view(folder, web, grpc)
+    assert url == (f"http://127.0.0.1:{web}/?url=" +
+                   quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe=""))
+    with urllib.request.urlopen(url, timeout=5) as r:
+        assert r.status == 200
+    assert _stop(proc, sig) == code
+    assert _bindable(web) and _bindable(grpc)  # the rerun child is gone with both ports
+    # and the same ports serve again at once
+    proc, again = _start_view(folder, web, grpc)
+    assert again == url
+    assert _stop(proc, signal.SIGTERM) == 143
+
+
+def test_view_web_takes_a_free_port_when_the_asked_one_is_taken(paper_session):
+    import socket
+
+    folder, _ = paper_session
+    web, grpc = _free_ports(2)
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", web))
+        holder.listen()
+        proc, url = _start_view(folder, web, grpc)
+        try:
+            assert f":{web}/" not in url and f"%3A{grpc}%2F" in url
+        finally:
+            assert _stop(proc, signal.SIGTERM) == 143
+
+
+def test_config_show_prints_the_effective_config_as_toml(tmp_path, capsys):
+    import tomllib
+
+    from motorid.config import config_from_dict, load_config
+
+    assert main(["config", "show", "can"]) == 0
+    out = capsys.readouterr().out
+    assert "shipped configs: can, paper, uno" in out
+    data = tomllib.loads(out)
+    assert data["can"] == {"bitrate": 1_000_000}
+    again = config_from_dict(data, name="can")
+    assert again.to_dict() == {**load_config("can").to_dict(), "source": None}
+    assert main(["config", "show", "nope"]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_quiet_prints_nothing_but_errors(tmp_path):
+    r = motorid("run", "--sim", "--experiments", "2", "--quiet", "--no-plots", cwd=tmp_path)
+    assert r.returncode == 0 and r.stdout == "" and r.stderr == ""
+    (tmp_path / "bad.toml").write_text("[can]\nbitrate = 123\n")
+    r = motorid("run", "--sim", "--config", "bad.toml", "--quiet", cwd=tmp_path)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.startswith("motorid: error: config") and "[can] bitrate = 123" in r.stderr
+
+
+def test_a_long_realtime_run_asks_first_on_a_terminal(tmp_path):
+    import pty
+
+    from motorid.cli.run import planned_seconds
+    from motorid.config import load_config
+
+    assert planned_seconds(load_config("paper")) == 200 * 3.2 + 199 * 5.0
+    # not a terminal: a real-time run prints its duration and starts without asking
+    r = motorid("run", "--sim", "--realtime", "--experiments", "1", "--samples", "8",
+                "--no-plots", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.startswith("planned: 1 experiments × 8 samples at 0.1 s, 5 s rests: 1 s\n")
+    # on a terminal a real-time run over 5 minutes waits for an answer; "n" leaves it
+    pid, fd = pty.fork()
+    if pid == 0:  # pragma: no cover - the child
+        os.chdir(tmp_path)
+        os.execv(sys.executable, [sys.executable, "-m", "motorid", "run", "--sim", "--realtime",
+                                  "--experiments", "60", "--out", "s"])
+    seen = b""
+    deadline = time.monotonic() + 60
+    while b"[y/N]" not in seen and time.monotonic() < deadline:
+        try:
+            seen += os.read(fd, 1024)
+        except OSError:
+            break
+    assert b"this run takes 8 min 07 s; start it? [y/N]" in seen, seen
+    os.write(fd, b"n\n")
+    rest = b""
+    while True:
+        try:
+            chunk = os.read(fd, 1024)
+        except OSError:
+            break
+        if not chunk:
+            break
+        rest += chunk
+    _, status = os.waitpid(pid, 0)
+    os.close(fd)
+    assert os.waitstatus_to_exitcode(status) == 1 and b"not started" in rest
+    assert not (tmp_path / "s").exists()
+
+
+def test_fit_with_fewer_methods_keeps_the_others_and_updates_the_recording(paper_session,
+                                                                          tmp_path):
+    import shutil
+
+    import rerun as rr
+
+    folder, _ = paper_session
+    copy = tmp_path / folder.name
+    shutil.copytree(folder, copy)
+    before = json.loads((copy / "models.json").read_text())
+    r = motorid("fit", str(copy), "--method", "arx", "oe", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "kept the earlier IV, SRIV estimate(s)" in r.stdout
+    after = json.loads((copy / "models.json").read_text())
+    assert set(after["models"]) == set(before["models"])
+    for name in ("iv", "sriv"):
+        assert after["models"][name] == before["models"][name]
+    # the recording now holds the re-fit's model views over the same measured samples
+    reader = rr.chunk.RrdReader(copy / "recording.rrd")
+    paths = set(reader.store().schema().entity_paths())
+    assert {"/theta/a1/iv", "/theta/a1/oe", "/step/sriv", "/y/session/exp0000"} <= paths
+    r = motorid("fit", str(copy), "--orders", "1", "2", "1", "--method", "oe", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    reader = rr.chunk.RrdReader(copy / "recording.rrd")
+    paths = set(reader.store().schema().entity_paths())
+    assert "/theta/b2/oe" in paths and "/theta/a2/oe" not in paths

@@ -36,20 +36,35 @@ def test_sink_overlays_the_first_experiments_and_keeps_every_sample(tmp_path, mo
     paths = set(reader.store().schema().entity_paths())
     assert {"/u/exp0000", "/u/exp0001", "/y/exp0001"} <= paths
     assert "/u/exp0002" not in paths  # beyond the overlay limit: only in the session series
-    assert _rows(reader, "/y/session", "time") == 3 * 32
-    assert _rows(reader, "/u/exp0001", "t_exp") == 32
-    assert _rows(reader, "/residual/exp0000", "t_exp") == 30  # rows with every lag
-    for what in ("experiment", "mean", "upper", "lower", "rls", "true"):
+    # every sample on the device clock, one series per experiment (no line across a rest)
+    assert [_rows(reader, f"/y/session/exp{e:04d}", "t") for e in range(3)] == [32] * 3
+    assert _rows(reader, "/u/exp0001", "t") == 32
+    assert _rows(reader, "/residual/exp0000", "t") == 32  # the featured model's sim. error
+    for what in ("experiment", "mean", "rls", "true"):
         assert _rows(reader, f"/theta/b1/{what}", "experiment") == 3
-    assert _rows(reader, "/step/oe", "t_exp") == 32
+        assert _rows(reader, f"/theta/b1/{what}", "t") == 3
+    for what in ("oe", "iv", "sriv", "arx", "oe_band/upper", "crb/lower"):
+        assert _rows(reader, f"/theta/b1/{what}", "t") == 3, what  # pooled over the first n
+    assert _rows(reader, "/step/oe", "t") == 32
     assert sink.logging_seconds > 0
+    assert sink.views is not None and sink.views.running.n.tolist() == [1, 2, 3]
 
 
-def test_blueprint_has_a_view_per_parameter():
-    bp = default_blueprint(["a1", "a2", "b1", "b2", "b3"], ["arx", "oe"])
+def test_blueprint_has_a_view_per_parameter_and_one_timeline():
     import rerun.blueprint as rrb
 
+    from motorid.viz import TIMELINE
+
+    bp = default_blueprint(["a1", "a2", "b1", "b2", "b3"], ["arx", "oe"], session=(0.0, 90.0))
     assert isinstance(bp, rrb.Blueprint)
+    tabs = bp.root_container
+    names = [str(c.name) for c in tabs.contents]
+    assert names == ["experiments", "model vs measurement", "estimates", "step response",
+                     "session"]
+    estimates = tabs.contents[2].contents[1]
+    assert [str(v.name).split(":")[0] for v in estimates.contents] == ["a1", "a2", "b1", "b2",
+                                                                     "b3"]
+    assert TIMELINE == "t"
 
 
 def test_connect_to_a_closed_port_fails_fast_with_the_fix():
@@ -106,4 +121,4 @@ def test_run_streams_to_a_running_grpc_server_and_still_writes_the_file(tmp_path
         server.wait(timeout=10)
     rrd = next(tmp_path.glob("*/recording.rrd"))
     reader = rr.chunk.RrdReader(rrd)
-    assert _rows(reader, "/y/session", "time") == 3 * 32
+    assert sum(_rows(reader, f"/y/session/exp{e:04d}", "t") for e in range(3)) == 3 * 32

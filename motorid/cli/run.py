@@ -128,7 +128,7 @@ def cmd(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     realtime = args.realtime or args.port is not None or args.can is not None
     seconds = planned_seconds(cfg)
-    if not args.quiet:
+    if realtime and not args.quiet:
         print(planned_line(cfg, seconds, realtime), file=sys.stderr)
     if realtime and seconds > CONFIRM_SECONDS and not args.yes and _interactive():
         if not _confirm(f"this run takes {_duration(seconds)}; start it? [y/N] "):
