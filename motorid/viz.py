@@ -504,8 +504,9 @@ class RerunSink(SinkBase):
             # one series per experiment: no line is drawn across the rest between two
             if e not in self._session_styled:
                 self._session_styled.add(e)
-                _lines(self.rec, f"u/session/exp{e:04d}", "u", [90, 90, 90], 1.0, step=True)
-                _lines(self.rec, f"y/session/exp{e:04d}", "y", [0, 0, 0], 1.0)
+                c = _experiment_color(e)
+                _lines(self.rec, f"u/session/exp{e:04d}", f"u, exp {e}", c, 1.0, step=True)
+                _lines(self.rec, f"y/session/exp{e:04d}", f"y, exp {e}", c, 1.0)
             t = np.concatenate([x[0] for x in parts])
             _send(self.rec, f"u/session/exp{e:04d}", t, np.concatenate([x[1] for x in parts]))
             _send(self.rec, f"y/session/exp{e:04d}", t, np.concatenate([x[2] for x in parts]))
