@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import os
 import queue
+import signal
 import subprocess
 import sys
 import threading
@@ -182,6 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-write", action="store_true", help="do not update the docs")
     args = parser.parse_args(argv)
 
+    # SIGTERM ends the run through the finally below, so the emulator is stopped too
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     total = round(args.minutes * 60 * RATE)
     interval = min(60.0, max(args.minutes * 60 / 10, 5.0))  # s between progress lines
     emulator = subprocess.Popen(

@@ -1,5 +1,6 @@
-"""The slcan adapter emulator: its Lawicel codec, and python-can's slcan interface end to end
-against it in another process (``motorid emulate --slcan``, ``motorid run --can slcan:...``).
+"""The slcan adapter emulator: its Lawicel codec, and the CAN transport end to end against it
+in another process (``motorid emulate --slcan``, ``motorid run --can slcan:...``), through
+motorid's slcan reader and, on request, python-can's own.
 """
 
 from __future__ import annotations
@@ -123,6 +124,18 @@ def test_python_can_slcan_end_to_end_with_a_lost_frame(emulator):
     u = np.concatenate([b.u for b in blocks])
     expected = PRBS(high=6.0, low=-6.0, order=7).duty(500, 12.0, 255) * 12.0 / 255
     np.testing.assert_allclose(u, np.delete(expected, 123))
+
+
+def test_python_cans_own_slcan_reader_stays_selectable(emulator):
+    _, pty = emulator("--node", "4", "--lose-sample", "40")
+    request = ExperimentRequest(0, 0.002, 200, PRBS(high=6.0, low=-6.0, order=7), 10.0, 20)
+    with CanTransport(f"slcan:{pty}", node=4, bitrate=1_000_000,
+                      bus_options={**NO_SLEEP, "slcan_reader": "python-can"}) as tr:
+        assert type(tr._bus).__module__ == "can.interfaces.slcan"
+        blocks = list(tr.run(request))
+    stats = tr.last_stats
+    assert (stats.n_received, stats.gaps, stats.missing_samples) == (199, 1, 1)
+    assert [b.k0 for b in blocks][:4] == [0, 20, 41, 60]  # sample 40's frame was lost
 
 
 def test_wrong_bitrate_is_a_handshake_timeout_that_names_the_bitrate(emulator):

@@ -158,3 +158,41 @@ def test_fault_rate_is_a_probability_and_only_for_the_serial_link(capsys):
 def test_node_out_of_range_is_refused():
     with pytest.raises(ValueError, match="--node 64 is outside 0..63"):
         device_from_args(parse("--slcan", "--node", "64"))
+
+
+def test_device_time_leaves_out_the_time_the_emulator_was_not_scheduled(monkeypatch):
+    import motorid.emulator.clock as clock_module
+
+    wall = [100.0]
+    monkeypatch.setattr(clock_module.time, "monotonic", lambda: wall[0])
+
+    def late_select(rlist, wlist, xlist, timeout):  # woken 0.5 s past the timeout
+        wall[0] += timeout + 0.5
+        return [], [], []
+
+    monkeypatch.setattr(clock_module.select, "select", late_select)
+    clock = clock_module.EmulatorClock(start_time=10.0, time_scale=2.0)
+    clock.wait([], [], 0.05)
+    assert clock.paused == pytest.approx(0.5 - clock_module.OVERSLEEP_MARGIN)
+    assert clock.now() == pytest.approx(10.0 + 2.0 * (0.05 + clock_module.OVERSLEEP_MARGIN))
+
+
+def test_a_stopped_emulator_process_resumes_without_tripping_its_watchdog():
+    """SIGSTOP for 0.8 s mid-run (longer than the device's 0.5 s host-silence watchdog, as a
+    loaded machine may do): the host's heartbeats were on time, so the run completes."""
+    proc, path = _emulate("--serial")
+    request = ExperimentRequest(5, 0.001, 2000, PRBS(high=6.0, low=-6.0), 10.0, 20)
+    received = 0
+    try:
+        with SerialTransport(path, stall_timeout=3.0) as tr:
+            for block in tr.run(request):
+                received += len(block)
+                if received == 600:
+                    proc.send_signal(signal.SIGSTOP)
+                    time.sleep(0.8)  # the fault itself: how long the process is stopped
+                    proc.send_signal(signal.SIGCONT)
+            stats = tr.last_stats
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=5)
+    assert (stats.n_received, stats.gaps, stats.done_reason) == (2000, 0, "complete")

@@ -21,35 +21,21 @@ import re
 import select
 import struct
 import threading
-import time
 import tty
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 import numpy as np
 
+from motorid.emulator.clock import EmulatorClock
 from motorid.emulator.device import EmulatedDevice
 from motorid.protocol.frames import StreamDecoder, encode_message
 from motorid.protocol.messages import Ack, Done, DoneReason, Message, MessageType, Samples
 
 __all__ = ["LinkFaults", "PtyDeviceServer", "ByteFaults", "ExperimentLinkReport",
-           "SampleDigest", "late_by", "LATE_ARRIVAL"]
+           "SampleDigest"]
 
 _MAX_WAIT = 0.05
-
-LATE_ARRIVAL = 0.1
-"""Seconds by which host bytes read late (the emulator was not scheduled) count as earlier:
-at most one host heartbeat interval."""
-
-
-def late_by(elapsed: float, wait: float) -> float:
-    """How much earlier than now bytes read after a wait may have arrived (s, wall clock).
-
-    ``elapsed`` is the wall time since the loop last looked, ``wait`` what it meant to
-    wait; anything beyond (the process was not scheduled) up to :data:`LATE_ARRIVAL`.
-    """
-    return min(max(elapsed - wait - 0.01, 0.0), LATE_ARRIVAL)
-
 
 @dataclass(frozen=True)
 class LinkFaults:
@@ -245,6 +231,8 @@ class PtyDeviceServer:
         Device seconds per wall-clock second (default: ``device.time_scale``).
     start_time : float
         Device time (s) when the server starts; its microseconds wrap at 2³² on the wire.
+        Device time leaves out the spans this process was not scheduled
+        (:class:`~motorid.emulator.clock.EmulatorClock`).
     on_experiment : callable, optional
         With faults on, called with each experiment's :class:`ExperimentLinkReport` once
         its DONE has been written.
@@ -286,16 +274,13 @@ class PtyDeviceServer:
         self._digest = SampleDigest()
         self._faults_at_start = (0, 0, 0)
         self._delimiter_lost = False  # the last delimiter sent was dropped or corrupted
-        self._t0 = time.monotonic()
-        self._start_time = float(start_time)
+        self.clock = EmulatorClock(start_time, self.time_scale)
+        """The device clock (it leaves out the time this process was not scheduled)."""
         self._closed = False
 
     def now(self) -> float:
         """Device time in seconds."""
-        return self._start_time + (time.monotonic() - self._t0) * self.time_scale
-
-    def _wall_until(self, device_time: float) -> float:
-        return (device_time - self.now()) / self.time_scale
+        return self.clock.now()
 
     def _send(self, messages: list[Message]) -> None:
         if not messages:
@@ -388,34 +373,26 @@ class PtyDeviceServer:
         return b.dropped, b.duplicated, b.corrupted + self.frames_corrupted
 
     def serve_forever(self, stop: threading.Event | None = None) -> None:
-        """Serve until ``stop`` is set, the process is killed, or the device disconnects.
-
-        Host bytes that waited because this process was not scheduled (a loaded machine)
-        are handed to the device as having arrived up to :data:`LATE_ARRIVAL` earlier, so a
-        host whose heartbeats were on time does not trip the device's watchdog.
-        """
-        device = self.device
-        woke = time.monotonic()
+        """Serve until ``stop`` is set, the process is killed, or the device disconnects."""
+        device, clock = self.device, self.clock
         try:
             while not (stop is not None and stop.is_set()) and not device.disconnected:
                 nxt = device.next_event_time()
-                wait = _MAX_WAIT if nxt is None else min(max(self._wall_until(nxt), 0.0),
+                wait = _MAX_WAIT if nxt is None else min(max(clock.wall_until(nxt), 0.0),
                                                          _MAX_WAIT)
-                readable, _, _ = select.select([self._master], [], [], wait)
-                slept, woke = woke, time.monotonic()
+                readable, _, _ = clock.wait([self._master], [], wait)
                 if readable:
                     try:
                         data = os.read(self._master, 4096)
                     except OSError:  # no host has the slave open right now
                         data = b""
                     if data:
-                        arrival = self.now() - self.time_scale * late_by(woke - slept, wait)
                         before = self.decoder.counters.crc_errors
                         payloads = self.decoder.feed(data)
                         for _ in range(self.decoder.counters.crc_errors - before):
-                            self._send(device.receive_bad_crc(arrival))
+                            self._send(device.receive_bad_crc(self.now()))
                         for payload in payloads:
-                            self._send(device.receive_payload(payload, arrival))
+                            self._send(device.receive_payload(payload, self.now()))
                 self._send(device.poll(self.now()))
         finally:
             if device.disconnected:

@@ -38,7 +38,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from motorid.emulator.can_node import CanNode
-from motorid.emulator.serial_pty import late_by
+from motorid.emulator.clock import EmulatorClock
 from motorid.protocol.can import CanFrame
 
 __all__ = ["BITRATE_COMMANDS", "SlcanAdapter", "encode_frame", "encode_frames", "serve", "main",
@@ -289,27 +289,25 @@ def _serve_pty(fd: int, adapter: SlcanAdapter, stop: threading.Event) -> None:
     in a USB adapter; when it is full and the host has taken no byte for :data:`TX_STALL`
     seconds, frames that do not fit are dropped (``adapter.counters["tx_overflow"]``), and
     the host sees the gap. While the host does take bytes the buffer may hold four times
-    as much: frames that fell due together because the emulator itself was not scheduled
-    are not the host's lag. When ``stop`` is set, what the buffer holds is still written
-    for up to 0.2 s.
+    as much. Device time leaves out the spans this process was not scheduled
+    (:class:`~motorid.emulator.clock.EmulatorClock`). When ``stop`` is set, what the
+    buffer holds is still written for up to 0.2 s.
     """
     node, out = adapter.node, bytearray()
     adapter.counters["tx_overflow"] = 0
-    t0 = time.monotonic()
-    taken = woke = t0  # when the host last took bytes, or had nothing left to take
+    clock = EmulatorClock()  # device time, less the spans this process was not scheduled
+    taken = time.monotonic()  # when the host last took bytes, or had nothing left to take
     while not stop.is_set():
-        wait = min(max(node.next_event_time() - (time.monotonic() - t0), 0.0), 0.05)
-        readable, writable, _ = select.select([fd], [fd] if out else [], [], wait)
-        slept, woke = woke, time.monotonic()
+        wait = min(max(clock.wall_until(node.next_event_time()), 0.0), 0.05)
+        readable, writable, _ = clock.wait([fd], [fd] if out else [], wait)
         if readable:
             try:
                 data = os.read(fd, 4096)
             except (BlockingIOError, InterruptedError):
                 data = b""
-            # bytes read late (this process was not scheduled) arrived earlier
-            out += adapter.feed(data, woke - t0 - late_by(woke - slept, wait))
+            out += adapter.feed(data, clock.now())
         now = time.monotonic()
-        lines = adapter.poll(now - t0)
+        lines = adapter.poll(clock.now())
         room = TX_BUFFER if now - taken >= TX_STALL else 4 * TX_BUFFER
         if len(out) + len(lines) <= room:
             out += lines

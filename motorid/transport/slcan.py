@@ -164,11 +164,9 @@ class SlcanDecoder:
         partial = lines.pop()
         if self._overlong and lines:  # the rest of a line already counted as bad
             self._overlong = False
-            rest = lines[0]
-            self.counters["garbage_bytes"] += len(rest) - rest.endswith(b"\a")
-            lines[0] = b"\a" if rest.endswith(b"\a") else None
-            if lines[0] is None:
-                del lines[0]
+            bel = lines[0].endswith(b"\a")
+            self.counters["garbage_bytes"] += len(lines[0]) - bel
+            lines[0:1] = [b"\a"] if bel else []
         if len(partial) > _MAX_LINE:  # no line is this long: count it once, skip to its CR
             if self._overlong:
                 self.counters["garbage_bytes"] += len(partial)
