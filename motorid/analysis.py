@@ -425,6 +425,10 @@ def _column(header: list[str], spec: str, what: str, path: str) -> int:
     return i
 
 
+MAX_CSV_LINE = 1 << 20
+"""Longest line of a ``--csv`` file read, in bytes."""
+
+
 def read_csv_columns(path: str | Path, cols: list[tuple[str, str]]) -> tuple[list[str], np.ndarray]:
     """Read chosen columns of a numeric CSV (``#`` comment lines allowed).
 
@@ -443,16 +447,20 @@ def read_csv_columns(path: str | Path, cols: list[tuple[str, str]]) -> tuple[lis
     Raises
     ------
     DataError
-        Missing file, no data rows, an unknown column, non-numeric values.
+        Missing file, not a regular file, a line longer than :data:`MAX_CSV_LINE` bytes or
+        not UTF-8, no data rows, an unknown column, non-numeric values.
     """
+    from motorid.safefile import read_text_lines
+
     path = str(path)
     try:
-        with open(path, encoding="utf-8", newline="") as fh:
-            lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
+        lines = [ln for ln in read_text_lines(path, MAX_CSV_LINE)
+                 if ln.strip() and not ln.lstrip().startswith("#")]
     except FileNotFoundError:
         raise DataError(f"CSV file {path!r} not found") from None
     except OSError as e:
-        raise DataError(f"cannot read {path!r}: {e.strerror or e}") from None
+        raise DataError(str(e) if e.strerror is None else f"cannot read {path!r}: "
+                        f"{e.strerror}") from None
     if len(lines) < 2:
         raise DataError(f"{path}: needs a header line and data rows")
     header = [h.strip() for h in next(csv.reader([lines[0]]))]

@@ -125,18 +125,20 @@ def export_mat(models: dict[str, Any], path: str | Path, records: Sequence[Any] 
         if dt is None:
             dt = float(next(iter(models.values())).dt) if models else 1.0
         out["data"] = mat_data(records, dt)
+    from motorid.safefile import replacing
+
     path = Path(path)
-    savemat(path, out, oned_as="row")
+    with replacing(path) as tmp, open(tmp, "wb") as f:
+        savemat(f, out, oned_as="row")
     return path
 
 
 def load_models(session: str | Path) -> dict[str, Any]:
     """The estimates of a session's ``models.json`` as ``Model`` objects, by name."""
-    import json
-
     from motorid.ident import Model
+    from motorid.session import MAX_MODELS_BYTES, read_json
 
-    data = json.loads((Path(session) / "models.json").read_text(encoding="utf-8"))
+    data = read_json(Path(session) / "models.json", MAX_MODELS_BYTES)
     models = {name: Model.from_dict(d) for name, d in data["models"].items()}
     if data.get("true"):
         t = data["true"]

@@ -238,8 +238,13 @@ def _legend_below(fig: Any, axes: Any, ncols: int = 4) -> Any:
 
 
 def _save(fig: Any, path: Path) -> Path:
-    fig.savefig(path, dpi=110)
-    _pyplot().close(fig)
+    from motorid.safefile import replacing
+
+    try:
+        with replacing(path) as tmp:
+            fig.savefig(tmp, dpi=110, format=path.suffix.lstrip(".") or "png")
+    finally:
+        _pyplot().close(fig)
     return path
 
 
@@ -647,18 +652,18 @@ def keep_earlier_estimates(folder: Path, result: StudyResult) -> str | None:
         One line saying what was kept, or ``None`` when nothing had to be.
     """
     import datetime
-    import json
 
     from motorid.ident import Model
+    from motorid.session import MAX_MODELS_BYTES, SessionError, read_json
 
     path = Path(folder) / "models.json"
     try:
-        earlier = json.loads(path.read_text(encoding="utf-8"))
+        earlier = read_json(path, MAX_MODELS_BYTES)
         orders = earlier["orders"]
         same = ((int(orders["na"]), int(orders["nb"]), int(orders["nk"])) ==
                 (result.na, result.nb, result.nk) and float(earlier["dt"]) == result.dt)
         models = earlier["models"]
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, KeyError, TypeError, SessionError):
         return None  # no earlier estimates, or none that can be read
     if not same:
         stamp = datetime.datetime.fromtimestamp(path.stat().st_mtime).strftime("%Y%m%d-%H%M%S")
@@ -687,6 +692,8 @@ def keep_earlier_estimates(folder: Path, result: StudyResult) -> str | None:
 def write_report(folder: Path, result: StudyResult, meta: dict[str, Any],
                  plots: bool = True, views: StudyViews | None = None) -> Path:
     """Write ``report.md`` (and its PNGs) into a session folder."""
+    from motorid.safefile import atomic_write
+
     folder = Path(folder)
     images = []
     if plots:
@@ -740,5 +747,5 @@ def write_report(folder: Path, result: StudyResult, meta: dict[str, Any],
         lines += [f"- {k}: {v}" for k, v in result.failures.items()]
         lines.append("")
     path = folder / "report.md"
-    path.write_text("\n".join(lines), encoding="utf-8")
+    atomic_write(path, "\n".join(lines))
     return path

@@ -405,7 +405,9 @@ class RerunSink(SinkBase):
         bp = default_blueprint(self.param_names, list(ctx.methods),
                                experiment_seconds=ex.samples * ex.sample_period,
                                session=_session_span(ctx))
-        sinks: list[Any] = [rr.FileSink(str(self.path))]
+        from motorid.safefile import check_target
+
+        sinks: list[Any] = [rr.FileSink(str(check_target(self.path)))]
         if self.connect:
             probe_viewer(self.connect)
             sinks.append(rr.GrpcSink(self.connect))
@@ -547,10 +549,17 @@ def update_model_views(path: str | Path, result: Any, records: list[Any], views:
     import rerun as rr
 
     from motorid import ident
+    from motorid.safefile import replacing
 
     path = Path(path)
     reader = rr.chunk.RrdReader(path)
-    tmp = path.with_name(f".{path.name}.tmp")
+    with replacing(path) as tmp:
+        _rewrite_model_views(rr, ident, reader, tmp, result, records, views)
+    return path
+
+
+def _rewrite_model_views(rr: Any, ident: Any, reader: Any, tmp: Path, result: Any,
+                         records: list[Any], views: Any) -> None:
     rec = rr.RecordingStream("motorid", recording_id=uuid.uuid4())
     try:
         rec.save(str(tmp))
@@ -593,5 +602,3 @@ def update_model_views(path: str | Path, result: Any, records: list[Any], views:
         rec.flush()
     finally:
         rec.disconnect()
-    tmp.replace(path)
-    return path

@@ -245,7 +245,8 @@ def test_ctrl_c_during_a_realtime_run(tmp_path):
         while time.monotonic() < deadline:
             found = list((tmp_path / "s").glob("*/samples.csv")) if (tmp_path / "s").exists() \
                 else []
-            if found and len(found[0].read_text().splitlines()) > 4:
+            # more than the 6 samples orders 2 2 1 need: the partial session can be fitted
+            if found and len(found[0].read_text().splitlines()) > 8:
                 csv = found[0]
                 break
             assert proc.poll() is None, proc.communicate()
@@ -262,7 +263,7 @@ def test_ctrl_c_during_a_realtime_run(tmp_path):
     meta = json.loads((folder / "session.json").read_text())
     assert meta["status"] == "aborted" and meta["error"] == "interrupted (Ctrl+C)"
     rows = _csv_rows(csv)
-    assert len(rows) >= 4 and len(rows) == meta["samples"]["received"]
+    assert len(rows) >= 8 and len(rows) == meta["samples"]["received"]
     assert len(rows) < 50 * 32
     assert main(["fit", str(folder), "--no-plots"]) == 0
     m = json.loads((folder / "models.json").read_text())

@@ -7,8 +7,9 @@ adds its parser and runs it. The commands only parse arguments, wire the parts t
 
 Exit codes: 0 success; 1 a device or link failed (the session is kept, marked aborted),
 or a long run was not confirmed; 2 bad input (config, options, files, an unwritable
-folder); 130 interrupted with Ctrl+C (output zeroed, session marked aborted, every sample so
-far on disk); ``view`` exits 143 on SIGTERM and 129 on SIGHUP, its viewer ended.
+folder, data from which nothing could be fitted): one line; 130 interrupted with Ctrl+C,
+143 with SIGTERM, 129 with SIGHUP (:mod:`motorid.interrupts`: the output zeroed, the
+session marked aborted, every sample so far on disk; ``view`` ends its viewer).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import motorid
 from motorid.cli import common, fit, ports, run, sessions, view
 from motorid.cli import config as config_cmd
 from motorid.cli.common import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError, err
+from motorid.interrupts import Terminated, stop_signals
 
 __all__ = ["main", "build_parser", "UsageError"]
 
@@ -34,7 +36,7 @@ def build_parser(emulator: bool = True) -> argparse.ArgumentParser:
     ``emulator=False`` leaves out the options of ``motorid emulate`` (they need its module,
     imported only when that command is asked for).
     """
-    p = argparse.ArgumentParser(
+    p = common.ArgumentParser(
         prog="motorid",
         description="Identify a DC motor's discrete-time model from excitation experiments "
                     "on a simulated motor, an Arduino Uno (serial) or a CAN node.",
@@ -86,9 +88,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(emulator=command == "emulate")
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        with stop_signals():  # SIGTERM and SIGHUP stop a command as Ctrl+C does
+            return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
+    except Terminated as stop:
+        return stop.exit_code
     except BrokenPipeError:
         os._exit(EXIT_OK)
     except UsageError as e:

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
-from motorid.argtypes import positive_float
-from motorid.cli.common import EXIT_OK, EXIT_USAGE, UsageError, err
+from motorid.argtypes import nonempty, positive_float
+from motorid.cli.common import EXIT_OK, EXIT_USAGE, UsageError, err, nothing_fitted, quiet_numerics
 
 __all__ = ["add_parser", "cmd"]
 
@@ -32,9 +33,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--derivative", action="store_true",
                    help="--csv: fit the time derivative of the --y column (e.g. velocity from a "
                         "position column)")
-    f.add_argument("--save", metavar="FILE", help="--csv: write the models as JSON to FILE")
+    f.add_argument("--save", metavar="FILE", type=nonempty("give a file name such as "
+                                                           "models.json"),
+                   help="--csv: write the models as JSON to FILE")
     f.add_argument("--no-plots", action="store_true", help="report.md without PNG plots")
     f.set_defaults(func=cmd)
+
+
+def _check_save(target: str) -> Path:
+    """The ``--save`` file, checked before anything is fitted."""
+    from motorid.safefile import check_writable
+
+    path = Path(target)
+    if target.endswith(("/", "\\")) or path.is_dir():
+        raise UsageError(f"--save {target}: {str(path)!r} is a folder; give a file name such "
+                         f"as {(path / 'models.json').as_posix()}")
+    try:
+        return check_writable(path)
+    except OSError as e:
+        raise UsageError(f"--save {target}: {e}") from None
 
 
 def _fit_csv(args: argparse.Namespace) -> int:
@@ -48,14 +65,38 @@ def _fit_csv(args: argparse.Namespace) -> int:
     if (args.dt is None) == (args.t is None):
         raise UsageError("--csv needs exactly one of --dt S (sample period) or --t COL (time)")
     fit = with_orders(FitConfig(), args.orders, args.method)
-    result = fit_csv(args.csv, args.u, args.y, fit, dt=args.dt, t=args.t,
-                     derivative=args.derivative)
+    save = _check_save(args.save) if args.save else None
+    with quiet_numerics():
+        result = fit_csv(args.csv, args.u, args.y, fit, dt=args.dt, t=args.t,
+                         derivative=args.derivative)
+    why = nothing_fitted(result)
+    if why is not None:
+        raise UsageError(f"{args.csv}: {why}")
     n = int(sum(result.n_samples))
     print_results(result, title=f"{Path(args.csv).name}: {n} samples, dt = {result.dt:g} s")
-    if args.save:
-        write_json_atomic(Path(args.save), result.to_dict())
+    if save is not None:
+        try:
+            write_json_atomic(save, result.to_dict())
+        except OSError as e:
+            raise UsageError(f"--save {args.save}: {e}") from None
         print(f"models written to {args.save}")
     return EXIT_OK
+
+
+def _set_aside_broken_models(data: Any) -> str | None:
+    """A ``models.json`` that cannot be read is renamed ``models.json.bad`` (the re-fit
+    writes a new one); one that is not a regular file is refused."""
+    import os
+    import stat
+
+    if data.models_error is None:
+        return None
+    path = data.path / "models.json"
+    if not stat.S_ISREG(os.lstat(path).st_mode):
+        raise UsageError(data.models_error)
+    bad = path.with_name("models.json.bad")
+    os.replace(path, bad)
+    return f"models.json could not be read ({data.models_error}); kept as {bad.name}"
 
 
 def _refit(args: argparse.Namespace) -> int:
@@ -67,29 +108,52 @@ def _refit(args: argparse.Namespace) -> int:
         study_views,
         with_orders,
     )
+    from motorid.recording import has_footer
     from motorid.report import keep_earlier_estimates, print_results, write_results
-    from motorid.session import load_session, update_summary
+    from motorid.session import (
+        load_session,
+        refuse_links,
+        repair_recording_of,
+        repair_session,
+        update_summary,
+    )
     from motorid.viz import update_model_views
 
     data = load_session(args.session)
+    refuse_links(data.path)
     cfg = session_config(data.meta)
     fit = with_orders(cfg.fit, args.orders, args.method)
-    result = refit_session(data, fit, config=cfg)
-    kept = keep_earlier_estimates(data.path, result)
-    records = session_records(data)
-    fit_records(records, fit, data.sample_period)
-    views = study_views(records, result)
-    write_results(data.path, result, data.meta, plots=not args.no_plots, records=records,
-                  views=views)
-    update_summary(data.path, data.meta, result.summary())
+    notes = [repair_session(data)]
+    live = data.status == "running"  # its writer still records: its recording is not ours
     rrd = data.path / "recording.rrd"
-    if rrd.is_file():
-        update_model_views(rrd, result, records, views)
+    with_rrd = rrd.is_file() and not live
+    if with_rrd and not data.crashed and not has_footer(rrd):
+        notes.append(repair_recording_of(data.path))
+    with quiet_numerics():
+        result = refit_session(data, fit, config=cfg)
+        why = nothing_fitted(result)
+        if why is not None:
+            raise UsageError(f"{data.path}: {why}; nothing was rewritten")
+        notes.append(_set_aside_broken_models(data))
+        kept = keep_earlier_estimates(data.path, result)
+        records = session_records(data)
+        fit_records(records, fit, data.sample_period)
+        views = study_views(records, result)
+        write_results(data.path, result, data.meta, plots=not args.no_plots, records=records,
+                      views=views)
+        update_summary(data.path, data.meta, result.summary())
+        if with_rrd:
+            update_model_views(rrd, result, records, views)
+    for note in notes:
+        if note:
+            print(note)
     print_results(result)
     if kept:
         print(kept)
+    if live:
+        print(f"note: {data.path} is still being recorded; its recording was not rewritten")
     print(f"re-fitted {args.session}: models.json, models.mat, report.md"
-          f"{' and the recording' if rrd.is_file() else ''} rewritten")
+          f"{' and the recording' if with_rrd else ''} rewritten")
     return EXIT_OK
 
 
@@ -110,6 +174,6 @@ def cmd(args: argparse.Namespace) -> int:
             if getattr(args, opt):
                 raise UsageError(f"--{opt} only applies with --csv")
         return _refit(args)
-    except (UsageError, ConfigError, SessionError, DataError, ValueError) as e:
+    except (UsageError, ConfigError, SessionError, DataError, ValueError, OSError) as e:
         err(str(e))
         return EXIT_USAGE

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from motorid.argtypes import count, positive_int
+from motorid.argtypes import can_node, count, nonempty, positive_int
 from motorid.cli.common import (
     EXIT_FAILED,
     EXIT_INTERRUPTED,
@@ -14,7 +14,10 @@ from motorid.cli.common import (
     EXIT_USAGE,
     err,
     load_study_config,
+    nothing_fitted,
+    quiet_numerics,
 )
+from motorid.interrupts import Terminated
 
 __all__ = ["add_parser", "cmd", "make_transport", "planned_seconds", "EXCITATIONS",
            "CONFIRM_SECONDS"]
@@ -33,18 +36,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--sim", action="store_true",
                      help="simulated motor from the config's [sim] table (the default)")
     src.add_argument("--port", metavar="URL",
+                     type=nonempty("give a device path such as /dev/ttyACM0 (see `motorid "
+                                   "ports`) or a URL such as socket://host:port"),
                      help="serial device running motorid's firmware, e.g. /dev/ttyACM0, COM3, "
                           "or a pyserial URL such as socket://host:port")
     src.add_argument("--can", metavar="SPEC",
+                     type=nonempty("give a channel such as can0 or INTERFACE:CHANNEL such as "
+                                   "socketcan:can0 or slcan:/dev/ttyACM0"),
                      help="CAN node through python-can: a channel such as can0, or "
                           "interface:channel such as virtual:bus0 or slcan:/dev/ttyACM0")
-    r.add_argument("--baud", type=positive_int, default=1_000_000,
-                   help="serial baud rate (default 1000000; the firmware also speaks 115200)")
-    r.add_argument("--node", type=count, default=0, help="CAN node id, 0..63 (default 0)")
+    r.add_argument("--baud", type=positive_int, default=None,
+                   help="--port: serial baud rate (default 1000000; the firmware also speaks "
+                        "115200)")
+    r.add_argument("--node", type=can_node, default=None,
+                   help="--can: CAN node id, 0..63 (default 0)")
     r.add_argument("--bitrate", type=positive_int, default=None,
-                   help="CAN bit rate in bit/s (default: the config's [can] bitrate, e.g. "
+                   help="--can: CAN bit rate in bit/s (default: the config's [can] bitrate, e.g. "
                         "1000000 in the can config; else python-can's configuration)")
     r.add_argument("--config", metavar="FILE", default=None,
+                   type=nonempty("give a TOML file or a shipped config: paper, uno, can"),
                    help="study config: a TOML file or the name of a shipped config "
                         "(paper, uno, can); default paper (the paper's study)")
     r.add_argument("--experiments", type=positive_int, metavar="N",
@@ -57,6 +67,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--seed", type=count, metavar="S",
                    help="seed of the simulated noise and load (overrides [sim] seed)")
     r.add_argument("--out", metavar="DIR", default="sessions",
+                   type=nonempty("give a folder, e.g. --out sessions"),
                    help="parent folder of session folders (default ./sessions)")
     r.add_argument("--realtime", action="store_true",
                    help="simulation: pace samples to the wall clock (demos, the live viewer); "
@@ -67,6 +78,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     view.add_argument("--no-viewer", dest="viewer", action="store_false",
                       help="do not open a viewer (the default; recording.rrd is always written)")
     r.add_argument("--connect", metavar="URL",
+                   type=nonempty("give a viewer's URL such as "
+                                 "rerun+http://127.0.0.1:9876/proxy"),
                    help="also stream to a running Rerun viewer, e.g. "
                         "rerun+http://127.0.0.1:9876/proxy")
     r.add_argument("--no-plots", action="store_true",
@@ -78,25 +91,65 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r.set_defaults(func=cmd)
 
 
+DEFAULT_BAUD = 1_000_000
+DEFAULT_NODE = 0
+_TRANSPORT_OPTIONS = (("baud", "--baud", "port", "--port"), ("node", "--node", "can", "--can"),
+                      ("bitrate", "--bitrate", "can", "--can"))
+
+
+def check_transport_options(args: argparse.Namespace) -> None:
+    """Refuse an option of one transport given with another (it would be ignored).
+
+    Raises
+    ------
+    ValueError
+        One line naming the option and the transport it belongs to.
+    """
+    for attr, option, needs, transport in _TRANSPORT_OPTIONS:
+        value = getattr(args, attr, None)
+        if value is not None and getattr(args, needs, None) is None:
+            raise ValueError(f"{option} {value} applies only with {transport}; drop it, or add "
+                             f"{transport}")
+
+
+def _check_can_spec(spec: str) -> None:
+    interface, sep, channel = spec.strip().partition(":")
+    if sep and not interface:
+        raise ValueError(f"--can {spec!r} has no interface before the colon; give "
+                         "INTERFACE:CHANNEL such as socketcan:can0, or the channel alone")
+    if sep and not channel.strip():
+        raise ValueError(f"--can {spec!r} has no channel after the colon; give "
+                         f"INTERFACE:CHANNEL such as {interface}:can0 or virtual:bus0, or "
+                         f"--can {interface} to take the channel from python-can's "
+                         "configuration")
+
+
 def make_transport(args: argparse.Namespace, cfg: Any) -> tuple[str, Any]:
     """The transport the options name, and its scheme (part of the session's name).
 
     Raises
     ------
     ValueError
-        An option value the transport refuses (an empty port, an unknown CAN interface).
+        An option value the transport refuses (an empty port, an unknown CAN interface, an
+        option of another transport).
     """
     from motorid.transport import create_transport
 
+    check_transport_options(args)
     if args.port is not None:
-        return "serial", create_transport("serial", port=args.port, baud=args.baud)
+        if not args.port.strip():
+            raise ValueError("--port is empty; give a device path such as /dev/ttyACM0 (see "
+                             "`motorid ports`) or a URL such as socket://host:port")
+        baud = DEFAULT_BAUD if args.baud is None else args.baud
+        return "serial", create_transport("serial", port=args.port, baud=baud)
     if args.can is not None:
         if not args.can.strip():
             raise ValueError("--can is empty; give a channel such as can0 or INTERFACE:CHANNEL "
                              "such as socketcan:can0 or slcan:/dev/ttyACM0")
+        _check_can_spec(args.can)
         bitrate = args.bitrate if args.bitrate is not None else cfg.can.bitrate
-        return "can", create_transport("can", channel=args.can, node=args.node,
-                                       bitrate=bitrate)
+        node = DEFAULT_NODE if args.node is None else args.node
+        return "can", create_transport("can", channel=args.can, node=node, bitrate=bitrate)
     return "sim", create_transport("sim", config=cfg, realtime=args.realtime)
 
 
@@ -149,41 +202,71 @@ def cmd(args: argparse.Namespace) -> int:
         transport.close()
         err(f"{e} (nothing was recorded)")
         return EXIT_FAILED
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated) as stop:
         transport.close()
-        return EXIT_INTERRUPTED
-    try:
-        session = SessionWriter(args.out, scheme, cfg.to_dict(), command=sys.argv)
-    except SessionError as e:
-        transport.close()
-        err(str(e))
-        return EXIT_USAGE
-    rerun = RerunSink(session.path / "recording.rrd", viewer=args.viewer, connect=args.connect)
-    show = not args.quiet
-    sinks: list[Any] = [session, rerun] + ([ProgressBar()] if show else [])
-    runner = Runner(transport, cfg, sinks=sinks)
-    if show:
-        print(f"session {session.path}", file=sys.stderr)
-    try:
-        with transport:
-            result = runner.run()
-    except KeyboardInterrupt:
-        n = session.meta["samples"]["received"]
-        print(f"interrupted: output zeroed, {n} samples kept in {session.path}; "
-              f"fit them with `motorid fit {session.path}`", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except (TransportError, VoltageLimitExceeded, SessionError) as e:
-        err(f"{e} (session {session.path} kept, marked aborted)")
-        return EXIT_FAILED
-    except ValueError as e:  # a request the config let through but the runner refused
-        err(str(e))
-        return EXIT_USAGE
+        return _stop_code(stop)
+    with transport:  # from here on, every way out zeroes the output and releases the device
+        try:
+            session = SessionWriter(args.out, scheme, cfg.to_dict(), command=sys.argv)
+        except SessionError as e:
+            err(str(e))
+            return EXIT_USAGE
+        rerun = RerunSink(session.path / "recording.rrd", viewer=args.viewer,
+                          connect=args.connect)
+        show = not args.quiet
+        sinks: list[Any] = [session, rerun] + ([ProgressBar()] if show else [])
+        runner = Runner(transport, cfg, sinks=sinks)
+        if show:
+            print(f"session {session.path}", file=sys.stderr)
+        try:
+            with quiet_numerics():
+                result = runner.run()
+        except (KeyboardInterrupt, Terminated) as stop:
+            n = session.meta["samples"]["received"]
+            what = "interrupted" if isinstance(stop, KeyboardInterrupt) else str(stop)
+            print(f"{what}: output zeroed, {n} samples kept in {session.path}; "
+                  f"fit them with `motorid fit {session.path}`", file=sys.stderr)
+            return _stop_code(stop)
+        except (TransportError, VoltageLimitExceeded, SessionError) as e:
+            err(f"{e} (session {session.path} kept, marked aborted)")
+            return EXIT_FAILED
+        except ValueError as e:  # a request the config let through but the runner refused
+            err(str(e))
+            return EXIT_USAGE
     for note in rerun.notes if show else ():
         print(f"note: {note}", file=sys.stderr)
+    return _write_results(args, session, result, runner, rerun)
+
+
+def _stop_code(stop: BaseException) -> int:
+    return stop.exit_code if isinstance(stop, Terminated) else EXIT_INTERRUPTED
+
+
+def _write_results(args: argparse.Namespace, session: Any, result: Any, runner: Any,
+                   rerun: Any) -> int:
+    """The complete session's models.json, models.mat and report; the exit code."""
     from motorid.report import print_results, write_results
 
-    write_results(session.path, result, session.meta, plots=not args.no_plots,
-                  records=runner.records, views=rerun.views)
+    show = not args.quiet
+    refit = f"`motorid fit {session.path}` writes them again"
+    try:
+        with quiet_numerics():
+            write_results(session.path, result, session.meta, plots=not args.no_plots,
+                          records=runner.records, views=rerun.views)
+    except (KeyboardInterrupt, Terminated) as stop:
+        what = "interrupted" if isinstance(stop, KeyboardInterrupt) else str(stop)
+        print(f"{what} while writing the results; the session {session.path} is complete "
+              f"and {refit}", file=sys.stderr)
+        return _stop_code(stop)
+    except OSError as e:
+        err(f"{e}; the session {session.path} is complete and {refit}")
+        return EXIT_FAILED
+    why = nothing_fitted(result)
+    if why is not None:
+        n = session.meta["samples"]["received"]
+        err(f"{why} (session {session.path} kept: {n} samples; re-fit it with "
+            "`motorid fit SESSION --orders NA NB NK`)")
+        return EXIT_USAGE
     if show:
         print_results(result)
         print(f"session complete: {session.path}")

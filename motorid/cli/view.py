@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
-from motorid.argtypes import positive_int
+from motorid.argtypes import tcp_port
 from motorid.cli.common import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, err
 
 __all__ = ["add_parser", "cmd", "viewer_url", "free_port", "EXIT_TERMINATED", "EXIT_HANGUP"]
@@ -41,10 +41,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     v.add_argument("session", help="session folder")
     v.add_argument("--web", action="store_true",
                    help="serve the web viewer on 127.0.0.1 instead of opening a window")
-    v.add_argument("--port", type=positive_int, default=9090,
+    v.add_argument("--port", type=tcp_port, default=9090,
                    help="--web: HTTP port of the web viewer (default 9090; a free one if "
                         "taken)")
-    v.add_argument("--grpc-port", type=positive_int, default=9876,
+    v.add_argument("--grpc-port", type=tcp_port, default=9876,
                    help="--web: port of the gRPC server the web viewer reads (default 9876; "
                         "a free one if taken)")
     v.set_defaults(func=cmd)
@@ -151,14 +151,48 @@ def _ports(args: argparse.Namespace) -> tuple[int, int, list[str]]:
     return web, grpc, notes
 
 
+def _check_recording(rrd: Path) -> str | None:
+    """Why ``rrd`` cannot be shown, or ``None``: only a regular file is handed to the
+    viewer."""
+    from motorid.safefile import open_regular
+
+    try:
+        with open_regular(rrd):
+            return None
+    except FileNotFoundError:
+        return f"{rrd} not found; give a session folder made by `motorid run`"
+    except OSError as e:
+        return str(e)
+
+
+def _crash_notes(folder: Path) -> list[str]:
+    """What a crashed session's viewer should know; its recording gets its footer back."""
+    from motorid.session import SessionError, observed_meta, repair_recording_of
+
+    try:
+        meta, crashed = observed_meta(folder)
+    except SessionError as e:
+        return [f"the session's record cannot be read ({e}); showing the recording alone"]
+    if not crashed:
+        return []
+    n = meta["samples"]["received"]
+    notes = [f"session {folder} crashed: {meta['error']}; {n} samples recorded "
+             f"(`motorid fit {folder}` repairs the record)"]
+    repaired = repair_recording_of(folder)
+    return notes + ([repaired] if repaired else [])
+
+
 def cmd(args: argparse.Namespace) -> int:
     """``motorid view``."""
     from motorid.viz import has_display, rerun_executable
 
     rrd = Path(args.session) / "recording.rrd"
-    if not rrd.is_file():
-        err(f"{rrd} not found; give a session folder made by `motorid run`")
+    problem = _check_recording(rrd)
+    if problem:
+        err(problem)
         return EXIT_USAGE
+    for note in _crash_notes(Path(args.session)):
+        print(f"note: {note}", file=sys.stderr)
     command = rerun_executable()
     url = None
     if args.web:
