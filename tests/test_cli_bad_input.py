@@ -195,6 +195,26 @@ def test_one_requested_estimate_is_enough_and_nothing_else_reaches_stderr(tmp_pa
     assert out.err == ""  # no RuntimeWarning, no note
 
 
+def test_a_run_from_which_nothing_could_be_fitted_exits_2_and_keeps_its_session(
+        tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "flat.toml").write_text('[excitation]\nkind = "step"\namplitude = 1.0\n'
+                                        'delay = 0\n')  # u constant from the first sample
+    assert run_main(["run", "--config", "flat.toml", "--experiments", "3", "--no-plots",
+                     "--quiet"]) == EXIT_USAGE
+    line = one_line(capsys.readouterr().err)
+    assert line.startswith("motorid: error: nothing was fitted (96 samples): arx: ")
+    assert "collinear" in line and "kept: 96 samples" in line
+    (folder,) = sessions_under(tmp_path / "sessions")
+    import json
+
+    assert json.loads((folder / "session.json").read_text())["status"] == "complete"
+    assert main(["fit", str(folder), "--orders", "300", "300", "1"]) == EXIT_USAGE
+    line = one_line(capsys.readouterr().err)
+    assert "nothing was fitted: 96 samples" in line and "more than 900" in line
+    assert "nothing was rewritten" in line
+
+
 # -- item 11: wording --------------------------------------------------------------------------
 
 def test_a_non_utf8_csv_names_the_file(tmp_path, capsys):

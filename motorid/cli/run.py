@@ -264,8 +264,7 @@ def _write_results(args: argparse.Namespace, session: Any, result: Any, runner: 
     why = nothing_fitted(result)
     if why is not None:
         n = session.meta["samples"]["received"]
-        err(f"{why} (session {session.path} kept: {n} samples; re-fit it with "
-            "`motorid fit SESSION --orders NA NB NK`)")
+        err(f"{why} (session {session.path} kept: {n} samples)")
         return EXIT_USAGE
     if show:
         print_results(result)
