@@ -240,6 +240,8 @@ def test_a_non_utf8_csv_names_the_file(tmp_path, capsys):
     (["sessions", "--bogus"], ["motorid sessions: error:", "--bogus"]),
     (["emulate", "--serial", "--pwm-max", "0"], ["motorid emulate: error:", "--pwm-max"]),
     (["emulate"], ["motorid emulate: error:", "--serial", "--slcan"]),
+    (["emulate", "--serial", "--config", ""], ["motorid emulate: error:", "--config",
+                                               "is empty"]),
     (["config", "nosuch"], ["motorid config: error:", "'nosuch'", "'show', 'list'"]),
     ([], ["motorid: error:", "COMMAND"]),
     (["nosuch"], ["motorid: error:", "'nosuch'"]),

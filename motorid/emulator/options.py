@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from motorid.argtypes import count, positive_int
+from motorid.argtypes import count, nonempty, positive_int
 from motorid.emulator.device import DeviceFaults, EmulatedDevice
 from motorid.motor import PAPER_MOTOR, DCMotor
 
@@ -27,6 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="serve as a CAN node behind an slcan adapter on a pseudo-terminal")
     dev = parser.add_argument_group("device")
     dev.add_argument("--config", default=None, metavar="NAME",
+                     type=nonempty("give a shipped config (paper, uno, can) or a TOML file"),
                      help="take the motor and rig (encoder, supply, PWM, friction, load, "
                           "noise, seed) from this config's [sim] table, as `motorid run "
                           "--sim` does (default: the paper's motor, noise-free)")
