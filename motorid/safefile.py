@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 __all__ = ["FileRefusedError", "atomic_write", "replacing", "check_target", "check_writable",
-           "create_new",
+           "claim", "create_new",
            "open_regular", "read_regular", "read_text_lines", "check_line_lengths", "kind_of"]
 
 
@@ -234,6 +234,23 @@ def create_new(path: str | Path) -> int:
                                "folder only") from None
     except OSError as e:
         raise FileRefusedError(f"{path} cannot be created: {e.strerror or e}") from None
+
+
+def claim(path: str | Path) -> Path:
+    """Make ``path`` a new empty regular file of ours (or check the one there), for a writer
+    that streams into a path it opens itself (Rerun's ``FileSink``): what it then opens is
+    that file, not a link planted there.
+
+    Raises
+    ------
+    FileRefusedError
+        ``path`` is a link, a folder or not a regular file, or cannot be created.
+    """
+    path = Path(path)
+    if os.path.lexists(path):
+        return check_target(path)
+    os.close(create_new(path))
+    return path
 
 
 def open_regular(path: str | Path) -> BinaryIO:

@@ -405,9 +405,9 @@ class RerunSink(SinkBase):
         bp = default_blueprint(self.param_names, list(ctx.methods),
                                experiment_seconds=ex.samples * ex.sample_period,
                                session=_session_span(ctx))
-        from motorid.safefile import check_target
+        from motorid.safefile import claim
 
-        sinks: list[Any] = [rr.FileSink(str(check_target(self.path)))]
+        sinks: list[Any] = [rr.FileSink(str(claim(self.path)))]
         if self.connect:
             probe_viewer(self.connect)
             sinks.append(rr.GrpcSink(self.connect))

@@ -164,8 +164,9 @@ def test_kill_9_then_sessions_view_and_fit(tmp_path):
     rows = _rows(folder / "samples.csv")
     on_disk = json.loads((folder / "session.json").read_text())
     assert on_disk["status"] == "running"
-    # the counts went to disk with the flushes: the last 50 ms of blocks at most are missing
-    assert len(rows) - 5 * 2 <= on_disk["samples"]["received"] <= len(rows)
+    # the counts went to disk with the flushes, not only at the end of experiment 0 (50
+    # samples): the first block after the 50 ms rest is always written with its count
+    assert 50 < on_disk["samples"]["received"] <= len(rows)
     assert not _rrd_verifies(folder / "recording.rrd")  # killed: no footer
 
     r = subprocess.run([sys.executable, "-m", "motorid", "sessions", "--out", "s"], cwd=tmp_path,

@@ -125,14 +125,15 @@ def test_a_signal_stops_the_device_and_keeps_the_session(device, tmp_path, sig):
     assert "Traceback" not in err
     name = signal.Signals(sig).name
     assert f"terminated by {name}: output zeroed" in err
-    # the device heard STOP after the signal, and the experiment in progress ended by it,
+    # the device heard STOP after the signal, and an experiment in progress ended by it,
     # not by its watchdog (which would have ended it with a fault)
     assert [t for t in dev.stops if t >= sent], dev.stops
-    assert dev.endings[-1] == "stopped", dev.endings
+    rows = _rows(folder / "samples.csv")
+    if len(rows) % 1000:  # the signal came during an experiment, not in a rest
+        assert dev.endings[-1] == "stopped", dev.endings
     assert "fault" not in dev.endings
     meta = json.loads((folder / "session.json").read_text())
     assert meta["status"] == "aborted" and meta["error"] == f"terminated by {name}"
-    rows = _rows(folder / "samples.csv")
     assert meta["samples"]["received"] == len(rows) > 300
     running = int(rows[-1, 0])  # the experiment the signal cut short is counted too
     assert len(meta["gaps"]["per_experiment"]) == running + 1
@@ -165,8 +166,11 @@ def test_a_second_signal_does_not_cut_the_cleanup_short(device, tmp_path):
     assert code == 129 and "Traceback" not in err, err
     meta = json.loads((folder / "session.json").read_text())
     assert meta["status"] == "aborted" and meta["error"] == "terminated by SIGHUP"
-    assert meta["samples"]["received"] == len(_rows(folder / "samples.csv"))
-    assert dev.endings[-1] == "stopped"
+    rows = _rows(folder / "samples.csv")
+    assert meta["samples"]["received"] == len(rows)
+    assert "fault" not in dev.endings
+    if len(rows) % 1000:
+        assert dev.endings[-1] == "stopped"
 
 
 def test_a_signal_before_the_session_exists_leaves_nothing(tmp_path):

@@ -14,6 +14,7 @@ from motorid.safefile import (
     FileRefusedError,
     atomic_write,
     check_line_lengths,
+    claim,
     check_target,
     create_new,
     open_regular,
@@ -160,3 +161,13 @@ def test_read_text_lines_names_a_line_that_is_not_utf8(tmp_path):
         read_text_lines(path, 100)
     path.write_bytes(b"u,y\r\n1,2\r\n3,4")
     assert read_text_lines(path, 100, chunk_size=3) == ["u,y\r\n", "1,2\r\n", "3,4"]
+
+
+def test_claim_makes_the_streamed_file_ours_before_a_writer_opens_it(tmp_path):
+    path = claim(tmp_path / "recording.rrd")
+    assert path.is_file() and not path.is_symlink() and path.stat().st_size == 0
+    assert claim(path) == path  # one already there is checked, not replaced
+    (tmp_path / "planted.rrd").symlink_to(tmp_path / "victim")
+    with pytest.raises(FileRefusedError, match="symbolic link"):
+        claim(tmp_path / "planted.rrd")
+    assert not (tmp_path / "victim").exists()
