@@ -282,7 +282,11 @@ def main(argv: list[str] | None = None) -> int:
             "account of each experiment (a digest of the blocks it delivered intact, the "
             "samples of the blocks its faults damaged). Memory and CPU of both processes "
             f"over the first and the last interval of {interval:g} s.\n\n"
-            + "\n".join(counts) + "\n\n" + "\n".join(rows) + f"\n\n{verdict}.\n"
+            + "\n".join(counts) + "\n\n" + "\n".join(rows) + f"\n\n{verdict}.\n\n"
+            "Frames the host discarded and frames the link damaged differ a little because a "
+            "lost delimiter merges two frames into one bad one (and a byte corrupted into a "
+            "delimiter splits one in two); adjacent damaged blocks make one gap. The exact "
+            "checks are the samples (missing = damaged) and the digests.\n"
         )
         update_section("soak", "Soak: a noisy serial link at 5 kHz", body)
     return 0 if ok else 1
