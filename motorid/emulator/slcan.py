@@ -50,12 +50,14 @@ BITRATE_COMMANDS: dict[str, int] = {
 }
 """Lawicel bitrate commands (``S9`` is the 83.3 kbit/s extension python-can sends)."""
 
-TX_BUFFER = 16384
-"""Bytes an adapter holds for a host that does not read (about 750 frames)."""
+TX_BUFFER = 65536
+"""Bytes held for a host that does not read (about 3,000 frames, 0.36 s of a saturated
+1 Mbit/s bus): what a USB host's tty layer keeps for a process that falls behind (64 KiB on
+older Linux kernels, 640 KiB on newer ones) in front of the adapter's own few frames. A pty
+keeps far less, so the emulated adapter holds the rest itself."""
 
 TX_STALL = 0.1
-"""Seconds without a byte taken by the host before a full transmit buffer drops frames (a
-saturated 1 Mbit/s bus fills :data:`TX_BUFFER` in about 90 ms)."""
+"""Seconds without a byte taken by the host before a full transmit buffer drops frames."""
 
 OK = b"\r"
 ERROR = b"\a"
