@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,7 @@ import numpy as np
 from motorid import ident
 from motorid.config import Config, FitConfig, config_from_dict
 from motorid.ident import metrics
+from motorid.ident.diagnostics import diagnose
 from motorid.session import SessionData, load_session
 from motorid.sink import ExperimentRecord
 from motorid.transport.base import TrueModel
@@ -46,6 +48,10 @@ __all__ = [
     "param_names",
     "pieces_to_experiments",
     "min_fit_length",
+    "warning_lines",
+    "validation_rows",
+    "validate_result",
+    "VALIDATION_COLUMNS",
     "PAPER_RESULTS",
     "LABELS",
 ]
@@ -92,9 +98,20 @@ def min_fit_length(fit: FitConfig) -> int:
 
 
 def pieces_to_experiments(pieces: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
-                          dt: float, min_len: int) -> list[ident.Experiment]:
-    """``ident.Experiment`` per contiguous piece long enough to fit (``> min_len`` samples)."""
-    return [ident.Experiment(u, y, dt, t=t) for _, t, u, y in pieces if len(u) > min_len]
+                          dt: float, min_len: int,
+                          first_at_rest: bool = True) -> list[ident.Experiment]:
+    """``ident.Experiment`` per contiguous piece long enough to fit (``> min_len`` samples).
+
+    Only a first piece that starts at the experiment's sample 0 (and ``first_at_rest``) is
+    marked at rest; every piece after a gap starts with the motor moving, so IV, SRIV and
+    OE estimate its initial state (``at_rest=False``).
+    """
+    out = []
+    for i, (k, t, u, y) in enumerate(pieces):
+        if len(u) > min_len:
+            at_rest = i == 0 and first_at_rest and len(k) > 0 and int(k[0]) == 0
+            out.append(ident.Experiment(u, y, dt, t=t, at_rest=at_rest))
+    return out
 
 
 def fit_records(records: Sequence[ExperimentRecord], fit: FitConfig, dt: float) -> None:
@@ -111,8 +128,10 @@ def fit_records(records: Sequence[ExperimentRecord], fit: FitConfig, dt: float) 
     pieces = [pieces_to_experiments(r.pieces_kt, dt, min_len) for r in todo]
     single = [i for i, ps in enumerate(pieces) if len(ps) == 1]
     if single:
-        batch = ident.fit_each([pieces[i][0] for i in single], method="arx", na=fit.na,
-                               nb=fit.nb, nk=fit.nk)
+        with warnings.catch_warnings():   # the records' own errors say which failed, and why
+            warnings.simplefilter("ignore", RuntimeWarning)
+            batch = ident.fit_each([pieces[i][0] for i in single], method="arx", na=fit.na,
+                                   nb=fit.nb, nk=fit.nk)
         for j, i in enumerate(single):
             if batch.ok[j]:
                 todo[i].model = batch[j]
@@ -157,6 +176,17 @@ class StudyResult:
     """``(t, u, y)`` of one recorded experiment, for the report's plot of one experiment."""
     not_at_rest: list[dict[str, Any]] = field(default_factory=list)
     """Experiments whose first sample shows the motor still turning (see :data:`REST_TOLERANCE`)."""
+    initial_states: dict[str, int] = field(default_factory=dict)
+    """Pieces fitted with their initial state estimated: ``after_gap`` (a piece after lost
+    samples), ``not_at_rest`` (an experiment's first piece with the motor still turning,
+    or data detrended or cut from a longer run), ``dropped`` (pieces too short to fit)."""
+    findings: list[dict[str, Any]] = field(default_factory=list)
+    """Warnings about the fits and the data (:func:`motorid.ident.diagnostics.diagnose`):
+    ``{"kind", "method", "message", "details"}``; ``message`` is one line."""
+    validation: dict[str, Any] | None = None
+    """Scores of every model on held-out data (:func:`validate_result`)."""
+    detrended: dict[str, Any] | None = None
+    """The offsets removed by ``--detrend``: ``{"u_mean", "y_mean"}`` per experiment."""
 
     @property
     def param_names(self) -> list[str]:
@@ -223,6 +253,10 @@ class StudyResult:
             "summary": self.summary(),
             "paper": PAPER_RESULTS if self.paper else None,
             "not_at_rest": self.not_at_rest,
+            "initial_states": dict(self.initial_states),
+            "findings": list(self.findings),
+            "validation": self.validation,
+            "detrended": self.detrended,
         }
         if self.true is not None:
             out["true"] = {k: v for k, v in self.true.items() if k != "model"}
@@ -240,6 +274,14 @@ times the measurement noise, did not start from rest; IV, SRIV and OE simulate e
 from rest, so such records bias them."""
 
 
+def _record_noise_std(records: Sequence[ExperimentRecord]) -> float:
+    """Measurement noise before the pooled fits: the median residual spread of the records'
+    own least-squares fits (an upper bound of white output noise), 0 if none."""
+    nv = [float(r.model.noise_variance) for r in records
+          if r.model is not None and np.isfinite(r.model.noise_variance)]
+    return math.sqrt(max(float(np.median(nv)), 0.0)) if nv else 0.0
+
+
 def _start_speeds(records: Sequence[ExperimentRecord],
                   noise_std: float) -> list[dict[str, Any]]:
     out = []
@@ -255,7 +297,8 @@ def _start_speeds(records: Sequence[ExperimentRecord],
 
 
 def analyse(records: Sequence[ExperimentRecord], fit: FitConfig, dt: float,
-            true_model: TrueModel | None = None, paper: bool = False) -> StudyResult:
+            true_model: TrueModel | None = None, paper: bool = False,
+            moving: Iterable[int] | None = None) -> StudyResult:
     """Fit a study from its recorded experiments.
 
     Parameters
@@ -272,6 +315,11 @@ def analyse(records: Sequence[ExperimentRecord], fit: FitConfig, dt: float,
         ``motor`` the continuous step response (the paper's Figure 4).
     paper : bool
         Also fit noise-free data of the true model (the paper's eq. 14).
+    moving : iterable of int, optional
+        Experiments known not to start at rest (detrended data, a file cut from a longer
+        run); by default those whose first sample shows the motor still turning
+        (:data:`REST_TOLERANCE`). Their first piece, and every piece after a gap, is fitted
+        with its initial state estimated.
 
     Returns
     -------
@@ -281,7 +329,11 @@ def analyse(records: Sequence[ExperimentRecord], fit: FitConfig, dt: float,
     fit_records(records, fit, dt)
     min_len = min_fit_length(fit)
     ids = [int(r.experiment_id) for r in records]
-    per_exp = [pieces_to_experiments(r.pieces_kt, dt, min_len) for r in records]
+    not_at_rest = [] if moving is not None else _start_speeds(records, _record_noise_std(records))
+    turning = set(moving) if moving is not None else {r["experiment"] for r in not_at_rest}
+    per_exp = [pieces_to_experiments(r.pieces_kt, dt, min_len,
+                                     first_at_rest=int(r.experiment_id) not in turning)
+               for r in records]
     gaps = [int(r.n_gaps) for r in records]
     n_samples = [len(r.k) for r in records]
     thetas = np.full((len(records), na + nb), np.nan)
@@ -297,6 +349,7 @@ def analyse(records: Sequence[ExperimentRecord], fit: FitConfig, dt: float,
                          failures=failures, paper=paper)
     result.example = next(((r.t, r.u, r.y) for r in records if len(r.k) > 1), None)
     all_pieces = [x for ps in per_exp for x in ps]
+    result.initial_states = _initial_states(records, per_exp, min_len)
     if len(all_pieces):
         result.step_samples = max(len(all_pieces[0].u), 2)
     true = None
@@ -334,8 +387,123 @@ def analyse(records: Sequence[ExperimentRecord], fit: FitConfig, dt: float,
     if all_pieces:
         result.metrics = _metrics(result, all_pieces, true)
         result.crb = _crb(result, all_pieces, true)
-    result.not_at_rest = _start_speeds(records, _noise_std(result))
+        pooled = {m: result.models[m] for m in fit.methods if m in result.models}
+        result.findings = [f.to_dict() for f in diagnose(pooled, all_pieces)]
+    result.not_at_rest = not_at_rest
     return result
+
+
+def _initial_states(records: Sequence[ExperimentRecord],
+                    per_exp: list[list[ident.Experiment]], min_len: int) -> dict[str, int]:
+    """Counts of the pieces whose initial state the fits estimate, and of those dropped."""
+    after_gap = not_at_rest = dropped = 0
+    for rec, pieces in zip(records, per_exp, strict=True):
+        dropped += sum(1 for p in rec.pieces_kt if len(p[2]) <= min_len)
+        for j, e in enumerate(pieces):
+            if e.at_rest:
+                continue
+            if j == 0 and rec.pieces_kt and int(rec.pieces_kt[0][0][0]) == 0 and \
+                    len(rec.pieces_kt[0][2]) > min_len:
+                not_at_rest += 1
+            else:
+                after_gap += 1
+    return {"after_gap": after_gap, "not_at_rest": not_at_rest, "dropped": dropped}
+
+
+def warning_lines(result: StudyResult) -> list[str]:
+    """One line per thing the user must know about the fits: unconverged fits, fits far from
+    the noise floor, an integrator, closed-loop data, and the pieces whose initial state
+    was estimated (or that were too short to fit)."""
+    lines = [str(f["message"]) for f in result.findings]
+    st = result.initial_states or {}
+    parts = []
+    if st.get("after_gap"):
+        parts.append(f"{st['after_gap']} piece(s) after lost samples")
+    if st.get("not_at_rest") and not result.not_at_rest:   # else named in their own line
+        parts.append(f"{st['not_at_rest']} experiment(s) that did not start at rest")
+    if parts:
+        lines.append(" and ".join(parts) + " were fitted with their initial state estimated "
+                     "(IV, SRIV and OE; least squares needs none)")
+    if st.get("dropped"):
+        lines.append(f"{st['dropped']} contiguous piece(s) too short to fit were left out")
+    return lines
+
+
+VALIDATION_COLUMNS = ("fit %", "RMSE sim", "whiteness p", "independence p")
+"""Columns of :func:`validation_rows`."""
+
+
+def validation_rows(result: StudyResult) -> list[tuple[str, list[str]]]:
+    """``(model key, cells)`` of the validation table (empty without validation data)."""
+    if not result.validation:
+        return []
+
+    def fmt_p(test: dict[str, Any] | None) -> str:
+        if not test:
+            return "—"
+        return f"{test['p_value']:.2g} {'pass' if test['passed'] else 'FAIL'}"
+
+    out = []
+    for name, v in result.validation["models"].items():
+        if "error" in v:
+            out.append((name, [v["error"], "", "", ""]))
+            continue
+        fit_pct = "—" if v["fit_percent"] is None else f"{v['fit_percent']:.1f}"
+        out.append((name, [fit_pct, f"{v['rmse_simulation']:.4g}", fmt_p(v["whiteness"]),
+                           fmt_p(v["independence"])]))
+    return out
+
+
+def validate_result(result: StudyResult, records: Sequence[ExperimentRecord], dt: float,
+                    source: str, moving: Iterable[int] | None = None) -> dict[str, Any]:
+    """Score every model of ``result`` on held-out records (written to ``result.validation``).
+
+    Parameters
+    ----------
+    result : StudyResult
+        The fitted study.
+    records : sequence of ExperimentRecord
+        The validation data (another session, another file); pieces after gaps and
+        experiments that did not start at rest are simulated from their estimated initial
+        state, the others from rest.
+    dt : float
+        Their sample period (must be the study's).
+    source : str
+        Where they came from (shown in the report).
+    moving : iterable of int, optional
+        Experiments known not to start at rest (see :func:`analyse`).
+
+    Raises
+    ------
+    DataError
+        Another sample period, or no record long enough.
+    """
+    from motorid.ident.validation import validate
+
+    if not np.isclose(dt, result.dt, rtol=1e-6, atol=0.0):
+        raise DataError(f"validation data {source} are sampled every {dt:g} s, the fit every "
+                        f"{result.dt:g} s; validate on data of the same sample period")
+    fit = FitConfig(result.na, result.nb, result.nk, tuple(result.methods))
+    min_len = min_fit_length(fit)
+    turning = set(moving) if moving is not None else {
+        r["experiment"] for r in _start_speeds(records, _record_noise_std(records))}
+    data = [e for r in records for e in pieces_to_experiments(
+        r.pieces_kt, dt, min_len, first_at_rest=int(r.experiment_id) not in turning)]
+    if not data:
+        raise DataError(f"validation data {source} have no contiguous piece longer than "
+                        f"{min_len} samples")
+    scores: dict[str, Any] = {}
+    names = (["true"] if result.true else []) + [n for n in result.models if n != "noise_free"]
+    for name in names:
+        model = result.true["model"] if name == "true" else result.models[name]
+        try:
+            scores[name] = validate(model, data)
+        except ValueError as err:
+            scores[name] = {"error": str(err)}
+    result.validation = {"source": source, "experiments": len(records),
+                         "pieces": len(data), "n_samples": int(sum(e.n_samples for e in data)),
+                         "models": scores}
+    return result.validation
 
 
 # -- saved sessions and files -------------------------------------------------------------
@@ -535,12 +703,14 @@ def _noise_std(result: StudyResult) -> float:
     return 0.0
 
 
-def _by_length(data: list) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Pieces grouped by length as 2-D (pieces × samples) ``u`` and ``y``, for batched filters."""
-    groups: dict[int, list] = {}
+def _by_length(data: list) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+    """Pieces grouped by length and start (at rest or not) as 2-D (pieces × samples) ``u``
+    and ``y``, for batched filters."""
+    groups: dict[tuple[int, bool], list] = {}
     for e in data:
-        groups.setdefault(len(e.u), []).append(e)
-    return [(np.array([e.u for e in g]), np.array([e.y for e in g])) for g in groups.values()]
+        groups.setdefault((len(e.u), e.at_rest), []).append(e)
+    return [(np.array([e.u for e in g]), np.array([e.y for e in g]), key[1])
+            for key, g in groups.items()]
 
 
 def _metrics(result: StudyResult, data: list, true: Any) -> dict[str, dict[str, float]]:
@@ -548,7 +718,7 @@ def _metrics(result: StudyResult, data: list, true: Any) -> dict[str, dict[str, 
     models = dict(result.models)
     if true is not None:
         models = {"true": true, **models}
-    groups = [ident.Experiment(u, y, data[0].dt) for u, y in _by_length(data)]
+    groups = [ident.Experiment(u, y, data[0].dt, at_rest=rest) for u, y, rest in _by_length(data)]
     y_all = np.concatenate([g.y.ravel() for g in groups])
     n_step = result.step_samples
     y_true_step = true.step_response(n_step) if true is not None else None
@@ -559,7 +729,7 @@ def _metrics(result: StudyResult, data: list, true: Any) -> dict[str, dict[str, 
         try:
             row["rmse_prediction"] = _num(metrics.rmse_prediction(m, groups))
             row["rmse_simulation"] = _num(metrics.rmse_simulation(m, groups))
-            y_sim = np.concatenate([m.simulate(g.u).ravel() for g in groups])
+            y_sim = np.concatenate([metrics.simulation(m, g).ravel() for g in groups])
             row["fit_percent"] = _num(metrics.fit_percent(y_all, y_sim))
         except (ValueError, np.linalg.LinAlgError) as err:
             row["error"] = str(err)

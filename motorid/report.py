@@ -13,7 +13,14 @@ from typing import Any
 
 import numpy as np
 
-from motorid.analysis import LABELS, PAPER_RESULTS, StudyResult
+from motorid.analysis import (
+    LABELS,
+    PAPER_RESULTS,
+    VALIDATION_COLUMNS,
+    StudyResult,
+    validation_rows,
+    warning_lines,
+)
 
 __all__ = ["results_rows", "print_results", "not_at_rest_line", "markdown_table",
            "write_report", "write_results", "plot_step", "plot_estimates", "plot_experiment",
@@ -89,8 +96,8 @@ def not_at_rest_line(rows: list[dict[str, Any]]) -> str:
     ids = ", ".join(str(r["experiment"]) for r in rows[:8]) + (" …" if len(rows) > 8 else "")
     return (f"{len(rows)} experiment(s) ({ids}) started with the motor still turning (up to "
             f"{worst['start_speed']:.3g} rad/s, {100 * worst['share_of_peak']:.0f} % of the peak "
-            "speed); IV, SRIV and OE assume each experiment starts from rest: lengthen "
-            "[experiment] rest, or start a recorded file where the motor stands still")
+            "speed); IV, SRIV and OE estimated their initial state, which costs information: "
+            "lengthen [experiment] rest, or start a recorded file where the motor stands still")
 
 
 def print_results(result: StudyResult, console: Any = None, title: str | None = None) -> None:
@@ -137,6 +144,16 @@ def print_results(result: StudyResult, console: Any = None, title: str | None = 
         console.print(f"[yellow]Warning:[/yellow] {escape(not_at_rest_line(result.not_at_rest))}")
     for what, why in list(result.failures.items())[:5]:
         console.print(f"[red]fit failed[/red] {what}: {why}")
+    if result.validation:
+        v = result.validation
+        vt = Table(title=f"validation on {v['source']} ({v['n_samples']} samples)")
+        for col in ("estimate", *VALIDATION_COLUMNS):
+            vt.add_column(col, justify="left" if col == "estimate" else "right")
+        for name, cells in validation_rows(result):
+            vt.add_row(SHORT.get(name, name), *cells)
+        console.print(vt)
+    for line in warning_lines(result):
+        console.print(f"[yellow]Warning:[/yellow] {escape(line)}")
 
 
 def markdown_table(result: StudyResult) -> str:
@@ -342,6 +359,18 @@ def write_report(folder: Path, result: StudyResult, meta: dict[str, Any],
         lines += ["## Fits that failed", ""]
         lines += [f"- {k}: {v}" for k, v in result.failures.items()]
         lines.append("")
+    if result.validation:
+        v = result.validation
+        lines += [f"## Validation on {v['source']}", "", f"{v['n_samples']} samples not used "
+                  "by the fit; simulation fit %, RMSE, and the residual tests (χ² p-values, "
+                  "fail below 0.01).", "", "| estimate | " + " | ".join(VALIDATION_COLUMNS)
+                  + " |", "|---|" + "---|" * len(VALIDATION_COLUMNS)]
+        lines += [f"| {LABELS.get(n, n)} | " + " | ".join(c) + " |"
+                  for n, c in validation_rows(result)]
+        lines.append("")
+    warnings = warning_lines(result)
+    if warnings:
+        lines += ["## Warnings", ""] + [f"- {w}" for w in warnings] + [""]
     path = folder / "report.md"
     path.write_text("\n".join(lines), encoding="utf-8")
     return path

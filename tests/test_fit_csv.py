@@ -55,9 +55,9 @@ def test_dcmotor_generator_by_column_index_and_dt(datasets_dir, tmp_path, capsys
     assert abs(m["models"]["arx"]["theta"][0]) < 1  # a stable first-order fit
 
 
-def test_oe_starts_from_iv_where_sriv_fails_on_too_high_orders(datasets_dir, tmp_path, capsys):
-    # the EMPS velocity is close to first order: at (2, 2, 1) SRIV's prefiltered instruments
-    # are singular, and OE must still be fitted, from the IV estimate
+def test_oe_is_fitted_where_sriv_fails_on_too_high_orders(datasets_dir, tmp_path, capsys):
+    # the EMPS velocity is close to first order: at (2, 2, 1) SRIV ends with a pole outside
+    # the unit circle, and OE must still be fitted (from the IV or least-squares start)
     csv = datasets_dir / "emps" / "DATA_EMPS.csv"
     out = tmp_path / "emps2.json"
     code = main(["fit", "--csv", str(csv), "--u", "vir", "--y", "qm", "--t", "t",
@@ -65,8 +65,27 @@ def test_oe_starts_from_iv_where_sriv_fails_on_too_high_orders(datasets_dir, tmp
                  "--save", str(out)])
     assert code == 0
     m = json.loads(out.read_text())
-    assert "sriv" in m["failures"] and "singular" in m["failures"]["sriv"]
+    assert "sriv" in m["failures"] and "unstable" in m["failures"]["sriv"]
     assert "oe" in m["models"] and "oe" not in m["failures"]
     poles = np.roots([1.0, *m["models"]["oe"]["theta"][:2]])
     assert np.all(np.abs(poles) < 1)
     assert m["metrics"]["oe"]["rmse_simulation"] <= m["metrics"]["arx"]["rmse_simulation"]
+
+
+def test_emps_is_recognised_as_closed_loop_data_that_starts_moving(datasets_dir, tmp_path,
+                                                                   capsys):
+    # the benchmark was measured under a cascaded P/PD position controller, and its file
+    # starts with the motor already moving at 7 mm/s under 2.5 V
+    csv = datasets_dir / "emps" / "DATA_EMPS.csv"
+    out = tmp_path / "emps.json"
+    assert main(["fit", "--csv", str(csv), "--u", "vir", "--y", "qm", "--t", "t",
+                 "--derivative", "--orders", "1", "1", "1", "--method", "arx", "oe",
+                 "--save", str(out)]) == 0
+    printed = capsys.readouterr().out
+    m = json.loads(out.read_text())
+    kinds = {f["kind"]: f for f in m["findings"]}
+    assert kinds["closed_loop"]["details"]["p_value"] < 1e-10
+    assert "closed-loop" in printed and "only OE" in printed
+    assert m["initial_states"]["not_at_rest"] == 1
+    assert m["not_at_rest"][0]["start_speed"] > 0.005
+    assert "integrator" not in kinds        # velocity: no pole at z = 1

@@ -5,6 +5,11 @@
 ``Σ [y_k, φ_k][y_k, φ_k]ᵀ`` of every group by lagged product sums and solves all groups at
 once; the pooled path refines its normal-equation solution from the true residual.
 
+Both paths screen the normal equations by their smallest scaled pivot; a fit that fails
+the screen is solved again by QR and SVD of its column-scaled regressor matrix
+(:func:`scaled_least_squares`), which is refused only when that matrix is numerically rank
+deficient, with the collinear columns named.
+
 One record per group (``fit_each``) takes a faster path: the records are processed in
 tasks of at most :data:`TASK_GROUPS` whose intermediates stay in cache (Gram entries by
 :func:`~motorid.ident.regressors.gram_rows`, solution by
@@ -33,16 +38,25 @@ from motorid.ident.regressors import (
     ROW_BLOCK,
     arx_columns,
     gram_rows,
+    lag_stack,
     lagged_products,
     packed_index,
 )
 
-__all__ = ["LinearFit", "augmented_gram", "least_squares_batch", "least_squares_pooled"]
+__all__ = ["LinearFit", "augmented_gram", "least_squares_batch", "least_squares_pooled",
+           "scaled_least_squares", "collinearity_reason", "regressor_names"]
 
 
 @dataclass
 class LinearFit:
-    """Result of a (batched) linear estimate; every array has one row per group."""
+    """Result of a (batched) linear estimate; every array has one row per group.
+
+    ``converged`` and ``iterations`` describe the iterative estimators (a linear solve is
+    converged after 0 iterations); ``nuisance`` counts the initial-state parameters
+    estimated beside ``theta`` (they take degrees of freedom from the noise variance);
+    ``reference`` is the one-step prediction-error variance of least squares on the same
+    data, the noise estimate a fit's cost is compared with.
+    """
 
     theta: np.ndarray          # (G, p), NaN where not ok
     ok: np.ndarray             # (G,)
@@ -50,10 +64,25 @@ class LinearFit:
     n_rows: np.ndarray         # (G,)
     covariance: np.ndarray | Callable[[], np.ndarray]   # (G, p, p), or computed on demand
     reason: np.ndarray         # (G,) object: failure reason or ""
+    converged: np.ndarray | None = None     # (G,) bool; None: every group
+    iterations: np.ndarray | None = None    # (G,) int; None: 0
+    nuisance: np.ndarray | None = None      # (G,) int; None: 0
+    reference: np.ndarray | None = None     # (G,) float; None: unknown
+
+    def __post_init__(self) -> None:
+        g = self.theta.shape[0]
+        if self.converged is None:
+            self.converged = np.ones(g, dtype=bool)
+        if self.iterations is None:
+            self.iterations = np.zeros(g, dtype=int)
+        if self.nuisance is None:
+            self.nuisance = np.zeros(g, dtype=int)
+        if self.reference is None:
+            self.reference = np.full(g, np.nan)
 
     @property
     def noise_variance(self) -> np.ndarray:
-        dof = np.maximum(self.n_rows - self.theta.shape[1], 1)
+        dof = np.maximum(self.n_rows - self.theta.shape[1] - self.nuisance, 1)
         return self.rss / dof
 
     @property
@@ -81,6 +110,86 @@ def augmented_gram(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray],
     return out, np.full(g, rows)
 
 
+def regressor_names(orders: Orders) -> list[str]:
+    """Names of the regressor columns, ``−y(k−1) … u(k−nk) …``, in ``theta`` order."""
+    return ([f"−y(k−{i})" for i in range(1, orders.na + 1)]
+            + [f"u(k−{lag})" if lag else "u(k)"
+               for lag in range(orders.nk, orders.nk + orders.nb)])
+
+
+def _param_names(orders: Orders) -> list[str]:
+    return ([f"a{i}" for i in range(1, orders.na + 1)]
+            + [f"b{j}" for j in range(1, orders.nb + 1)])
+
+
+def collinearity_reason(null: np.ndarray, orders: Orders, what: str = "regressor columns"
+                        ) -> str:
+    """One line naming the combination ``null`` (unit vector over the columns) that vanishes.
+
+    For instance ``u(k−1) − u(k−2)`` vanishing means a constant input: ``b1`` and ``b2``
+    appear only through their sum.
+    """
+    null = np.asarray(null, dtype=float)
+    null = null / np.max(np.abs(null))
+    names = regressor_names(orders)
+    params = _param_names(orders)
+    big = [i for i in np.argsort(-np.abs(null)) if abs(null[i]) >= 0.05][:4]
+    big.sort()
+    terms = []
+    for j, i in enumerate(big):
+        c = null[i]
+        sign = ("−" if c < 0 else "") if j == 0 else (" − " if c < 0 else " + ")
+        mag = "" if abs(abs(c) - 1) < 5e-3 else f"{abs(c):.2g}·"
+        terms.append(f"{sign}{mag}{names[i]}")
+    combo = "".join(terms)
+    which = ", ".join(params[i] for i in big)
+    return (f"{POOR_EXCITATION_HINT.split(':')[0]}: the {what} are collinear ({combo} ≈ 0 on "
+            f"every row), so the data do not determine {which} separately;"
+            + POOR_EXCITATION_HINT.split(";", 1)[1])
+
+
+def scaled_least_squares(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray],
+                         orders: Orders) -> tuple[np.ndarray | None, float, np.ndarray | None,
+                                                  str]:
+    """Least squares of one group by QR and SVD of its column-scaled regressor matrix.
+
+    The accurate path for ill-conditioned data (a slow pole at a fast sample rate): its
+    error grows with the condition number of the regressors, not with its square as the
+    normal equations' does. It refuses only numerically rank-deficient data, whose smallest
+    singular value (columns scaled to unit norm) is below ``max(rows, p) · eps`` times the
+    largest, the test of :func:`numpy.linalg.matrix_rank`.
+
+    Parameters
+    ----------
+    blocks_y, blocks_u : list of ndarray, shape (1, experiments, samples)
+        The blocks of one group.
+
+    Returns
+    -------
+    theta, rss, unscaled_inverse, reason
+        ``theta`` is None (and ``reason`` says why) for rank-deficient data;
+        ``unscaled_inverse`` is ``(ΦᵀΦ)⁻¹``.
+    """
+    parts = [lag_stack(y[:1], u[:1], orders, target=True)[0]
+             for y, u in zip(blocks_y, blocks_u, strict=True)]
+    x = np.concatenate(parts, axis=1)
+    target, phi = x[0], x[1:].T
+    norms = np.linalg.norm(phi, axis=0)
+    if np.any(norms == 0):
+        null = (norms == 0).astype(float)
+        return None, np.nan, None, collinearity_reason(null, orders)
+    a = phi / norms
+    q, r = np.linalg.qr(a)
+    uu, sv, vt = np.linalg.svd(r)
+    if sv[-1] <= max(a.shape) * np.finfo(float).eps * sv[0]:
+        return None, np.nan, None, collinearity_reason(vt[-1], orders)
+    z = (uu.T @ (q.T @ target)) / sv
+    theta = (vt.T @ z) / norms
+    res = target - phi @ theta
+    inv = (vt.T / sv**2) @ vt / np.outer(norms, norms)
+    return theta, float(res @ res), inv, ""
+
+
 def least_squares_batch(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray],
                         orders: Orders) -> LinearFit:
     """Least squares for every group at once by its normal equations.
@@ -92,7 +201,29 @@ def least_squares_batch(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray],
     if len(blocks_y) == 1 and blocks_y[0].shape[1] == 1:
         return _least_squares_records(blocks_y[0][:, 0], blocks_u[0][:, 0], orders)
     gram, n_rows = augmented_gram(blocks_y, blocks_u, orders)
-    return _solve_gram(gram, n_rows, orders)
+    fit = _solve_gram(gram, n_rows, orders)
+    exact = {}
+    for i in np.flatnonzero(~fit.ok):
+        th, r, inv, why = scaled_least_squares([y[i:i + 1] for y in blocks_y],
+                                               [u[i:i + 1] for u in blocks_u], orders)
+        if th is None:
+            fit.reason[i] = why
+            continue
+        fit.theta[i], fit.rss[i], fit.ok[i], fit.reason[i] = th, r, True, ""
+        exact[int(i)] = inv
+    dof = np.maximum(n_rows - orders.n_params, 1)
+    if exact:
+        base = fit.covariance
+
+        def cov() -> np.ndarray:
+            out = base() if callable(base) else base
+            for i, inv in exact.items():
+                out[i] = inv * (fit.rss[i] / dof[i])
+            return out
+
+        fit.covariance = cov
+    fit.reference = fit.rss / dof
+    return fit
 
 
 def _solve_gram(gram: np.ndarray, n_rows: np.ndarray, orders: Orders) -> LinearFit:
@@ -177,6 +308,7 @@ def _least_squares_records(y: np.ndarray, u: np.ndarray, orders: Orders) -> Line
     _threads.run_shared(_records_task, calls, threads)
     reason = _blank_reasons(g)
     bad = np.flatnonzero(~ok)
+    exact: dict[int, np.ndarray] = {}
     if len(bad):
         sub_gram, _ = augmented_gram([y[bad][:, None]], [u[bad][:, None]], orders)
         sub = _solve_gram(sub_gram, np.full(len(bad), n - orders.first_row), orders)
@@ -184,6 +316,7 @@ def _least_squares_records(y: np.ndarray, u: np.ndarray, orders: Orders) -> Line
         for i in range(q):
             for j in range(i + 1):
                 gram[packed_index(i, j), bad] = sub_gram[i, j]
+        exact = _rescue(y, u, orders, np.flatnonzero(~ok), theta, rss, ok, reason)
     n_rows = np.full(g, n - orders.first_row)
     dof = np.maximum(n_rows - p, 1)
 
@@ -192,9 +325,29 @@ def _least_squares_records(y: np.ndarray, u: np.ndarray, orders: Orders) -> Line
         for i in range(p):
             for j in range(i + 1):
                 a[:, i, j] = a[:, j, i] = gram[packed_index(i + 1, j + 1)]
-        return inverse_spd(a)[0] * (rss / dof)[:, None, None]
+        out = inverse_spd(a)[0] * (rss / dof)[:, None, None]
+        for i, inv in exact.items():
+            out[i] = inv * (rss[i] / dof[i])
+        return out
 
-    return LinearFit(theta, ok, rss, n_rows, cov, reason)
+    return LinearFit(theta, ok, rss, n_rows, cov, reason, reference=rss / dof)
+
+
+def _rescue(y: np.ndarray, u: np.ndarray, orders: Orders, idx: np.ndarray, theta: np.ndarray,
+            rss: np.ndarray, ok: np.ndarray, reason: np.ndarray) -> dict[int, np.ndarray]:
+    """Solve records ``idx`` (``y``, ``u``: (groups, n)) by :func:`scaled_least_squares`.
+
+    Written into the outputs; returns ``(ΦᵀΦ)⁻¹`` of each record it solved.
+    """
+    exact = {}
+    for i in idx:
+        th, r, inv, why = scaled_least_squares([y[i][None, None]], [u[i][None, None]], orders)
+        if th is None:
+            reason[i] = why
+            continue
+        theta[i], rss[i], ok[i], reason[i] = th, r, True, ""
+        exact[int(i)] = inv
+    return exact
 
 
 def _residual(y: np.ndarray, u: np.ndarray, theta: np.ndarray, orders: Orders) -> np.ndarray:
@@ -216,28 +369,37 @@ def least_squares_pooled(blocks: Blocks, orders: Orders, refine: bool = True) ->
 
     The normal equations are formed by lagged product sums (no regressor matrix is built),
     solved by LDLᵀ and refined once with the residual computed from the data, which gives
-    the accuracy of a QR solution for any reasonably conditioned problem.
+    the accuracy of a QR solution for any reasonably conditioned problem. Data that fail
+    the normal equations' pivot screen are solved by :func:`scaled_least_squares`.
 
-    With ``refine=False`` (a start for the iterative estimators) the refinement, the
-    residual sum of squares and the covariance are skipped (NaN).
+    With ``refine=False`` (a start for the iterative estimators) the refinement and the
+    covariance are skipped (NaN); ``rss`` then comes from the normal equations.
 
     Raises
     ------
     PoorExcitation
-        When the regressors are numerically collinear.
+        When the regressors are numerically collinear (rank deficient).
     """
     cols = arx_columns(orders, 0, 1)
     gram, n_rows = augmented_gram(blocks.y, blocks.u, orders)
     a = gram[1:, 1:]
     theta, ok, min_pivot = solve_spd_entry_major(a, gram[1:, 0])
-    if not ok[0]:
-        raise PoorExcitation(f"regressor columns are collinear (smallest scaled pivot "
-                             f"{min_pivot[0]:.1e} ≤ {RANK_TOLERANCE:.0e}); {POOR_EXCITATION_HINT}")
-    theta = theta[:, 0]
     p = orders.n_params
+    n = int(n_rows[0])
+    if not ok[0]:
+        theta1, rss1, inv, reason = scaled_least_squares(blocks.y, blocks.u, orders)
+        if theta1 is None:
+            raise PoorExcitation(reason)
+        cov = inv * (rss1 / max(n - p, 1))
+        return LinearFit(theta1[None], np.ones(1, bool), np.array([rss1]), np.array([n]),
+                         cov[None], np.array([""], dtype=object),
+                         reference=np.array([rss1 / max(n - p, 1)]))
+    theta = theta[:, 0]
     if not refine:
-        return LinearFit(theta[None], np.ones(1, bool), np.full(1, np.nan), n_rows,
-                         np.full((1, p, p), np.nan), np.array([""], dtype=object))
+        rss0 = max(float(gram[0, 0, 0] - theta @ gram[1:, 0, 0]), 0.0)
+        return LinearFit(theta[None], np.ones(1, bool), np.array([rss0]), n_rows,
+                         np.full((1, p, p), np.nan), np.array([""], dtype=object),
+                         reference=np.array([rss0 / max(n - p, 1)]))
     # one step of iterative refinement from the true residual
     res = [_residual(y, u, theta, orders) for y, u in zip(blocks.y, blocks.u, strict=True)]
     rhs = np.zeros((orders.n_params, 1, 1))
@@ -247,8 +409,8 @@ def least_squares_pooled(blocks: Blocks, orders: Orders, refine: bool = True) ->
     rss = sum(float(np.einsum("gek,gek->", r, r)) for r in res) - float(delta @ rhs[:, 0, 0])
     theta = theta + delta
     rss = max(rss, 0.0)
-    n = int(n_rows[0])
     inv = inverse_spd(np.moveaxis(a, -1, 0))[0][0]
     cov = inv * (rss / max(n - p, 1))
     return LinearFit(theta[None], np.ones(1, bool), np.array([rss]), np.array([n]),
-                     cov[None], np.array([""], dtype=object))
+                     cov[None], np.array([""], dtype=object),
+                     reference=np.array([rss / max(n - p, 1)]))

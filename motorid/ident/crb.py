@@ -13,12 +13,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from motorid.ident.arx import collinearity_reason
 from motorid.ident.experiment import Orders
 from motorid.ident.filtering import denominators, iir, simulate
 from motorid.ident.model import Model
-from motorid.ident.regressors import cross_sums
+from motorid.ident.regressors import cross_sums, lag_stack
 
-__all__ = ["fisher_information", "cramer_rao_bound"]
+__all__ = ["fisher_information", "cramer_rao_bound", "gradient_matrix"]
 
 
 def _input_blocks(u: np.ndarray | Sequence[np.ndarray], orders: Orders) -> list[np.ndarray]:
@@ -69,9 +70,27 @@ def fisher_information(model: Model, u: np.ndarray | Sequence[np.ndarray],
     return info / sigma**2
 
 
+def gradient_matrix(model: Model, u: np.ndarray | Sequence[np.ndarray]) -> np.ndarray:
+    """``Ψ``: the rows ``ψ_kᵀ = ∂ŷ_k/∂θ`` of every record (rows × p); ``ΨᵀΨ/σ²`` is the
+    Fisher information."""
+    orders = model.orders
+    theta = model.theta[None]
+    a = denominators(theta, orders.na)
+    parts = []
+    for block in _input_blocks(u, orders):
+        y_sim, w = simulate(theta, orders.na, orders.nk, block)
+        v = iir(a, y_sim)
+        parts.append(lag_stack(np.moveaxis(v, 0, -1), np.moveaxis(w, 0, -1), orders)[0].T)
+    return np.concatenate(parts)
+
+
 def cramer_rao_bound(model: Model, u: np.ndarray | Sequence[np.ndarray],
                      sigma: float) -> np.ndarray:
     """Cramér–Rao bound (inverse Fisher information) on the covariance of ``theta``.
+
+    Computed from the SVD of the gradient matrix ``Ψ`` with unit-norm columns, so that its
+    accuracy depends on the condition of ``Ψ``, not of ``ΨᵀΨ`` (its square), and does not
+    depend on the units of ``u`` and ``y``.
 
     Parameters
     ----------
@@ -85,7 +104,9 @@ def cramer_rao_bound(model: Model, u: np.ndarray | Sequence[np.ndarray],
     Raises
     ------
     ValueError
-        If the input does not excite the model enough to determine every parameter.
+        If the input leaves a parameter (or a combination of them) undetermined: ``Ψ`` is
+        numerically rank deficient (smallest singular value of the scaled ``Ψ`` below
+        ``max(rows, p) · eps`` times the largest); the message names the combination.
 
     Examples
     --------
@@ -96,14 +117,25 @@ def cramer_rao_bound(model: Model, u: np.ndarray | Sequence[np.ndarray],
     >>> bool(np.all(np.sqrt(np.diag(crb)) < 0.05))
     True
     """
-    info = fisher_information(model, u, sigma)
-    scale = np.sqrt(np.diag(info))
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma (output noise standard deviation) must be > 0, got {sigma!r}")
+    psi = gradient_matrix(model, u)
+    scale = np.linalg.norm(psi, axis=0)
     if np.any(scale == 0):
-        raise ValueError("the input leaves a parameter undetermined (zero information); "
+        names = ", ".join(n for n, z in zip(_param_names(model.orders), scale == 0,
+                                            strict=True) if z)
+        raise ValueError(f"the input leaves {names} undetermined (zero information); "
                          "excite the system with a step from rest, PRBS or multisine")
-    s = info / np.outer(scale, scale)
-    ev = np.linalg.eigvalsh(s)
-    if ev[0] <= 1e-12 * ev[-1]:
+    r = np.linalg.qr(psi / scale, mode="r")
+    _, sv, vt = np.linalg.svd(r)
+    if sv[-1] <= max(psi.shape) * np.finfo(float).eps * sv[0]:
+        why = collinearity_reason(vt[-1], model.orders, what="output gradients")
         raise ValueError(f"the Fisher information is singular (reciprocal condition "
-                         f"{ev[0] / ev[-1]:.1e}): the input does not excite every parameter")
-    return np.linalg.inv(s) / np.outer(scale, scale)
+                         f"{(sv[-1] / sv[0]) ** 2:.1e}): {why.split(': ', 1)[1]}")
+    inv = (vt.T / sv**2) @ vt
+    return sigma**2 * inv / np.outer(scale, scale)
+
+
+def _param_names(orders: Orders) -> list[str]:
+    return ([f"a{i}" for i in range(1, orders.na + 1)]
+            + [f"b{j}" for j in range(1, orders.nb + 1)])

@@ -19,7 +19,14 @@ import numpy as np
 
 from motorid.ident.arx import LinearFit, least_squares_batch, least_squares_pooled
 from motorid.ident.errors import DegenerateFit, PoorExcitation
-from motorid.ident.experiment import Experiment, check_orders, each_blocks, pooled_blocks
+from motorid.ident.experiment import (
+    Blocks,
+    Experiment,
+    Orders,
+    check_orders,
+    each_blocks,
+    pooled_blocks,
+)
 from motorid.ident.filtering import denominators, is_stable
 from motorid.ident.iv import IterativeOptions, instrumental_variables, sriv
 from motorid.ident.model import Model, ModelBatch
@@ -36,6 +43,9 @@ METHODS = ("arx", "iv", "sriv", "oe")
 DEFAULT_METHOD = "oe"
 """The estimator that reaches the Cramér–Rao bound under white output noise."""
 
+MAX_ITERATIONS = 100
+"""Default iteration limit of IV, SRIV and OE (they stop earlier on their own rule)."""
+
 
 def _check_method(method: str) -> None:
     if method not in METHODS:
@@ -47,7 +57,8 @@ def _fall_back(primary: LinearFit, other: LinearFit) -> LinearFit:
 
     Used for the start of output error: where SRIV fails (its prefiltered instruments can be
     singular when the orders exceed what the data support), plain IV often still gives a
-    stable start from which the OE minimisation converges.
+    stable start from which the OE minimisation converges; where both fail, the least-
+    squares start itself (stabilised by the OE search) is used.
     """
     take = ~primary.ok & other.ok
     if not take.any():
@@ -57,32 +68,102 @@ def _fall_back(primary: LinearFit, other: LinearFit) -> LinearFit:
     reason = primary.reason.copy()
     reason[take] = ""
     return LinearFit(theta, primary.ok | take, primary.rss, primary.n_rows, primary.covariance,
-                     reason)
+                     reason, reference=primary.reference)
 
 
-def _run(method, start_fn, orders, blocks_y, blocks_u, options, solver) -> LinearFit:
-    fit0 = start_fn()
+def _rest_padded(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray],
+                 blocks_free: list[np.ndarray | None] | None,
+                 orders: Orders) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The blocks with ``first_row`` zeros before every record that starts at rest.
+
+    Least squares on these rows uses what the simulating estimators assume anyway: ``u``
+    and ``y`` zero before the record. A unit step at sample 0 then determines ``b1`` apart
+    from ``b2`` (the first rows see the step arrive), so it can start IV, SRIV and OE where
+    the plain least-squares rows, on which the input is constant, cannot. Records in
+    motion (free) have no such rows: they are left out (zeroed, which adds nothing to the
+    normal equations).
+    """
+    k0 = orders.first_row
+    out_y, out_u = [], []
+    for i, (y, u) in enumerate(zip(blocks_y, blocks_u, strict=True)):
+        free = None if blocks_free is None else blocks_free[i]
+        pad = np.zeros(y.shape[:-1] + (k0,))
+        py = np.concatenate([pad, y], axis=-1)
+        pu = np.concatenate([pad, u], axis=-1)
+        if free is not None:
+            py[free] = 0.0
+            pu[free] = 0.0
+        out_y.append(py)
+        out_u.append(pu)
+    return out_y, out_u
+
+
+def _start(blocks_y, blocks_u, blocks_free, orders: Orders, pooled: Blocks | None) -> LinearFit:
+    """Least squares to start IV/SRIV/OE; rest-padded rows where the plain ones are collinear."""
+    if pooled is not None:
+        try:
+            return least_squares_pooled(pooled, orders, refine=False)
+        except PoorExcitation as err:
+            py, pu = _rest_padded(blocks_y, blocks_u, blocks_free, orders)
+            try:
+                fit0 = least_squares_pooled(Blocks(pu, py, pooled.dt, pooled.index), orders,
+                                            refine=False)
+            except PoorExcitation:
+                raise err from None
+            fit0.reference[:] = np.nan      # not the one-step error of the data's rows
+            return fit0
+    fit0 = least_squares_batch(blocks_y, blocks_u, orders)
+    bad = np.flatnonzero(~fit0.ok)
+    if bad.size:
+        py, pu = _rest_padded([y[bad] for y in blocks_y], [u[bad] for u in blocks_u],
+                              None if blocks_free is None else
+                              [None if f is None else f[bad] for f in blocks_free], orders)
+        again = least_squares_batch(py, pu, orders)
+        take = bad[again.ok]
+        fit0.theta[take] = again.theta[again.ok]
+        fit0.ok[take] = True
+        fit0.reason[take] = ""
+    return fit0
+
+
+def _run(method: str, orders: Orders, blocks_y, blocks_u, blocks_free, options: IterativeOptions,
+         solver: str, pooled: Blocks | None = None) -> LinearFit:
     if method == "arx":
-        return fit0
+        if pooled is not None:
+            return least_squares_pooled(pooled, orders, refine=True)
+        return least_squares_batch(blocks_y, blocks_u, orders)
+    fit0 = _start(blocks_y, blocks_u, blocks_free, orders, pooled)
     # the iterative estimators work on sample-major blocks (samples, groups, experiments)
     blocks_y = [np.ascontiguousarray(np.moveaxis(y, -1, 0)) for y in blocks_y]
     blocks_u = [np.ascontiguousarray(np.moveaxis(u, -1, 0)) for u in blocks_u]
     if method == "oe":
         start_options = IterativeOptions(min(options.max_iterations, SRIV_START_ITERATIONS),
+                                         None if options.tolerance is None else
                                          max(options.tolerance, 1e-6))
-        fit1 = sriv(fit0, orders, blocks_y, blocks_u, start_options, statistics=False)
+        fit1 = sriv(fit0, orders, blocks_y, blocks_u, start_options, statistics=False,
+                    blocks_free=blocks_free)
         if not fit1.ok.all():
             fit1 = _fall_back(fit1, instrumental_variables(fit0, orders, blocks_y, blocks_u,
-                                                           start_options))
-        return output_error(fit1, orders, blocks_y, blocks_u, options, solver)
+                                                           start_options, blocks_free))
+        if not fit1.ok.all():
+            fit1 = _fall_back(fit1, fit0)
+        return output_error(fit1, orders, blocks_y, blocks_u, options, solver, blocks_free)
     if method == "iv":
-        return instrumental_variables(fit0, orders, blocks_y, blocks_u, options)
-    return sriv(fit0, orders, blocks_y, blocks_u, options)
+        return instrumental_variables(fit0, orders, blocks_y, blocks_u, options, blocks_free)
+    return sriv(fit0, orders, blocks_y, blocks_u, options, blocks_free=blocks_free)
+
+
+def _cost_ratio(result: LinearFit) -> np.ndarray:
+    """Loss of each group over its noise reference (the least-squares one-step variance)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return result.loss / result.reference
 
 
 def fit_groups(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray], method: str,
-               na: int = 2, nb: int = 2, nk: int = 1, *, max_iterations: int = 30,
-               tolerance: float = 1e-9, solver: str = "lm") -> LinearFit:
+               na: int = 2, nb: int = 2, nk: int = 1, *,
+               max_iterations: int = MAX_ITERATIONS, tolerance: float | None = None,
+               solver: str = "lm",
+               blocks_free: list[np.ndarray | None] | None = None) -> LinearFit:
     """Fit many independent groups, each pooled over its experiments (the engine).
 
     Parameters
@@ -92,6 +173,9 @@ def fit_groups(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray], method: s
         ``blocks[b][g]`` for every block ``b``.
     method, na, nb, nk, max_iterations, tolerance, solver
         As in :func:`fit`.
+    blocks_free : list, optional
+        Per block, ``(groups, experiments_b)`` bool marking records that do not start at
+        rest (their initial state is estimated), or None.
 
     Returns
     -------
@@ -101,33 +185,44 @@ def fit_groups(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray], method: s
     _check_method(method)
     orders = check_orders(na, nb, nk)
     options = IterativeOptions(max_iterations, tolerance)
-    return _run(method, lambda: least_squares_batch(blocks_y, blocks_u, orders), orders,
-                blocks_y, blocks_u, options, solver)
+    return _run(method, orders, blocks_y, blocks_u, blocks_free, options, solver)
 
 
 def fit(experiments: Experiment | Sequence[Experiment], method: str = DEFAULT_METHOD,
-        na: int = 2, nb: int = 2, nk: int = 1, *, max_iterations: int = 30,
-        tolerance: float = 1e-9, solver: str = "lm") -> Model:
+        na: int = 2, nb: int = 2, nk: int = 1, *, max_iterations: int = MAX_ITERATIONS,
+        tolerance: float | None = None, solver: str = "lm",
+        first_row: int | None = None) -> Model:
     """Fit one model to the rows of every experiment pooled together.
 
     Parameters
     ----------
     experiments : Experiment or list of Experiment
         A 2-D :class:`Experiment` counts as its rows. Regressor rows start where every lag
-        exists in each experiment and never span two experiments.
+        exists in each experiment and never span two experiments. An experiment with
+        ``at_rest=False`` has its initial state estimated by IV, SRIV and OE.
     method : {"arx", "iv", "sriv", "oe"}
         See the module table; default :data:`DEFAULT_METHOD`.
     na, nb, nk : int
         Orders (``na ≥ 0``, ``nb ≥ 1``) and input delay in samples (``nk ≥ 0``).
-    max_iterations, tolerance : optional
-        Stopping rule of the iterative methods.
+    max_iterations : int
+        Iteration limit of IV, SRIV and OE; a fit that reaches it has ``converged`` false.
+    tolerance : float, optional
+        ``None`` (default): the statistical stopping rule (the last step moves θ by less
+        than 1 % of its standard error). A number: iterate until the step is below
+        ``tolerance · (1 + max |θ|)`` instead, e.g. ``1e-12`` to reach the optimum to
+        rounding.
     solver : {"lm", "least_squares"}
         Output-error solver: the vectorised Levenberg–Marquardt, or
         :func:`scipy.optimize.least_squares`.
+    first_row : int, optional
+        Fit the rows from this sample index on (the default, and the least allowed, is
+        where every lag exists, ``max(na, nk + nb − 1)``); order selection uses it to fit
+        every candidate on the same rows.
 
     Returns
     -------
     Model
+        With ``converged``, ``iterations`` and ``cost_ratio``.
 
     Raises
     ------
@@ -146,12 +241,11 @@ def fit(experiments: Experiment | Sequence[Experiment], method: str = DEFAULT_ME
     array([-0.92439,  0.12873,  0.05414,  0.0276 ])
     """
     _check_method(method)
-    orders = check_orders(na, nb, nk)
+    orders = check_orders(na, nb, nk, first_row)
     blocks = pooled_blocks(experiments, orders)
     options = IterativeOptions(max_iterations, tolerance)
-    result = _run(method, lambda: least_squares_pooled(blocks, orders, refine=method == "arx"),
-                  orders, blocks.y,
-                  blocks.u, options, solver)
+    result = _run(method, orders, blocks.y, blocks.u, blocks.free, options, solver,
+                  pooled=blocks)
     if not result.ok[0]:
         raise PoorExcitation(str(result.reason[0]))
     theta = result.theta[0]
@@ -159,14 +253,18 @@ def fit(experiments: Experiment | Sequence[Experiment], method: str = DEFAULT_ME
         raise DegenerateFit(f"{method} ended with an unstable model (poles "
                             f"{np.roots(np.r_[1.0, theta[:orders.na]])}); the data may not fit "
                             "an output-error model of these orders")
+    free = 0 if blocks.free is None or method == "arx" else int(
+        sum(np.count_nonzero(f) for f in blocks.free if f is not None))
+    ratio = 1.0 if method == "arx" else float(_cost_ratio(result)[0])
     return Model(theta, orders.na, orders.nb, orders.nk, blocks.dt, method,
                  result.covariance[0], float(result.noise_variance[0]),
-                 int(result.n_rows[0]), float(result.loss[0]))
+                 int(result.n_rows[0]), float(result.loss[0]), bool(result.converged[0]),
+                 int(result.iterations[0]), ratio, free)
 
 
 def fit_each(experiments: Experiment | Sequence[Experiment], method: str = "arx",
-             na: int = 2, nb: int = 2, nk: int = 1, *, max_iterations: int = 30,
-             tolerance: float = 1e-9, solver: str = "lm") -> ModelBatch:
+             na: int = 2, nb: int = 2, nk: int = 1, *, max_iterations: int = MAX_ITERATIONS,
+             tolerance: float | None = None, solver: str = "lm") -> ModelBatch:
     """Fit one model per experiment, all at once.
 
     Parameters
@@ -197,10 +295,9 @@ def fit_each(experiments: Experiment | Sequence[Experiment], method: str = "arx"
     total = sum(len(i) for i in blocks.index)
     p = orders.n_params
     results = []
-    for y, u in zip(blocks.y, blocks.u, strict=True):
-        by, bu = [y], [u]
-        res = _run(method, lambda by=by, bu=bu: least_squares_batch(by, bu, orders), orders,
-                   by, bu, options, solver)
+    frees = blocks.free if blocks.free is not None else [None] * len(blocks.y)
+    for y, u, f in zip(blocks.y, blocks.u, frees, strict=True):
+        res = _run(method, orders, [y], [u], None if f is None else [f], options, solver)
         if method != "arx":
             good = res.ok.copy()
             stable = is_stable(denominators(np.where(good[:, None], res.theta, 0.0), orders.na))
@@ -214,12 +311,16 @@ def fit_each(experiments: Experiment | Sequence[Experiment], method: str = "arx"
         theta, nv, loss, n_rows, ok = res.theta, res.noise_variance, res.loss, res.n_rows, res.ok
         failures = {int(j): str(res.reason[j]) for j in np.flatnonzero(~ok)}
         covariance = res.covariance
+        converged, iterations, ratio = res.converged & ok, res.iterations, _cost_ratio(res)
     else:
         theta = np.full((total, p), np.nan)
         nv = np.full(total, np.nan)
         loss = np.full(total, np.nan)
         n_rows = np.zeros(total, dtype=int)
         ok = np.zeros(total, dtype=bool)
+        converged = np.zeros(total, dtype=bool)
+        iterations = np.zeros(total, dtype=int)
+        ratio = np.full(total, np.nan)
         failures = {}
         for res, index in zip(results, blocks.index, strict=True):
             theta[index] = res.theta
@@ -227,6 +328,9 @@ def fit_each(experiments: Experiment | Sequence[Experiment], method: str = "arx"
             loss[index] = res.loss
             n_rows[index] = res.n_rows
             ok[index] = res.ok
+            converged[index] = res.converged & res.ok
+            iterations[index] = res.iterations
+            ratio[index] = _cost_ratio(res)
             failures.update({int(index[j]): str(res.reason[j]) for j in np.flatnonzero(~res.ok)})
 
         def covariance() -> np.ndarray:
@@ -241,5 +345,7 @@ def fit_each(experiments: Experiment | Sequence[Experiment], method: str = "arx"
         warnings.warn(f"{len(failures)} of {total} experiments could not be fitted (first: "
                       f"experiment {first}: {failures[first]})", RuntimeWarning, stacklevel=2)
 
+    if method == "arx":
+        ratio = np.where(ok, 1.0, np.nan)
     return ModelBatch(theta, orders.na, orders.nb, orders.nk, blocks.dt, method,
-                      covariance, nv, n_rows, loss, ok, failures)
+                      covariance, nv, n_rows, loss, ok, failures, converged, iterations, ratio)

@@ -21,11 +21,17 @@ __all__ = ["Experiment", "Orders", "check_orders", "Blocks", "as_experiments",
 
 @dataclass(frozen=True)
 class Orders:
-    """Model orders of ``y_k + a1 y_{k-1} + ... = b1 u_{k-nk} + ... + b_nb u_{k-nk-nb+1}``."""
+    """Model orders of ``y_k + a1 y_{k-1} + ... = b1 u_{k-nk} + ... + b_nb u_{k-nk-nb+1}``.
+
+    ``start`` moves the first regression row later (never earlier than where every lag
+    exists); :func:`motorid.ident.metrics.select_order` fits every candidate on the rows of
+    the largest one, so that they are compared on the same data.
+    """
 
     na: int
     nb: int
     nk: int
+    start: int = 0
 
     @property
     def n_params(self) -> int:
@@ -34,24 +40,35 @@ class Orders:
 
     @property
     def first_row(self) -> int:
-        """First sample index (0-based) whose every lag exists: ``max(na, nk + nb − 1)``."""
-        return max(self.na, self.nk + self.nb - 1)
+        """First sample index (0-based) of the regression rows: where every lag exists,
+        ``max(na, nk + nb − 1)``, or ``start`` if that is later."""
+        return max(self.na, self.nk + self.nb - 1, self.start)
 
 
-def check_orders(na: int, nb: int, nk: int) -> Orders:
+def check_orders(na: int, nb: int, nk: int, first_row: int | None = None) -> Orders:
     """Validate model orders and return them as :class:`Orders`.
+
+    Parameters
+    ----------
+    na, nb, nk : int
+    first_row : int, optional
+        Start the regression rows at this sample (or where every lag exists, if later).
 
     Raises
     ------
     ValueError
-        If an order is not an integer, ``na < 0``, ``nb < 1`` or ``nk < 0``.
+        If an order is not an integer, ``na < 0``, ``nb < 1``, ``nk < 0`` or
+        ``first_row < 0``.
     """
-    for name, value, low in (("na", na, 0), ("nb", nb, 1), ("nk", nk, 0)):
+    checks = [("na", na, 0), ("nb", nb, 1), ("nk", nk, 0)]
+    if first_row is not None:
+        checks.append(("first_row", first_row, 0))
+    for name, value, low in checks:
         if isinstance(value, bool) or int(value) != value:
             raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
         if value < low:
             raise ValueError(f"{name} must be ≥ {low}, got {value!r}")
-    return Orders(int(na), int(nb), int(nk))
+    return Orders(int(na), int(nb), int(nk), int(first_row or 0))
 
 
 PARALLEL_CHECK = 2**19
@@ -102,6 +119,11 @@ class Experiment:
         Sample period in seconds, > 0.
     t : array_like, optional
         Sample times in seconds (same length as the samples); default ``dt * arange(n)``.
+    at_rest : bool
+        The system is at rest (``u`` and ``y`` zero) before the first sample, as motorid
+        starts every experiment. ``False`` for a record that starts in motion (a piece after
+        a gap, a file cut from a longer run): the estimators that simulate the model (IV,
+        SRIV, OE) and the simulation metrics then estimate its initial state.
 
     Raises
     ------
@@ -116,9 +138,10 @@ class Experiment:
     (32, 1)
     """
 
-    __slots__ = ("u", "y", "dt", "_t")
+    __slots__ = ("u", "y", "dt", "_t", "at_rest")
 
-    def __init__(self, u: object, y: object, dt: float, t: object | None = None) -> None:
+    def __init__(self, u: object, y: object, dt: float, t: object | None = None, *,
+                 at_rest: bool = True) -> None:
         u_arr, y_arr = _finite_pair(u, y)
         if u_arr.shape != y_arr.shape:
             raise ValueError(f"u and y must have the same shape, got u {u_arr.shape} and "
@@ -139,13 +162,15 @@ class Experiment:
         object.__setattr__(self, "y", y_arr)
         object.__setattr__(self, "dt", float(dt))
         object.__setattr__(self, "_t", t_arr)
+        object.__setattr__(self, "at_rest", bool(at_rest))
 
     def __setattr__(self, name: str, value: object) -> None:
         raise AttributeError("Experiment is immutable")
 
     def __repr__(self) -> str:
+        rest = "" if self.at_rest else ", at_rest=False"
         return (f"Experiment(n_experiments={self.n_experiments}, n_samples={self.n_samples}, "
-                f"dt={self.dt!r})")
+                f"dt={self.dt!r}{rest})")
 
     @property
     def t(self) -> np.ndarray:
@@ -180,7 +205,7 @@ class Experiment:
         t = self._t
         for i in range(self.n_experiments):
             ti = None if t is None else (t[i] if t.ndim == 2 else t)
-            yield Experiment(self.u[i], self.y[i], self.dt, ti)
+            yield Experiment(self.u[i], self.y[i], self.dt, ti, at_rest=self.at_rest)
 
     def __getitem__(self, index: int) -> Experiment:
         if not self.is_batch:
@@ -189,7 +214,8 @@ class Experiment:
             raise IndexError(f"experiment index {index} out of range for 1 experiment")
         t = self._t
         return Experiment(self.u[index], self.y[index], self.dt,
-                          None if t is None else (t[index] if t.ndim == 2 else t))
+                          None if t is None else (t[index] if t.ndim == 2 else t),
+                          at_rest=self.at_rest)
 
 
 @dataclass
@@ -198,13 +224,16 @@ class Blocks:
 
     ``u[b]`` and ``y[b]`` have shape ``(groups, experiments_b, samples_b)``; every block has
     the same number of groups. For per-experiment fits ``index[b]`` gives, for each group
-    of block ``b``, its position in the caller's list.
+    of block ``b``, its position in the caller's list. ``free[b]`` (shape ``(groups,
+    experiments_b)``, or None when every record starts at rest) marks the records whose
+    initial state is estimated.
     """
 
     u: list[np.ndarray]
     y: list[np.ndarray]
     dt: float
     index: list[np.ndarray]
+    free: list[np.ndarray | None] | None = None
 
     @property
     def n_groups(self) -> int:
@@ -242,22 +271,26 @@ def _check_length(n: int, orders: Orders, what: str) -> None:
 def pooled_blocks(experiments: Experiment | Sequence[Experiment], orders: Orders) -> Blocks:
     """One group pooling every experiment; blocks by record length."""
     items = as_experiments(experiments)
-    by_len: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+    by_len: dict[int, list[tuple[np.ndarray, np.ndarray, bool]]] = {}
     for i, e in enumerate(items):
         _check_length(e.n_samples, orders, f"experiments[{i}]")
         u2 = e.u if e.is_batch else e.u[None, :]
         y2 = e.y if e.is_batch else e.y[None, :]
-        by_len.setdefault(e.n_samples, []).append((u2, y2))
+        by_len.setdefault(e.n_samples, []).append((u2, y2, e.at_rest))
     total_rows = sum((n - orders.first_row) * sum(len(p[0]) for p in parts)
                      for n, parts in by_len.items())
     if total_rows < orders.n_params:
         raise ValueError(f"{total_rows} regression rows for {orders.n_params} parameters: "
                          "record more samples or lower na/nb")
-    us, ys = [], []
+    us, ys, free = [], [], []
     for _n, parts in sorted(by_len.items()):
         us.append(np.concatenate([p[0] for p in parts])[None])
         ys.append(np.concatenate([p[1] for p in parts])[None])
-    return Blocks(us, ys, items[0].dt, [np.zeros(1, dtype=int)] * len(us))
+        mask = np.concatenate([np.full(len(p[0]), not p[2]) for p in parts])[None]
+        free.append(mask if mask.any() else None)
+    any_free = any(f is not None for f in free)
+    return Blocks(us, ys, items[0].dt, [np.zeros(1, dtype=int)] * len(us),
+                  free if any_free else None)
 
 
 def each_blocks(experiments: Experiment | Sequence[Experiment], orders: Orders) -> Blocks:
@@ -267,7 +300,7 @@ def each_blocks(experiments: Experiment | Sequence[Experiment], orders: Orders) 
     callers iterate over them one at a time.
     """
     items = as_experiments(experiments)
-    by_len: dict[int, list[tuple[int, np.ndarray, np.ndarray]]] = {}
+    by_len: dict[int, list[tuple[int, np.ndarray, np.ndarray, bool]]] = {}
     position = 0
     for i, e in enumerate(items):
         _check_length(e.n_samples, orders, f"experiments[{i}]")
@@ -277,9 +310,9 @@ def each_blocks(experiments: Experiment | Sequence[Experiment], orders: Orders) 
                              "samples or lower na/nb")
         u2 = e.u if e.is_batch else e.u[None, :]
         y2 = e.y if e.is_batch else e.y[None, :]
-        by_len.setdefault(e.n_samples, []).append((position, u2, y2))
+        by_len.setdefault(e.n_samples, []).append((position, u2, y2, e.at_rest))
         position += len(u2)
-    us, ys, idx = [], [], []
+    us, ys, idx, free = [], [], [], []
     for _n, parts in sorted(by_len.items()):
         if len(parts) == 1:
             us.append(parts[0][1][:, None, :])
@@ -288,4 +321,7 @@ def each_blocks(experiments: Experiment | Sequence[Experiment], orders: Orders) 
             us.append(np.concatenate([p[1] for p in parts])[:, None, :])
             ys.append(np.concatenate([p[2] for p in parts])[:, None, :])
         idx.append(np.concatenate([p[0] + np.arange(len(p[1])) for p in parts]))
-    return Blocks(us, ys, items[0].dt, idx)
+        mask = np.concatenate([np.full(len(p[1]), not p[3]) for p in parts])[:, None]
+        free.append(mask if mask.any() else None)
+    any_free = any(f is not None for f in free)
+    return Blocks(us, ys, items[0].dt, idx, free if any_free else None)

@@ -72,6 +72,22 @@ class Model:
         Number of residuals the fit used.
     loss : float
         Mean squared residual of the fit criterion (RSS / N).
+    converged : bool
+        The estimator met its stopping rule (always true for the linear ``"arx"``); false
+        when an iterative one (IV, SRIV, OE) stopped at ``max_iterations`` or found no step
+        that lowers its cost.
+    iterations : int
+        Iterations the estimator took (0 for ``"arx"``).
+    cost_ratio : float
+        ``loss`` over the noise estimate: the one-step prediction-error variance of least
+        squares of the same orders on the same data, which bounds the variance of white
+        measurement noise from above. At or below 1 the model reproduces the data to the
+        noise floor; well above (see :data:`motorid.ident.metrics.COST_RATIO_WARNING`) the
+        fit is a local minimum, the orders are too low, or the noise is coloured or fed
+        back. NaN when unknown.
+    initial_states : int
+        Records (pieces) whose initial state the fit estimated because they did not start
+        at rest (see :class:`motorid.ident.Experiment`).
 
     Notes
     -----
@@ -90,6 +106,10 @@ class Model:
     noise_variance: float = float("nan")
     n_samples: int = 0
     loss: float = float("nan")
+    converged: bool = True
+    iterations: int = 0
+    cost_ratio: float = float("nan")
+    initial_states: int = 0
 
     kind: ClassVar[str] = "model"
 
@@ -119,6 +139,10 @@ class Model:
         object.__setattr__(self, "noise_variance", float(self.noise_variance))
         object.__setattr__(self, "n_samples", int(self.n_samples))
         object.__setattr__(self, "loss", float(self.loss))
+        object.__setattr__(self, "converged", bool(self.converged))
+        object.__setattr__(self, "iterations", int(self.iterations))
+        object.__setattr__(self, "cost_ratio", float(self.cost_ratio))
+        object.__setattr__(self, "initial_states", int(self.initial_states))
 
     # --- structure -----------------------------------------------------------------------
     @property
@@ -293,6 +317,10 @@ class Model:
             "noise_variance": _number(self.noise_variance),
             "n_samples": self.n_samples,
             "loss": _number(self.loss),
+            "converged": self.converged,
+            "iterations": self.iterations,
+            "cost_ratio": _number(self.cost_ratio),
+            "initial_states": self.initial_states,
             **self._extra_dict(),
         }
 
@@ -312,7 +340,7 @@ class Model:
         if missing:
             raise ValueError(f"model dict lacks {', '.join(missing)}")
         kwargs = {n: data[n] for n in names if n in data}
-        for n in ("noise_variance", "loss", "chi2", "p_value"):
+        for n in ("noise_variance", "loss", "chi2", "p_value", "cost_ratio"):
             if n in kwargs and kwargs[n] is None:
                 kwargs[n] = float("nan")
         return cls(**kwargs)
@@ -400,6 +428,8 @@ class ModelBatch:
     ok : ndarray of bool, shape (experiments,)
     failures : dict[int, str]
         Experiment index → why its fit failed.
+    converged, iterations, cost_ratio : ndarray, shape (experiments,)
+        As the :class:`Model` attributes of the same names.
 
     Notes
     -----
@@ -411,7 +441,9 @@ class ModelBatch:
     def __init__(self, theta: np.ndarray, na: int, nb: int, nk: int, dt: float, method: str,
                  covariance: np.ndarray | Callable[[], np.ndarray], noise_variance: np.ndarray,
                  n_samples: np.ndarray, loss: np.ndarray, ok: np.ndarray,
-                 failures: dict[int, str]) -> None:
+                 failures: dict[int, str], converged: np.ndarray | None = None,
+                 iterations: np.ndarray | None = None,
+                 cost_ratio: np.ndarray | None = None) -> None:
         self.theta = theta
         self.na, self.nb, self.nk, self.dt, self.method = na, nb, nk, float(dt), method
         self._covariance = covariance
@@ -420,6 +452,10 @@ class ModelBatch:
         self.loss = loss
         self.ok = ok
         self.failures = failures
+        g = theta.shape[0]
+        self.converged = ok.copy() if converged is None else converged
+        self.iterations = np.zeros(g, dtype=int) if iterations is None else iterations
+        self.cost_ratio = np.full(g, np.nan) if cost_ratio is None else cost_ratio
 
     @property
     def covariance(self) -> np.ndarray:
@@ -442,7 +478,8 @@ class ModelBatch:
             raise ValueError(f"experiment {i} has no model: {self.failures.get(i, 'fit failed')}")
         return Model(self.theta[i], self.na, self.nb, self.nk, self.dt, self.method,
                      self.covariance[i], float(self.noise_variance[i]), int(self.n_samples[i]),
-                     float(self.loss[i]))
+                     float(self.loss[i]), bool(self.converged[i]), int(self.iterations[i]),
+                     float(self.cost_ratio[i]))
 
     def __iter__(self) -> Iterator[Model]:
         for i in np.flatnonzero(self.ok):
@@ -458,4 +495,7 @@ class ModelBatch:
                 for i in range(self.n_experiments)]
         return {"kind": "batch", "method": self.method, "na": self.na, "nb": self.nb,
                 "nk": self.nk, "dt": self.dt, "theta": rows,
+                "converged": [bool(c) for c in self.converged],
+                "iterations": [int(i) for i in self.iterations],
+                "cost_ratio": [_number(c) for c in self.cost_ratio],
                 "failures": {str(k): v for k, v in self.failures.items()}}
