@@ -43,8 +43,22 @@ METHODS = ("arx", "iv", "sriv", "oe")
 DEFAULT_METHOD = "oe"
 """The estimator that reaches the Cramér–Rao bound under white output noise."""
 
-MAX_ITERATIONS = 100
-"""Default iteration limit of IV, SRIV and OE (they stop earlier on their own rule)."""
+MAX_ITERATIONS = {"iv": 30, "sriv": 30, "oe": 100}
+"""Default iteration limits (the estimators stop earlier on their own rule): IV and SRIV
+iterate to a fixed point, which they reach in a few iterations or not at all; the damped
+Gauss–Newton search of OE may need many steps along the curved valleys of slow poles."""
+
+
+def _options(method: str, max_iterations: int | None,
+             tolerance: float | None) -> IterativeOptions:
+    if max_iterations is None:
+        max_iterations = MAX_ITERATIONS.get(method, 30)
+    if isinstance(max_iterations, bool) or int(max_iterations) != max_iterations or \
+            max_iterations < 0:
+        raise ValueError(f"max_iterations must be an integer ≥ 0, got {max_iterations!r}")
+    if tolerance is not None and not (np.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance must be a number > 0 (or None), got {tolerance!r}")
+    return IterativeOptions(int(max_iterations), tolerance)
 
 
 def _check_method(method: str) -> None:
@@ -133,9 +147,50 @@ def _run(method: str, orders: Orders, blocks_y, blocks_u, blocks_free, options: 
             return least_squares_pooled(pooled, orders, refine=True)
         return least_squares_batch(blocks_y, blocks_u, orders)
     fit0 = _start(blocks_y, blocks_u, blocks_free, orders, pooled)
-    # the iterative estimators work on sample-major blocks (samples, groups, experiments)
-    blocks_y = [np.ascontiguousarray(np.moveaxis(y, -1, 0)) for y in blocks_y]
-    blocks_u = [np.ascontiguousarray(np.moveaxis(u, -1, 0)) for u in blocks_u]
+    # the iterative estimators work on sample-major blocks (samples, groups, experiments),
+    # with u and y of every group scaled to unit RMS: their instrument matrices and normal
+    # equations then do not depend on the units of the signals
+    sy, su = _signal_scales(blocks_y, blocks_u)
+    blocks_y = [np.ascontiguousarray(np.moveaxis(y, -1, 0)) / sy[:, None] for y in blocks_y]
+    blocks_u = [np.ascontiguousarray(np.moveaxis(u, -1, 0)) / su[:, None] for u in blocks_u]
+    fit0 = _rescaled(fit0, orders, su / sy, 1.0 / sy)
+    result = _iterative(method, orders, fit0, blocks_y, blocks_u, blocks_free, options, solver)
+    return _rescaled(result, orders, sy / su, sy)
+
+
+def _signal_scales(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray]
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """RMS of ``y`` and of ``u`` over every record of each group (1 where a signal is 0)."""
+    g = blocks_y[0].shape[0]
+    syy, suu, count = np.zeros(g), np.zeros(g), 0
+    for y, u in zip(blocks_y, blocks_u, strict=True):
+        syy += np.einsum("gek,gek->g", y, y)
+        suu += np.einsum("gek,gek->g", u, u)
+        count += y.shape[1] * y.shape[2]
+    sy = np.sqrt(syy / count)
+    su = np.sqrt(suu / count)
+    sy[~(sy > 0) | ~np.isfinite(sy)] = 1.0
+    su[~(su > 0) | ~np.isfinite(su)] = 1.0
+    return sy, su
+
+
+def _rescaled(fit: LinearFit, orders: Orders, b_factor: np.ndarray,
+              y_factor: np.ndarray) -> LinearFit:
+    """``fit`` for signals rescaled so that ``b`` becomes ``b · b_factor`` and ``y`` becomes
+    ``y · y_factor`` (``a`` is unchanged); per group."""
+    d = np.concatenate([np.ones((len(b_factor), orders.na)),
+                        np.repeat(b_factor[:, None], orders.nb, axis=1)], axis=1)
+    cov = fit.covariance
+    if callable(cov):
+        cov = cov()
+    return LinearFit(fit.theta * d, fit.ok, fit.rss * y_factor**2, fit.n_rows,
+                     cov * d[:, :, None] * d[:, None, :], fit.reason, fit.converged,
+                     fit.iterations, fit.nuisance, fit.reference * y_factor**2)
+
+
+def _iterative(method: str, orders: Orders, fit0: LinearFit, blocks_y, blocks_u, blocks_free,
+               options: IterativeOptions, solver: str) -> LinearFit:
+    """IV, SRIV or OE from the least-squares start ``fit0`` on sample-major blocks."""
     if method == "oe":
         start_options = IterativeOptions(min(options.max_iterations, SRIV_START_ITERATIONS),
                                          None if options.tolerance is None else
@@ -161,7 +216,7 @@ def _cost_ratio(result: LinearFit) -> np.ndarray:
 
 def fit_groups(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray], method: str,
                na: int = 2, nb: int = 2, nk: int = 1, *,
-               max_iterations: int = MAX_ITERATIONS, tolerance: float | None = None,
+               max_iterations: int | None = None, tolerance: float | None = None,
                solver: str = "lm",
                blocks_free: list[np.ndarray | None] | None = None) -> LinearFit:
     """Fit many independent groups, each pooled over its experiments (the engine).
@@ -184,12 +239,12 @@ def fit_groups(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray], method: s
     """
     _check_method(method)
     orders = check_orders(na, nb, nk)
-    options = IterativeOptions(max_iterations, tolerance)
+    options = _options(method, max_iterations, tolerance)
     return _run(method, orders, blocks_y, blocks_u, blocks_free, options, solver)
 
 
 def fit(experiments: Experiment | Sequence[Experiment], method: str = DEFAULT_METHOD,
-        na: int = 2, nb: int = 2, nk: int = 1, *, max_iterations: int = MAX_ITERATIONS,
+        na: int = 2, nb: int = 2, nk: int = 1, *, max_iterations: int | None = None,
         tolerance: float | None = None, solver: str = "lm",
         first_row: int | None = None) -> Model:
     """Fit one model to the rows of every experiment pooled together.
@@ -204,8 +259,9 @@ def fit(experiments: Experiment | Sequence[Experiment], method: str = DEFAULT_ME
         See the module table; default :data:`DEFAULT_METHOD`.
     na, nb, nk : int
         Orders (``na ≥ 0``, ``nb ≥ 1``) and input delay in samples (``nk ≥ 0``).
-    max_iterations : int
-        Iteration limit of IV, SRIV and OE; a fit that reaches it has ``converged`` false.
+    max_iterations : int, optional
+        Iteration limit of IV, SRIV and OE (default :data:`MAX_ITERATIONS` of the method);
+        a fit that reaches it has ``converged`` false.
     tolerance : float, optional
         ``None`` (default): the statistical stopping rule (the last step moves θ by less
         than 1 % of its standard error). A number: iterate until the step is below
@@ -243,7 +299,7 @@ def fit(experiments: Experiment | Sequence[Experiment], method: str = DEFAULT_ME
     _check_method(method)
     orders = check_orders(na, nb, nk, first_row)
     blocks = pooled_blocks(experiments, orders)
-    options = IterativeOptions(max_iterations, tolerance)
+    options = _options(method, max_iterations, tolerance)
     result = _run(method, orders, blocks.y, blocks.u, blocks.free, options, solver,
                   pooled=blocks)
     if not result.ok[0]:
@@ -263,7 +319,7 @@ def fit(experiments: Experiment | Sequence[Experiment], method: str = DEFAULT_ME
 
 
 def fit_each(experiments: Experiment | Sequence[Experiment], method: str = "arx",
-             na: int = 2, nb: int = 2, nk: int = 1, *, max_iterations: int = MAX_ITERATIONS,
+             na: int = 2, nb: int = 2, nk: int = 1, *, max_iterations: int | None = None,
              tolerance: float | None = None, solver: str = "lm") -> ModelBatch:
     """Fit one model per experiment, all at once.
 
@@ -291,7 +347,7 @@ def fit_each(experiments: Experiment | Sequence[Experiment], method: str = "arx"
     _check_method(method)
     orders = check_orders(na, nb, nk)
     blocks = each_blocks(experiments, orders)
-    options = IterativeOptions(max_iterations, tolerance)
+    options = _options(method, max_iterations, tolerance)
     total = sum(len(i) for i in blocks.index)
     p = orders.n_params
     results = []

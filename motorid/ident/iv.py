@@ -20,6 +20,7 @@ from motorid.ident.arx import LinearFit
 from motorid.ident.errors import POOR_EXCITATION_HINT
 from motorid.ident.experiment import Orders
 from motorid.ident.filtering import (
+    companion_roots,
     denominators,
     iir,
     is_stable,
@@ -191,20 +192,23 @@ def _iterate(kind: str, start: LinearFit, orders: Orders, blocks_y: list[np.ndar
             if sigma2 is not None:
                 sigma2 = sigma2[keep]
             sub_y, sub_u, sub_f = _take(sub_y, keep), _take(sub_u, keep), _take(sub_f, keep)
-    # an unstable estimate is no output-error model (and its simulation overflows)
-    unstable = ok & ~is_stable(denominators(np.where(ok[:, None], theta, 0.0), orders.na))
-    for i in np.flatnonzero(unstable):
-        ok[i] = False
-        roots = np.roots(np.r_[1.0, theta[i, :orders.na]])
-        reason[i] = (f"{kind} ended with an unstable model (poles "
-                     f"{np.array2string(roots, precision=4)}); the data may not fit an "
-                     "output-error model of these orders")
-    theta[~ok] = np.nan
-    converged &= ok
-    if not statistics:
+    if not statistics:          # a start: output error stabilises it
+        theta[~ok] = np.nan
         nan = np.full(g, np.nan)
         return LinearFit(theta, ok, nan, start.n_rows, np.full((g, p, p), np.nan), reason,
-                         converged, iterations, extra, start.reference)
+                         converged & ok, iterations, extra, start.reference)
+    # an unstable estimate is no output-error model (and its simulation overflows)
+    unstable = np.flatnonzero(ok & ~is_stable(denominators(np.where(ok[:, None], theta, 0.0),
+                                                            orders.na)))
+    if unstable.size:
+        roots = companion_roots(denominators(theta[unstable], orders.na))
+        for i, r in zip(unstable, roots, strict=True):
+            ok[i] = False
+            poles = ", ".join(f"{z:.4g}" for z in np.real_if_close(r))
+            reason[i] = (f"{kind} ended with an unstable model (poles {poles}); the data may "
+                         "not fit an output-error model of these orders")
+    theta[~ok] = np.nan
+    converged &= ok
     safe = np.where(ok[:, None], theta, 0.0)
     rss, n_rows_arr, _info, cov = output_error_statistics(safe, orders, blocks_y, blocks_u,
                                                           blocks_free)

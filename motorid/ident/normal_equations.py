@@ -234,22 +234,18 @@ def inverse_spd(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 IV_RANK_TOLERANCE = 1e-13
 """Smallest ``|u_jj| / max |u_ii|`` of the LU factor of the equilibrated IV matrix accepted.
 
-After equilibration the pivots no longer depend on the units of ``u`` and ``y``; below
-this (about 500 rounding errors) the instruments do not determine the parameters.
+Below this (about 500 rounding errors) the instruments do not determine the parameters.
 """
-
-EQUILIBRATION_SWEEPS = 6
-"""Ruiz sweeps (rows and columns scaled by the square roots of their largest entries);
-each halves the logarithm of any imbalance left, so that six take a scale ratio of 1e12
-between y and u to a factor of 1.5."""
 
 
 def solve_general(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Solve square ``A x = b`` per group (IV normal equations); flag ill-conditioned groups.
 
-    Gaussian elimination with partial pivoting on the Ruiz-equilibrated matrix, vectorised
-    over the groups; a group whose smallest pivot is below :data:`IV_RANK_TOLERANCE` times
-    its largest is flagged.
+    Gaussian elimination with partial pivoting on the row/column-equilibrated matrix,
+    vectorised over the groups; a group whose smallest pivot is below
+    :data:`IV_RANK_TOLERANCE` times its largest is flagged. (The estimators scale ``u`` and
+    ``y`` to unit RMS before they form these matrices, so that what is left to equilibrate
+    does not depend on the units of the signals.)
 
     Parameters
     ----------
@@ -263,22 +259,13 @@ def solve_general(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     """
     g, p, _ = a.shape
     ok = np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=1)
-    scaled = np.where(ok[:, None, None], a, np.eye(p))
-    r = np.ones((g, p))
-    c = np.ones((g, p))
-    for _ in range(EQUILIBRATION_SWEEPS):
-        absa = np.abs(scaled)
-        rs = np.sqrt(absa.max(axis=2))
-        cs = np.sqrt(absa.max(axis=1))
-        zero = ~((rs > 0).all(axis=1) & (cs > 0).all(axis=1))
-        if zero.any():
-            ok &= ~zero
-            rs[zero] = 1.0
-            cs[zero] = 1.0
-            scaled[zero] = np.eye(p)
-        scaled = scaled / (rs[:, :, None] * cs[:, None, :])
-        r *= rs
-        c *= cs
+    absa = np.abs(np.where(ok[:, None, None], a, 1.0))
+    r = np.sqrt(absa.max(axis=2))
+    c = np.sqrt(absa.max(axis=1))
+    ok &= (r > 0).all(axis=1) & (c > 0).all(axis=1)
+    r = np.where(r > 0, r, 1.0)
+    c = np.where(c > 0, c, 1.0)
+    scaled = np.where(ok[:, None, None], a, np.eye(p)) / (r[:, :, None] * c[:, None, :])
     sb = np.where(ok[:, None], b, 0.0) / r
     # augmented, entry-major: m[i, j, g]
     m = np.ascontiguousarray(np.moveaxis(np.concatenate([scaled, sb[:, :, None]], axis=2),

@@ -88,6 +88,7 @@ def _levenberg_marquardt(start: np.ndarray, ok: np.ndarray, orders: Orders, bloc
     th = theta[pos]
     cost, jtj, jte = output_error_sums(th, orders, sub_y, sub_u, sub_f)
     m = np.full(pos.size, 1e-3)
+    nu = np.full(pos.size, 2.0)
     it = np.zeros(pos.size, dtype=int)
     conv = np.zeros(pos.size, dtype=bool)
     eye = np.eye(p)
@@ -120,8 +121,8 @@ def _levenberg_marquardt(start: np.ndarray, ok: np.ndarray, orders: Orders, bloc
         if np.count_nonzero(act) < 0.7 * act.size:
             retire(~act)
             keep = np.flatnonzero(act)
-            pos, th, cost, jtj, jte, m, act, it, conv, dof = (
-                x[keep] for x in (pos, th, cost, jtj, jte, m, act, it, conv, dof))
+            pos, th, cost, jtj, jte, m, nu, act, it, conv, dof = (
+                x[keep] for x in (pos, th, cost, jtj, jte, m, nu, act, it, conv, dof))
             diag = diag[keep]
             sub_y, sub_u, sub_f = _take(sub_y, keep), _take(sub_u, keep), _take(sub_f, keep)
         damped = jtj + (m[:, None] * diag)[:, :, None] * eye
@@ -133,6 +134,11 @@ def _levenberg_marquardt(start: np.ndarray, ok: np.ndarray, orders: Orders, bloc
         trial_cost, trial_jtj, trial_jte = output_error_sums(trial, orders, sub_y, sub_u,
                                                              sub_f)
         accept = act & solved_step & stable & (trial_cost < cost)
+        # Nielsen's damping update: by how well the quadratic model predicted the decrease
+        predicted = np.einsum("gi,gi->g", step, 2.0 * jte - np.einsum("gij,gj->gi", jtj, step))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rho = np.where(predicted > 0, (cost - trial_cost) / predicted, 0.0)
+        shrink = np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.clip(rho, 0.0, 1.0) - 1.0) ** 3)
         if accept.all():
             th, cost, jtj, jte = trial, trial_cost, trial_jtj, trial_jte
         elif accept.any():
@@ -140,7 +146,8 @@ def _levenberg_marquardt(start: np.ndarray, ok: np.ndarray, orders: Orders, bloc
             cost = np.where(accept, trial_cost, cost)
             jtj = np.where(accept[:, None, None], trial_jtj, jtj)
             jte = np.where(accept[:, None], trial_jte, jte)
-        m = np.where(accept, np.maximum(m / 3.0, 1e-12), np.where(act, m * 4.0, m))
+        m = np.where(accept, np.maximum(m * shrink, 1e-12), np.where(act, m * nu, m))
+        nu = np.where(accept, 2.0, np.where(act, nu * 2.0, nu))
         it += act
     retire(np.ones(pos.size, dtype=bool))
     return theta, cost_all, info_all, conv_all, iters_all
