@@ -152,8 +152,8 @@ def print_results(result: StudyResult, console: Any = None, title: str | None = 
         for name, cells in validation_rows(result):
             vt.add_row(SHORT.get(name, name), *cells)
         console.print(vt)
-    for line in warning_lines(result):
-        console.print(f"[yellow]Warning:[/yellow] {escape(line)}")
+    for line in warning_lines(result):       # one line each, wrapped by the terminal
+        console.print(f"[yellow]Warning:[/yellow] {escape(line)}", soft_wrap=True)
 
 
 def markdown_table(result: StudyResult) -> str:
