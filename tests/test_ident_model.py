@@ -8,9 +8,12 @@ import control
 import numpy as np
 import pytest
 
+from motorid.config import load_config
 from motorid.ident import Experiment, Model, ModelBatch, average, fit, fit_each, merge
+from motorid.ident.model import d2c
 from motorid.ident.study import paper_step_input, paper_true_model
 from motorid.motor import PAPER_MOTOR
+from motorid.rig import MotorRig
 
 
 def test_simulate_matches_the_motor_physics():
@@ -52,8 +55,36 @@ def test_d2c_of_eq3_is_eq2():
 
 
 def test_d2c_refuses_a_pole_at_the_origin():
-    with pytest.raises(ValueError, match="no continuous ZOH equivalent"):
-        Model([-0.9, 0.12, 0.05, 0.05, 0.01], 2, 3, 1, 0.1).to_continuous()
+    with pytest.raises(ValueError, match="no continuous ZOH equivalent .*nb = 3 > na = 2"):
+        Model([-0.9, 0.12, 0.05, 0.05, 0.01], 2, 3, 1, 0.1).to_continuous("sample")
+    with pytest.raises(ValueError, match="nb = 4 for na = 2: fit with nb ≤ 3"):
+        Model([-0.9, 0.12, 0.05, 0.05, 0.01, 0.01], 2, 4, 1, 0.1).to_continuous()
+
+
+@pytest.mark.parametrize("config", ["uno", "can"])
+def test_d2c_of_the_mean_speed_model_is_the_motor(config):
+    # an encoder's count difference over the period is the mean speed: (2, 3, 1), whose
+    # extra input lag used to put a pole at z = 0 and refuse d2c
+    cfg = load_config(config)
+    dt = cfg.experiment.sample_period
+    theta, na, nb, nk = MotorRig(cfg.sim.motor, dt, cfg.sim.rig).true_theta()
+    assert (na, nb, nk) == (2, 3, 1)
+    model = Model(theta, na, nb, nk, dt)
+    for tc in (model.to_continuous(), d2c(model, "mean")):
+        num, den = cfg.sim.motor.tf_coefficients()
+        np.testing.assert_allclose(tc.den[0][0], den, rtol=1e-8)
+        np.testing.assert_allclose(tc.num[0][0], num, rtol=1e-8)
+
+
+def test_d2c_of_a_model_fitted_to_an_encoder_gives_the_motors_time_constants():
+    cfg = load_config("can")                       # 16,384 counts per turn at 1 kHz
+    dt = cfg.experiment.sample_period
+    rig = MotorRig(cfg.sim.motor, dt, cfg.sim.rig)
+    u = cfg.excitation.generate(2000, dt)
+    tc = fit(Experiment(u, rig.measure(u), dt), na=2, nb=3, nk=1).to_continuous()
+    fitted = np.sort(-1 / np.roots(tc.den[0][0]).real)
+    true = np.sort(-1 / np.roots(cfg.sim.motor.tf_coefficients()[1]).real)
+    np.testing.assert_allclose(fitted, true, rtol=1e-2)
 
 
 def test_gain_poles_and_time_constants_of_eq3():

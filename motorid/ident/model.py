@@ -20,7 +20,7 @@ from scipy.signal import lfilter
 
 from motorid.ident.experiment import Orders, check_orders
 
-__all__ = ["Model", "ModelBatch", "AveragedModel", "MergedModel", "METHOD_NAMES"]
+__all__ = ["Model", "ModelBatch", "AveragedModel", "MergedModel", "METHOD_NAMES", "d2c"]
 
 METHOD_NAMES = {
     "arx": "ARX least squares",
@@ -251,21 +251,38 @@ class Model:
             zeta = -s.real / wn
         return wn, zeta
 
-    def to_continuous(self):
-        """Continuous-time model whose ZOH sampling at ``dt`` gives this model (d2c).
+    def to_continuous(self, measurement: str = "auto"):
+        """Continuous-time model whose sampling at ``dt`` gives this model (d2c).
+
+        Parameters
+        ----------
+        measurement : {"auto", "sample", "mean"}
+            How ``y`` was measured. ``"sample"``: the output at the sample instants, the input
+            held over each period (ZOH); ``nb ≤ na`` (after the delay). ``"mean"``: the mean
+            of the output over each period, as an encoder's count difference over the
+            period measures speed: the model is ``(1 − q⁻¹)/h`` times the ZOH sampling of
+            ``G(s)/s``, which has one more input lag than poles (``nb = na + 1``, e.g.
+            motorid's mean-speed model (2, 3, 1)). ``"auto"`` (default): ``"mean"`` when
+            ``nb > na``, else ``"sample"``.
 
         Returns
         -------
         control.TransferFunction
-            Continuous transfer function; an input delay ``nk > 1`` must be handled by the
-            caller as a pure delay of ``(nk − 1)·dt``, it is not part of the result.
+            ``G(s)`` from the input to the (instantaneous) output; an input delay ``nk > 1``
+            must be handled by the caller as a pure delay of ``(nk − 1)·dt``, it is not part
+            of the result.
 
         Raises
         ------
         ValueError
-            If a pole lies at ``z = 0`` or on the negative real axis (no continuous ZOH
-            equivalent), for instance when ``nb > na``.
+            If the model has no such continuous equivalent: a pole at ``z = 0`` or on the
+            negative real axis, or more input lags than the measurement explains
+            (``nb > na`` when sampled, ``nb > na + 1`` for the mean); the message says which.
         """
+        return d2c(self, measurement)
+
+    def _zoh_d2c(self):
+        """The ZOH inverse of this model (``measurement="sample"``)."""
         import control
         from scipy.linalg import expm, logm
 
@@ -277,8 +294,12 @@ class Model:
         z = np.roots(den)
         bad = (np.abs(z) < 1e-12) | ((np.abs(z.imag) < 1e-12) & (z.real < 0))
         if np.any(bad):
-            raise ValueError(f"pole at z = {z[bad][0]:.4g} has no continuous ZOH equivalent; "
-                             "fit with nb ≤ na (and a pole away from z ≤ 0)")
+            extra = "" if self.nb <= self.na else (
+                f" (with nb = {self.nb} > na = {self.na} the extra input lags put poles at "
+                "z = 0)")
+            raise ValueError(f"pole at z = {z[bad][0]:.4g} has no continuous ZOH equivalent"
+                             f"{extra}; fit with nb ≤ na, or nb = na + 1 for a mean over the "
+                             "period (measurement='mean'), and a pole away from z ≤ 0")
         sysd = control.ss(control.tf(num, den, self.dt))
         ad, bd = np.asarray(sysd.A), np.asarray(sysd.B)
         c, d = np.asarray(sysd.C), np.asarray(sysd.D)
@@ -357,6 +378,44 @@ class Model:
         th = ", ".join(f"{v:.6g}" for v in self.theta)
         return (f"{type(self).__name__}(method={self.method!r}, na={self.na}, nb={self.nb}, "
                 f"nk={self.nk}, dt={self.dt!r}, theta=[{th}])")
+
+
+def d2c(model: Model, measurement: str = "auto"):
+    """The continuous-time ``G(s)`` of a discrete model (see :meth:`Model.to_continuous`).
+
+    Examples
+    --------
+    >>> from motorid.ident.study import paper_true_model
+    >>> tf = d2c(paper_true_model())          # eq. (3) → eq. (2): 20 / (s² + 20.5 s + 50)
+    >>> [round(float(c), 6) for c in tf.den[0][0]]
+    [1.0, 20.5, 50.0]
+    """
+    import control
+
+    if measurement not in ("auto", "sample", "mean"):
+        raise ValueError(f"measurement must be 'auto', 'sample' or 'mean', got {measurement!r}")
+    if measurement == "auto":
+        measurement = "mean" if model.nb > model.na else "sample"
+    if measurement == "sample":
+        return model._zoh_d2c()
+    if model.nb > model.na + 1:
+        raise ValueError(f"a mean over the period explains one input lag more than poles; "
+                         f"this model has nb = {model.nb} for na = {model.na}: fit with "
+                         f"nb ≤ {model.na + 1}")
+    # mean of y over [k−1, k] = (Y(k) − Y(k−1))/h with Y the ZOH-sampled integral of y:
+    # Y has the poles of A and one at z = 1, and numerator h·B
+    h = model.dt
+    a_int = np.convolve(model.a, [1.0, -1.0])
+    integral = Model(np.r_[a_int[1:], h * model.theta[model.na:]], model.na + 1, model.nb,
+                     model.nk, h)
+    tf = integral._zoh_d2c()
+    num = np.atleast_1d(np.squeeze(tf.num[0][0]))
+    den = np.atleast_1d(np.squeeze(tf.den[0][0]))
+    # G(s) = s · (G(s)/s): the integrator's pole at s = 0 is the last coefficient
+    if abs(den[-1]) > 1e-6 * np.max(np.abs(den)):
+        raise ValueError("the mean-over-the-period model has no continuous equivalent (its "
+                         "integral has no pole at s = 0)")
+    return control.tf(num, den[:-1])
 
 
 @dataclass(frozen=True, eq=False)
