@@ -44,7 +44,10 @@ __all__ = [
     "session_records",
     "with_orders",
     "read_csv_columns",
+    "read_csv_records",
+    "detrend_records",
     "fit_csv",
+    "fit_records_of",
     "param_names",
     "pieces_to_experiments",
     "min_fit_length",
@@ -480,7 +483,7 @@ def validate_result(result: StudyResult, records: Sequence[ExperimentRecord], dt
     """
     from motorid.ident.validation import validate
 
-    if not np.isclose(dt, result.dt, rtol=1e-6, atol=0.0):
+    if not np.isclose(dt, result.dt, rtol=1e-3, atol=0.0):
         raise DataError(f"validation data {source} are sampled every {dt:g} s, the fit every "
                         f"{result.dt:g} s; validate on data of the same sample period")
     fit = FitConfig(result.na, result.nb, result.nk, tuple(result.methods))
@@ -537,7 +540,7 @@ def session_records(data: SessionData) -> list[ExperimentRecord]:
 
 
 def refit_session(session: str | Path | SessionData, fit: FitConfig | None = None,
-                  config: Config | None = None) -> StudyResult:
+                  config: Config | None = None, detrend: bool = False) -> StudyResult:
     """Fit a saved session again from its ``samples.csv`` (nothing is written).
 
     Parameters
@@ -549,6 +552,8 @@ def refit_session(session: str | Path | SessionData, fit: FitConfig | None = Non
         Orders and methods; default the session's own ``[fit]``.
     config : Config, optional
         The session's config when the caller already rebuilt it (:func:`session_config`).
+    detrend : bool
+        Remove each experiment's mean of ``u`` and ``y`` first (:func:`detrend_records`).
 
     Raises
     ------
@@ -563,8 +568,8 @@ def refit_session(session: str | Path | SessionData, fit: FitConfig | None = Non
     true_model = None
     if data.meta.get("true_model"):
         true_model = TrueModel.from_dict(data.meta["true_model"])
-    result = analyse(records, fit or cfg.fit, data.sample_period, true_model=true_model,
-                     paper=cfg.report.paper)
+    result = fit_records_of(records, fit or cfg.fit, data.sample_period, detrend=detrend,
+                            true_model=true_model, paper=cfg.report.paper)
     result.transport = (data.meta.get("transport") or {}).get("name")
     return result
 
@@ -622,9 +627,10 @@ def read_csv_columns(path: str | Path, cols: list[tuple[str, str]]) -> tuple[lis
     return header, arr
 
 
-def fit_csv(path: str | Path, u: str, y: str, fit: FitConfig, *, dt: float | None = None,
-            t: str | None = None, derivative: bool = False) -> StudyResult:
-    """Fit the columns of someone else's CSV file.
+def read_csv_records(path: str | Path, u: str, y: str, *, dt: float | None = None,
+                     t: str | None = None, derivative: bool = False,
+                     experiment: str | None = None) -> tuple[list[ExperimentRecord], float]:
+    """The experiments of someone else's CSV file, as records with their sample indices.
 
     Parameters
     ----------
@@ -632,42 +638,124 @@ def fit_csv(path: str | Path, u: str, y: str, fit: FitConfig, *, dt: float | Non
         The file.
     u, y : str
         Input and output columns (names or 0-based indices).
-    fit : FitConfig
-        Orders and methods.
     dt : float, optional
         Sample period, s (give exactly one of ``dt`` and ``t``).
     t : str, optional
         Time column, s; the sample period is its median step, and where the time jumps
-        (samples missing) the data is split into contiguous pieces.
+        (samples missing) an experiment is split into contiguous pieces.
     derivative : bool
-        Fit the time derivative of ``y`` (for example velocity from a position column).
+        Fit the time derivative of ``y`` (for example velocity from a position column),
+        taken within each experiment.
+    experiment : str, optional
+        Column whose value names the experiment of each row: the file holds several
+        experiments, each fitted as its own record (pooled by the estimators, never
+        spliced). Rows of one experiment need not be adjacent; their order is kept.
+
+    Returns
+    -------
+    records, dt
+
+    Raises
+    ------
+    DataError
+        Bad columns, times that do not increase within an experiment or are off the grid.
+    """
+    if (dt is None) == (t is None):
+        raise DataError("give exactly one of a sample period (dt) or a time column (t)")
+    cols = [(u, "--u"), (y, "--y")] + ([(t, "--t")] if t else []) + (
+        [(experiment, "--experiment-column")] if experiment else [])
+    _, arr = read_csv_columns(path, cols)
+    ids = arr[:, -1] if experiment else np.zeros(len(arr))
+    values, first = np.unique(ids, return_index=True)
+    order = values[np.argsort(first)]                    # experiments in order of appearance
+    groups = [np.flatnonzero(ids == v) for v in order]
+    if t:
+        steps = np.concatenate([np.diff(arr[g, 2]) for g in groups])
+        if len(steps) == 0 or not np.all(steps > 0):
+            where = f" within an experiment (column {experiment!r})" if experiment else ""
+            raise DataError(f"{path}: the --t column must increase strictly{where}")
+        dt = float(np.median(steps))
+    else:
+        dt = float(dt)
+    records = []
+    for n, (value, g) in enumerate(zip(order, groups, strict=True)):
+        uu, yy = arr[g, 0], arr[g, 1]
+        tt = arr[g, 2] if t else np.arange(len(g)) * dt
+        if derivative:
+            if len(g) < 2:
+                raise DataError(f"{path}: experiment {value:g} has one row; --derivative needs "
+                                "two or more")
+            yy = np.gradient(yy, tt)
+        k = np.rint((tt - tt[0]) / dt).astype(np.int64)
+        if np.any(np.diff(k) < 1):
+            raise DataError(f"{path}: times are not on a grid of dt = {dt:g} s")
+        eid = int(value) if float(value).is_integer() else n
+        records.append(ExperimentRecord(eid, None, k, tt, uu, yy))
+    return records, dt
+
+
+def detrend_records(records: Sequence[ExperimentRecord]
+                    ) -> tuple[list[ExperimentRecord], dict[str, Any]]:
+    """Records with the mean of ``u`` and of ``y`` of each experiment removed.
+
+    For data recorded around an operating point (an offset on the output, a bias on the
+    input). The records then do not start at rest: fit them with ``moving`` set to every
+    experiment (see :func:`analyse`), which estimates their initial state.
+
+    Returns
+    -------
+    records, offsets
+        ``offsets = {"experiments": [...], "u_mean": [...], "y_mean": [...]}``.
+    """
+    out, mu, my = [], [], []
+    for r in records:
+        du, dy = float(np.mean(r.u)) if len(r.u) else 0.0, float(np.mean(r.y)) if len(r.y) \
+            else 0.0
+        out.append(ExperimentRecord(r.experiment_id, r.stats, r.k, r.t, r.u - du, r.y - dy,
+                                    gaps=r.gaps))
+        mu.append(du)
+        my.append(dy)
+    return out, {"experiments": [int(r.experiment_id) for r in records], "u_mean": mu,
+                 "y_mean": my}
+
+
+def fit_csv(path: str | Path, u: str, y: str, fit: FitConfig, *, dt: float | None = None,
+            t: str | None = None, derivative: bool = False, experiment: str | None = None,
+            detrend: bool = False) -> StudyResult:
+    """Fit the columns of someone else's CSV file.
+
+    Parameters
+    ----------
+    path, u, y, dt, t, derivative, experiment
+        As in :func:`read_csv_records`.
+    fit : FitConfig
+        Orders and methods.
+    detrend : bool
+        Remove each experiment's mean of ``u`` and ``y`` (:func:`detrend_records`) and
+        estimate every record's initial state.
 
     Raises
     ------
     DataError
         Bad columns or times.
     """
-    if (dt is None) == (t is None):
-        raise DataError("give exactly one of a sample period (dt) or a time column (t)")
-    cols = [(u, "--u"), (y, "--y")] + ([(t, "--t")] if t else [])
-    _, arr = read_csv_columns(path, cols)
-    uu, yy = arr[:, 0], arr[:, 1]
-    if t:
-        tt = arr[:, 2]
-        steps = np.diff(tt)
-        if len(steps) == 0 or not np.all(steps > 0):
-            raise DataError(f"{path}: the --t column must increase strictly")
-        dt = float(np.median(steps))
-    else:
-        dt = float(dt)
-        tt = np.arange(len(uu)) * dt
-    if derivative:
-        yy = np.gradient(yy, tt)
-    k = np.rint((tt - tt[0]) / dt).astype(np.int64)
-    if np.any(np.diff(k) < 1):
-        raise DataError(f"{path}: times are not on a grid of dt = {dt:g} s")
-    record = ExperimentRecord(0, None, k, tt, uu, yy)
-    return analyse([record], fit, dt)
+    records, dt = read_csv_records(path, u, y, dt=dt, t=t, derivative=derivative,
+                                   experiment=experiment)
+    return fit_records_of(records, fit, dt, detrend=detrend)
+
+
+def fit_records_of(records: Sequence[ExperimentRecord], fit: FitConfig, dt: float, *,
+                   detrend: bool = False, true_model: TrueModel | None = None,
+                   paper: bool = False) -> StudyResult:
+    """:func:`analyse` of ``records``, detrended first when asked (offsets kept)."""
+    offsets = None
+    moving = None
+    if detrend:
+        records, offsets = detrend_records(records)
+        moving = [int(r.experiment_id) for r in records]
+    result = analyse(records, fit, dt, true_model=true_model, paper=paper, moving=moving)
+    result.detrended = offsets
+    return result
 
 
 def with_orders(fit: FitConfig, orders: Sequence[int] | None = None,

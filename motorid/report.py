@@ -141,7 +141,8 @@ def print_results(result: StudyResult, console: Any = None, title: str | None = 
     if "mean" in result.models and any(m in result.models for m in ("iv", "sriv", "oe")):
         console.print(f"[yellow]Note:[/yellow] {BIAS_NOTE}")
     if result.not_at_rest:
-        console.print(f"[yellow]Warning:[/yellow] {escape(not_at_rest_line(result.not_at_rest))}")
+        console.print(f"[yellow]Warning:[/yellow] {escape(not_at_rest_line(result.not_at_rest))}",
+                      soft_wrap=True)
     for what, why in list(result.failures.items())[:5]:
         console.print(f"[red]fit failed[/red] {what}: {why}")
     if result.validation:

@@ -1,4 +1,4 @@
-"""The ``motorid`` command: run, fit, view, sessions, ports, emulate.
+"""The ``motorid`` command: run, fit, plan, view, sessions, ports, emulate.
 
 One module per subcommand (:mod:`motorid.cli.run`, :mod:`~motorid.cli.fit`,
 :mod:`~motorid.cli.view`, :mod:`~motorid.cli.sessions`, :mod:`~motorid.cli.ports`); each
@@ -17,12 +17,12 @@ import os
 import sys
 
 import motorid
-from motorid.cli import common, fit, ports, run, sessions, view
+from motorid.cli import common, fit, plan, ports, run, sessions, view
 from motorid.cli.common import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError, err
 
 __all__ = ["main", "build_parser", "UsageError"]
 
-COMMANDS = (run, fit, view, sessions, ports)
+COMMANDS = (run, fit, plan, view, sessions, ports)
 """Subcommand modules, in the order ``--help`` lists them (``emulate`` comes last)."""
 
 

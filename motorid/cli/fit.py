@@ -3,12 +3,21 @@
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import sys
 from pathlib import Path
+from typing import Any
 
 from motorid.argtypes import positive_float
 from motorid.cli.common import EXIT_OK, EXIT_USAGE, UsageError, err
 
-__all__ = ["add_parser", "cmd"]
+__all__ = ["add_parser", "cmd", "JSON_FORMAT", "dump_json", "strict"]
+
+JSON_FORMAT = 1
+"""Version of the ``--json`` output (the keys are documented in docs/identification.md)."""
+
+CSV_ONLY = ("u", "y", "t", "dt", "save", "experiment_column")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -16,7 +25,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     f = sub.add_parser(
         "fit", help="re-fit a session, or fit a CSV file",
         description="Re-fit a session from its samples.csv (rewrites models.json, models.mat "
-                    "and report.md), or fit someone else's data with --csv.")
+                    "and report.md), or fit someone else's data with --csv. With --validate, "
+                    "every model is also scored on data it was not fitted to.",
+        epilog="examples:\n"
+               "  motorid fit sessions/20240101-120000\n"
+               "  motorid fit --csv run.csv --u volts --y speed --t time --method oe\n"
+               "  motorid fit --csv train.csv --u 1 --y 2 --dt 0.01 --validate test.csv\n"
+               "  motorid fit --csv runs.csv --u u --y y --dt 0.001 --experiment-column run "
+               "--json",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     f.add_argument("session", nargs="?", help="session folder (sessions/<id>)")
     f.add_argument("--method", nargs="+", metavar="M",
                    help="estimators to run: arx iv sriv oe (default: the config's [fit] methods)")
@@ -26,32 +43,129 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--u", metavar="COL", help="--csv: input column (name or 0-based index)")
     f.add_argument("--y", metavar="COL", help="--csv: output column (name or 0-based index)")
     f.add_argument("--dt", type=positive_float, metavar="S", help="--csv: sample period, s")
-    f.add_argument("--t", metavar="COL", help="--csv: time column (s) instead of --dt")
+    f.add_argument("--t", metavar="COL", help="--csv: time column (s) instead of --dt; where the "
+                                              "time jumps, samples are missing and the fits "
+                                              "estimate the state the motor had after the gap")
+    f.add_argument("--experiment-column", metavar="COL",
+                   help="--csv: column whose value names each row's experiment, for a file "
+                        "that holds several experiments (each one a record: pooled by the "
+                        "estimators, never spliced to the next)")
     f.add_argument("--derivative", action="store_true",
                    help="--csv: fit the time derivative of the --y column (e.g. velocity from a "
                         "position column)")
+    f.add_argument("--detrend", action="store_true",
+                   help="remove each experiment's mean of u and y before fitting, for data "
+                        "recorded around an operating point (an offset on the output); the "
+                        "fits then estimate each record's initial state")
+    f.add_argument("--validate", metavar="FILE_OR_SESSION",
+                   help="also score every model on other data: a session folder, or a CSV "
+                        "file with the same columns (--u, --y, --t or --dt, "
+                        "--experiment-column): simulation fit %%, RMSE and the residual "
+                        "whiteness and independence tests, in the table, report.md and "
+                        "models.json")
     f.add_argument("--save", metavar="FILE", help="--csv: write the models as JSON to FILE")
+    f.add_argument("--json", action="store_true",
+                   help="print the results as one JSON document on stdout instead of the "
+                        "table (the keys of models.json plus 'source'; see "
+                        "docs/identification.md)")
     f.add_argument("--no-plots", action="store_true", help="report.md without PNG plots")
     f.set_defaults(func=cmd)
 
 
+def _csv_records(args: argparse.Namespace, path: str) -> tuple[list, float]:
+    from motorid.analysis import read_csv_records
+
+    if not args.u or not args.y:
+        raise UsageError(f"{path}: a CSV file needs --u COL and --y COL (column names or "
+                         "0-based indices)")
+    if (args.dt is None) == (args.t is None):
+        raise UsageError(f"{path}: a CSV file needs exactly one of --dt S (sample period) or "
+                         "--t COL (time)")
+    return read_csv_records(path, args.u, args.y, dt=args.dt, t=args.t,
+                            derivative=args.derivative, experiment=args.experiment_column)
+
+
+def _validate(args: argparse.Namespace, result: Any) -> None:
+    """Score ``result``'s models on ``--validate`` (a session folder or a CSV file)."""
+    from motorid.analysis import (
+        DataError,
+        detrend_records,
+        session_records,
+        validate_result,
+    )
+    from motorid.session import load_session
+
+    spec = args.validate
+    path = Path(spec)
+    if path.is_dir():
+        data = load_session(path)
+        records, dt = session_records(data), data.sample_period
+    elif path.is_file():
+        records, dt = _csv_records(args, spec)
+    else:
+        raise DataError(f"--validate {spec}: no such session folder or CSV file")
+    moving = None
+    if args.detrend:
+        records, _ = detrend_records(records)
+        moving = [int(r.experiment_id) for r in records]
+    validate_result(result, records, dt, str(spec), moving=moving)
+
+
+def strict(obj: Any) -> Any:
+    """``obj`` as strict JSON data: numpy values as Python ones, NaN and ±inf as null."""
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): strict(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [strict(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return strict(obj.tolist())
+    if isinstance(obj, np.bool_ | bool):
+        return bool(obj)
+    if isinstance(obj, np.integer | int):
+        return int(obj)
+    if isinstance(obj, np.floating | float):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def dump_json(doc: dict[str, Any]) -> None:
+    """Print ``doc`` on stdout as one strict JSON document (the ``--json`` outputs)."""
+    json.dump(strict(doc), sys.stdout, allow_nan=False, indent=1)
+    sys.stdout.write("\n")
+
+
+def _emit_json(result: Any, source: dict[str, Any], written: list[str]) -> None:
+    dump_json({**result.to_dict(), "format": JSON_FORMAT, "command": "fit", "source": source,
+               "written": written})
+
+
 def _fit_csv(args: argparse.Namespace) -> int:
-    from motorid.analysis import fit_csv, with_orders
+    from motorid.analysis import fit_records_of, with_orders
     from motorid.config import FitConfig
     from motorid.report import print_results
     from motorid.session import write_json_atomic
 
-    if not args.u or not args.y:
-        raise UsageError("--csv needs --u COL and --y COL (column names or 0-based indices)")
-    if (args.dt is None) == (args.t is None):
-        raise UsageError("--csv needs exactly one of --dt S (sample period) or --t COL (time)")
     fit = with_orders(FitConfig(), args.orders, args.method)
-    result = fit_csv(args.csv, args.u, args.y, fit, dt=args.dt, t=args.t,
-                     derivative=args.derivative)
-    n = int(sum(result.n_samples))
-    print_results(result, title=f"{Path(args.csv).name}: {n} samples, dt = {result.dt:g} s")
+    records, dt = _csv_records(args, args.csv)
+    result = fit_records_of(records, fit, dt, detrend=args.detrend)
+    if args.validate:
+        _validate(args, result)
+    written = []
     if args.save:
         write_json_atomic(Path(args.save), result.to_dict())
+        written.append(str(args.save))
+    if args.json:
+        _emit_json(result, {"kind": "csv", "path": str(args.csv)}, written)
+        return EXIT_OK
+    n = int(sum(result.n_samples))
+    experiments = f", {len(records)} experiments" if len(records) > 1 else ""
+    print_results(result, title=f"{Path(args.csv).name}: {n} samples{experiments}, "
+                                f"dt = {result.dt:g} s")
+    if args.save:
         print(f"models written to {args.save}")
     return EXIT_OK
 
@@ -63,9 +177,16 @@ def _refit(args: argparse.Namespace) -> int:
 
     data = load_session(args.session)
     cfg = session_config(data.meta)
-    result = refit_session(data, with_orders(cfg.fit, args.orders, args.method), config=cfg)
+    result = refit_session(data, with_orders(cfg.fit, args.orders, args.method), config=cfg,
+                           detrend=args.detrend)
+    if args.validate:
+        _validate(args, result)
     write_results(data.path, result, data.meta, plots=not args.no_plots)
     update_summary(data.path, data.meta, result.summary())
+    written = [str(data.path / name) for name in ("models.json", "models.mat", "report.md")]
+    if args.json:
+        _emit_json(result, {"kind": "session", "path": str(data.path)}, written)
+        return EXIT_OK
     print_results(result)
     print(f"re-fitted {args.session}: models.json, models.mat and report.md rewritten")
     return EXIT_OK
@@ -84,9 +205,12 @@ def cmd(args: argparse.Namespace) -> int:
             return _fit_csv(args)
         if not args.session:
             raise UsageError("give a SESSION folder to re-fit, or --csv FILE --u COL --y COL")
-        for opt in ("u", "y", "t", "dt", "save"):
-            if getattr(args, opt):
-                raise UsageError(f"--{opt} only applies with --csv")
+        validating_csv = bool(args.validate) and Path(args.validate).is_file()
+        for opt in CSV_ONLY:
+            allowed = validating_csv and opt in ("u", "y", "t", "dt", "experiment_column")
+            if getattr(args, opt) and not allowed:
+                raise UsageError(f"--{opt.replace('_', '-')} only applies with --csv (or "
+                                 "to describe a CSV file given to --validate)")
         return _refit(args)
     except (UsageError, ConfigError, SessionError, DataError, ValueError) as e:
         err(str(e))

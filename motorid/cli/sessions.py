@@ -5,10 +5,14 @@ from __future__ import annotations
 import argparse
 import shutil
 from pathlib import Path
+from typing import Any
 
 from motorid.cli.common import EXIT_OK
 
-__all__ = ["add_parser", "cmd"]
+__all__ = ["add_parser", "cmd", "session_row", "JSON_FORMAT"]
+
+JSON_FORMAT = 1
+"""Version of the ``--json`` output (keys documented in docs/identification.md)."""
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -18,7 +22,32 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "fitted gain and time constants.")
     s.add_argument("--out", metavar="DIR", default="sessions",
                    help="parent folder of session folders (default ./sessions)")
+    s.add_argument("--json", action="store_true",
+                   help="print the sessions as one JSON document on stdout (the table's "
+                        "columns with stable keys; see docs/identification.md)")
     s.set_defaults(func=cmd)
+
+
+def session_row(meta: dict[str, Any]) -> dict[str, Any]:
+    """The table's columns of one session, with stable keys (the ``--json`` rows)."""
+    s = meta.get("samples") or {}
+    summ = meta.get("summary") or {}
+    return {
+        "id": meta.get("id", Path(meta["path"]).name),
+        "path": meta["path"],
+        "status": meta.get("status"),
+        "transport": (meta.get("transport") or {}).get("name"),
+        "config": (meta.get("config") or {}).get("name"),
+        "start": meta.get("start"),
+        "end": meta.get("end"),
+        "experiments_complete": s.get("experiments_complete"),
+        "experiments_planned": s.get("experiments_planned"),
+        "samples": s.get("received"),
+        "gaps": (meta.get("gaps") or {}).get("total"),
+        "method": summ.get("method"),
+        "static_gain": summ.get("static_gain"),
+        "time_constants": summ.get("time_constants") or [],
+    }
 
 
 def cmd(args: argparse.Namespace) -> int:
@@ -29,6 +58,12 @@ def cmd(args: argparse.Namespace) -> int:
     from motorid.session import list_sessions
 
     rows = list_sessions(args.out)
+    if args.json:
+        from motorid.cli.fit import dump_json
+
+        dump_json({"format": JSON_FORMAT, "command": "sessions", "folder": str(args.out),
+                   "sessions": [session_row(m) for m in rows]})
+        return EXIT_OK
     if not rows:
         print(f"no sessions in {args.out}")
         return EXIT_OK

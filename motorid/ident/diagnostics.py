@@ -147,7 +147,7 @@ def closed_loop_finding(models: Mapping[str, Model], experiments: Sequence[Exper
     return Finding(
         "closed_loop",
         f"the data look closed-loop: u follows earlier residuals of {_name(method)} "
-        f"(χ² = {test.statistic:.3g} on {len(test.lags)} lags, p = {test.p_value:.1e}); of "
+        f"(χ² = {test.statistic:.3g} on {len(test.lags)} lags, {_p(test.p_value)}); of "
         f"motorid's estimators only OE (if the output noise is white{oe_note}) and ARX (if "
         "the noise is equation error) stay consistent, IV and SRIV do not; identify from "
         "the setpoint or open the loop", method,
@@ -170,6 +170,10 @@ def diagnose(models: Mapping[str, Model], experiments: Sequence[Experiment]) -> 
         if found is not None:
             out.append(found)
     return out
+
+
+def _p(p: float) -> str:
+    return "p < 1e-16" if p < 1e-16 else f"p = {p:.1e}"
 
 
 def _num(x: float) -> float | None:

@@ -66,7 +66,7 @@ def validate(model: Model, experiments: Experiment | Sequence[Experiment],
         A sample period unlike the model's, or no samples beyond the model's lags.
     """
     items = as_experiments(experiments)
-    if not np.isclose(items[0].dt, model.dt, rtol=1e-9, atol=0.0):
+    if not np.isclose(items[0].dt, model.dt, rtol=1e-3, atol=0.0):
         raise ValueError(f"the validation data are sampled every {items[0].dt:g} s but the "
                          f"model every {model.dt:g} s")
     k0 = max(model.na, model.nk + model.nb - 1)

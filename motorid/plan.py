@@ -1,0 +1,358 @@
+"""Excitation design before running: the error each design allows, and the cheapest one.
+
+For a config's motor (or a session's identified model) :func:`plan` predicts, for every
+excitation kind of the config side by side, the standard deviation that pooled output error
+will have on every parameter, on the static gain and on every time constant, after the
+config's number of experiments. Under white output noise that covariance is the Cramér–Rao
+bound (OE reaches it); when the speed comes from an encoder's count difference, the
+quantisation error is the noise and it is not white (the count error of one sample enters
+two differences with opposite signs), so the prediction is OE's own covariance under that
+noise (the sandwich ``(ΨᵀΨ)⁻¹ Ψᵀ R Ψ (ΨᵀΨ)⁻¹``). Gain and time constants take the
+first-order (delta-method) propagation of that covariance.
+
+It then searches, over the kinds and over experiment lengths (from an eighth to eight times
+the config's, or ``samples`` when given), the design that brings the relative standard
+deviation of the gain and of every time constant of at least one sample period below a
+target in the fewest samples: every experiment of a design is the same, so the covariance
+falls as one over the number of experiments.
+
+The prediction assumes the linear model: friction, saturation and loads are not in it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from motorid.config import MAX_SAMPLES, Config, ConfigError
+from motorid.ident.crb import gradient_matrix
+from motorid.ident.model import Model
+
+__all__ = ["KINDS", "Noise", "Prediction", "Plan", "plan", "config_noise", "config_model",
+           "design_input", "predict_covariance", "derived_std", "LENGTH_FACTORS"]
+
+KINDS = ("step", "prbs", "multisine", "chirp")
+"""Excitation kinds compared, in the table's order."""
+
+LENGTH_FACTORS = (0.125, 0.25, 0.5, 1, 2, 4, 8)
+"""Experiment lengths searched for the recommendation: these multiples of the config's."""
+
+MIN_SAMPLES = 16
+"""Shortest experiment the recommendation considers."""
+
+
+@dataclass(frozen=True)
+class Noise:
+    """The measurement noise of a design.
+
+    Attributes
+    ----------
+    white : float
+        Standard deviation of white output noise.
+    quantum : float
+        Speed of one encoder count per period, ``2π / (cpr · dt)`` (0 without an encoder):
+        the count difference carries the difference of two uniform position errors.
+    """
+
+    white: float = 0.0
+    quantum: float = 0.0
+
+    @property
+    def variance(self) -> float:
+        """Variance of one sample's noise: ``white² + quantum²/6``."""
+        return self.white**2 + self.quantum**2 / 6.0
+
+    @property
+    def std(self) -> float:
+        """Standard deviation of one sample's noise."""
+        return math.sqrt(self.variance)
+
+
+def config_model(cfg: Config) -> Model:
+    """The exact discrete model of what the config's rig measures, at its sample period."""
+    from motorid.rig import MotorRig
+
+    dt = cfg.experiment.sample_period
+    theta, na, nb, nk = MotorRig(cfg.sim.motor, dt, cfg.sim.rig).true_theta()
+    return Model(theta, na, nb, nk, dt, "true")
+
+
+def design_input(cfg: Config, kind: str, samples: int) -> np.ndarray:
+    """The input one experiment of ``kind`` applies: generated, limited and PWM-quantised.
+
+    Raises
+    ------
+    ConfigError
+        The kind is unknown or asks for more than the config's voltage limit.
+    """
+    from motorid.rig import MotorRig
+
+    exc = cfg.with_overrides(excitation=kind).excitation
+    dt = cfg.experiment.sample_period
+    u = np.clip(exc.generate(samples, dt), -cfg.experiment.voltage_limit,
+                cfg.experiment.voltage_limit)
+    return MotorRig(cfg.sim.motor, dt, cfg.sim.rig).applied_voltage(u)
+
+
+def config_noise(cfg: Config, kind: str) -> Noise:
+    """The noise the config's rig adds for an experiment of ``kind`` (its peak voltage)."""
+    from motorid.rig import MotorRig
+
+    exc = cfg.with_overrides(excitation=kind).excitation
+    dt = cfg.experiment.sample_period
+    rig = MotorRig(cfg.sim.motor, dt, cfg.sim.rig)
+    white = rig.noise_for_peak(min(exc.peak, cfg.experiment.voltage_limit))
+    cpr = cfg.sim.rig.encoder_cpr
+    return Noise(float(white), 2 * math.pi / (cpr * dt) if cpr else 0.0)
+
+
+def predict_covariance(model: Model, u: np.ndarray, experiments: int,
+                       noise: Noise) -> np.ndarray:
+    """Covariance of pooled OE over ``experiments`` repeats of input ``u`` from rest.
+
+    White noise: the Cramér–Rao bound ``σ² (ΨᵀΨ)⁻¹ / N``. With an encoder quantum, the
+    sandwich ``(ΨᵀΨ)⁻¹ Ψᵀ R Ψ (ΨᵀΨ)⁻¹ / N`` for the noise covariance ``R`` (``σ² + q²/6``
+    on the diagonal, ``−q²/12`` beside it).
+
+    Raises
+    ------
+    ValueError
+        The input does not determine the parameters (named).
+    """
+    psi = gradient_matrix(model, u)
+    scale = np.linalg.norm(psi, axis=0)
+    if np.any(scale == 0):
+        raise ValueError("the input leaves a parameter undetermined (zero information)")
+    ps = psi / scale
+    r = np.linalg.qr(ps, mode="r")
+    _, sv, vt = np.linalg.svd(r)
+    if sv[-1] <= max(ps.shape) * np.finfo(float).eps * sv[0]:
+        raise ValueError(f"the input does not determine every parameter (reciprocal "
+                         f"condition {(sv[-1] / sv[0]) ** 2:.1e})")
+    inv = (vt.T / sv**2) @ vt                    # (Ψsᵀ Ψs)⁻¹
+    meat = noise.variance * (ps.T @ ps)
+    if noise.quantum:
+        lag = ps[1:].T @ ps[:-1]
+        meat -= noise.quantum**2 / 12.0 * (lag + lag.T)
+    cov = inv @ meat @ inv / experiments
+    return cov / np.outer(scale, scale)
+
+
+def _gain(theta: np.ndarray, na: int) -> float:
+    return float(np.sum(theta[na:]) / (1.0 + np.sum(theta[:na])))
+
+
+def _time_constants(theta: np.ndarray, model: Model) -> np.ndarray:
+    m = Model(theta, model.na, model.nb, model.nk, model.dt)
+    tc = np.asarray(m.time_constants, dtype=float)
+    return np.sort(tc)[::-1]
+
+
+def derived_std(model: Model, cov: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """Static gain and time constants (slowest first) of ``model``, with their standard
+    deviations by first-order propagation of ``cov``."""
+    theta = model.theta
+    g = _gain(theta, model.na)
+    tc = _time_constants(theta, model)
+    p = len(theta)
+    step = 1e-6 * np.maximum(np.abs(theta), 1e-3 * np.max(np.abs(theta)))
+    jg = np.zeros(p)
+    jt = np.zeros((len(tc), p))
+    for i in range(p):
+        d = np.zeros(p)
+        d[i] = step[i]
+        jg[i] = (_gain(theta + d, model.na) - _gain(theta - d, model.na)) / (2 * step[i])
+        jt[:, i] = (_time_constants(theta + d, model) - _time_constants(theta - d, model)) / (
+            2 * step[i])
+    g_std = float(np.sqrt(max(jg @ cov @ jg, 0.0)))
+    tc_std = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", jt, cov, jt), 0.0, None))
+    return g, g_std, tc, tc_std
+
+
+@dataclass
+class Prediction:
+    """What one design gives: standard deviations after ``experiments`` experiments."""
+
+    kind: str
+    samples: int
+    experiments: int
+    dt: float
+    rest: float
+    noise: Noise
+    theta: np.ndarray
+    theta_std: np.ndarray
+    gain: float
+    gain_std: float
+    time_constants: np.ndarray
+    time_constants_std: np.ndarray
+
+    @property
+    def targeted(self) -> np.ndarray:
+        """Which time constants the target applies to: those of at least one sample period
+        (a faster one decays within a sample; it is shown, not targeted)."""
+        tc = self.time_constants
+        return np.isfinite(tc) & (tc >= self.dt)
+
+    @property
+    def relative(self) -> float:
+        """The largest relative standard deviation of the gain and the targeted time
+        constants."""
+        values = [self.gain_std / abs(self.gain)] if self.gain else [math.inf]
+        for tc, sd, on in zip(self.time_constants, self.time_constants_std, self.targeted,
+                              strict=True):
+            if on:
+                values.append(sd / tc)
+        return max(values)
+
+    def experiments_for(self, target: float) -> int:
+        """Experiments of this design that bring :attr:`relative` to ``target``."""
+        return max(1, math.ceil(self.experiments * (self.relative / target) ** 2 - 1e-9))
+
+    def scaled(self, experiments: int) -> Prediction:
+        """The same design with another number of experiments."""
+        f = math.sqrt(self.experiments / experiments)
+        return dataclasses.replace(self, experiments=experiments, theta_std=self.theta_std * f,
+                                   gain_std=self.gain_std * f,
+                                   time_constants_std=self.time_constants_std * f)
+
+    @property
+    def total_samples(self) -> int:
+        """Samples of every experiment of the design."""
+        return self.experiments * self.samples
+
+    @property
+    def duration(self) -> float:
+        """Seconds of the whole run: experiments and the rests between them."""
+        return self.experiments * self.samples * self.dt + (self.experiments - 1) * self.rest
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-JSON form."""
+        return {"kind": self.kind, "samples": self.samples, "experiments": self.experiments,
+                "total_samples": self.total_samples, "duration_s": self.duration,
+                "noise_std": self.noise.std, "theta": self.theta.tolist(),
+                "theta_std": self.theta_std.tolist(), "gain": self.gain,
+                "gain_std": self.gain_std, "time_constants": self.time_constants.tolist(),
+                "time_constants_std": self.time_constants_std.tolist(),
+                "time_constants_targeted": [bool(x) for x in self.targeted],
+                "relative_std": self.relative}
+
+
+@dataclass
+class Plan:
+    """The side-by-side predictions and the recommended design."""
+
+    config: str
+    source: str
+    model: Model
+    target: float
+    rows: list[Prediction]
+    refused: dict[str, str]
+    recommendation: Prediction | None
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-JSON form (the ``--json`` output's body)."""
+        return {"config": self.config, "model_source": self.source,
+                "model": self.model.to_dict(), "target": self.target,
+                "param_names": ([f"a{i}" for i in range(1, self.model.na + 1)]
+                                + [f"b{j}" for j in range(1, self.model.nb + 1)]),
+                "designs": [r.to_dict() for r in self.rows], "refused": dict(self.refused),
+                "recommendation": None if self.recommendation is None
+                else self.recommendation.to_dict(), "notes": list(self.notes)}
+
+
+def _prediction(cfg: Config, model: Model, kind: str, samples: int, experiments: int,
+                noise: Noise | None) -> Prediction:
+    u = design_input(cfg, kind, samples)
+    nz = noise if noise is not None else config_noise(cfg, kind)
+    if nz.variance <= 0:
+        raise ValueError("the config's rig has no measurement noise (noise_std, "
+                         "noise_percent and encoder_cpr all 0): every design is exact")
+    cov = predict_covariance(model, u, experiments, nz)
+    g, g_std, tc, tc_std = derived_std(model, cov)
+    return Prediction(kind, samples, experiments, cfg.experiment.sample_period,
+                      cfg.experiment.rest, nz, model.theta.copy(),
+                      np.sqrt(np.clip(np.diag(cov), 0.0, None)), g, g_std, tc, tc_std)
+
+
+def plan(cfg: Config, *, model: Model | None = None, noise: Noise | None = None,
+         kinds: Sequence[str] | None = None, experiments: int | None = None,
+         samples: int | None = None, target: float = 0.01, source: str | None = None) -> Plan:
+    """Predict every design's errors and recommend the cheapest that meets ``target``.
+
+    Parameters
+    ----------
+    cfg : Config
+        Sample period, rest, voltage limit, the excitation tables and (without ``model``)
+        the rig whose exact model and noise are used.
+    model : Model, optional
+        The model to plan for (a session's identified one), at the config's sample period.
+    noise : Noise, optional
+        Its measurement noise (default: the config rig's, per kind).
+    kinds : sequence of str, optional
+        Excitation kinds to compare (default :data:`KINDS`).
+    experiments, samples : int, optional
+        The design shown side by side (default: the config's); ``samples`` given also fixes
+        the experiment length of the recommendation.
+    target : float
+        Relative standard deviation (0.01 for 1 %) the recommendation must reach on the
+        static gain and on every time constant.
+    source : str, optional
+        Where ``model`` came from (shown).
+
+    Raises
+    ------
+    ValueError
+        A bad target, kind, count, or a model at another sample period.
+    ConfigError
+        An excitation kind the config cannot run (its voltage limit).
+    """
+    if not (math.isfinite(target) and 0 < target < 1):
+        raise ValueError(f"target must be a relative error between 0 and 100 %, got "
+                         f"{100 * target:g} %")
+    kinds = list(kinds or KINDS)
+    for k in kinds:
+        if k not in KINDS:
+            raise ValueError(f"excitation kind {k!r} is not one of {', '.join(KINDS)}")
+    n_exp = cfg.experiment.experiments if experiments is None else int(experiments)
+    n_samples = cfg.experiment.samples if samples is None else int(samples)
+    if n_exp < 1 or n_samples < 1 or n_samples > MAX_SAMPLES:
+        raise ValueError(f"experiments must be ≥ 1 and samples in 1..{MAX_SAMPLES}")
+    dt = cfg.experiment.sample_period
+    if model is None:
+        model = config_model(cfg)
+        source = source or f"the exact model of config {cfg.name}'s motor"
+    elif not math.isclose(model.dt, dt, rel_tol=1e-9):
+        raise ValueError(f"the model is sampled every {model.dt:g} s but config {cfg.name} "
+                         f"every {dt:g} s")
+    notes = []
+    if cfg.sim.rig.friction and noise is None:
+        notes.append(f"the rig's Coulomb friction ({cfg.sim.rig.friction:g} N·m) is not in the "
+                     "linear model: expect larger errors at low speed")
+    rows, refused = [], {}
+    for k in kinds:
+        try:
+            rows.append(_prediction(cfg, model, k, n_samples, n_exp, noise))
+        except (ConfigError, ValueError) as err:
+            refused[k] = str(err)
+    candidates = []
+    shortest = max(MIN_SAMPLES, 2 * (model.na + model.nb) + model.orders.first_row)
+    lengths = [n_samples] if samples is not None else sorted(
+        {min(max(int(n_samples * f), shortest), MAX_SAMPLES) for f in LENGTH_FACTORS})
+    for k in kinds:
+        if k in refused:
+            continue
+        for n in lengths:
+            try:
+                one = _prediction(cfg, model, k, n, 1, noise)
+            except (ConfigError, ValueError):
+                continue
+            if math.isfinite(one.relative):
+                candidates.append(one.scaled(one.experiments_for(target)))
+    best = min(candidates, key=lambda p: (p.total_samples, p.experiments), default=None)
+    return Plan(cfg.name, source or "the given model", model, target, rows, refused, best, notes)
