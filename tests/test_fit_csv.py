@@ -89,3 +89,144 @@ def test_emps_is_recognised_as_closed_loop_data_that_starts_moving(datasets_dir,
     assert m["initial_states"]["not_at_rest"] == 1
     assert m["not_at_rest"][0]["start_speed"] > 0.005
     assert "integrator" not in kinds        # velocity: no pole at z = 1
+
+
+# -- files motorid did not record, made in the test ------------------------------------------
+
+def _write_csv(path, columns: dict[str, np.ndarray]) -> None:
+    np.savetxt(path, np.column_stack(list(columns.values())), delimiter=",",
+               header=",".join(columns), comments="")
+
+
+def _paper_prbs(n: int, seed: int, sigma: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    from motorid.ident.study import paper_true_model
+    from motorid.signals import PRBS
+
+    u = PRBS(order=8, clock_period=2, seed=1 + seed).generate(n)
+    y = paper_true_model().simulate(u) + sigma * np.random.default_rng(seed).standard_normal(n)
+    return u, y
+
+
+def test_validate_scores_every_model_on_a_held_out_file(tmp_path, capsys):
+    u, y = _paper_prbs(2000, 0)
+    uv, yv = _paper_prbs(1500, 1)
+    _write_csv(tmp_path / "train.csv", {"u": u, "y": y})
+    _write_csv(tmp_path / "test.csv", {"u": uv, "y": yv})
+    out = tmp_path / "m.json"
+    assert main(["fit", "--csv", str(tmp_path / "train.csv"), "--u", "u", "--y", "y",
+                 "--dt", "0.1", "--validate", str(tmp_path / "test.csv"), "--save",
+                 str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "validation on" in printed and "1500 samples" in printed
+    v = json.loads(out.read_text())["validation"]
+    assert v["n_samples"] == 1500 and set(v["models"]) >= {"arx", "iv", "sriv", "oe"}
+    oe, arx = v["models"]["oe"], v["models"]["arx"]
+    assert oe["n_samples"] == 1500 - 2          # the rows after the lags
+    # OE simulates the held-out speed to the noise: fit > 90 %, RMSE ≈ σ, white residuals
+    assert oe["fit_percent"] > 90 and oe["rmse_simulation"] == pytest.approx(0.01, rel=0.1)
+    assert oe["whiteness"]["passed"] and oe["independence"]["passed"]
+    # least squares, biased by the output noise, leaves dynamics in its residuals
+    assert arx["rmse_simulation"] > oe["rmse_simulation"]
+    assert not arx["independence"]["passed"]
+
+
+def test_a_file_of_several_experiments_is_fitted_as_several_records(tmp_path):
+    from motorid.ident import Experiment, fit
+
+    parts = [_paper_prbs(n, s) for s, n in enumerate((400, 300, 500))]
+    run = np.concatenate([np.full(len(p[0]), 7 + i) for i, p in enumerate(parts)])
+    t = np.concatenate([0.1 * np.arange(len(p[0])) for p in parts])   # restarts each time
+    _write_csv(tmp_path / "runs.csv", {"run": run, "t": t,
+                                      "u": np.concatenate([p[0] for p in parts]),
+                                      "y": np.concatenate([p[1] for p in parts])})
+    out = tmp_path / "runs.json"
+    assert main(["fit", "--csv", str(tmp_path / "runs.csv"), "--u", "u", "--y", "y", "--t", "t",
+                 "--experiment-column", "run", "--method", "arx", "oe", "--save",
+                 str(out)]) == 0
+    m = json.loads(out.read_text())
+    assert [(e["experiment"], e["n_samples"]) for e in m["experiments"]] == [
+        (7, 400), (8, 300), (9, 500)]
+    pooled = fit([Experiment(u, y, 0.1) for u, y in parts])
+    np.testing.assert_allclose(m["models"]["oe"]["theta"], pooled.theta, atol=1e-10)
+    # never spliced: the concatenated record would add rows across the boundaries
+    assert m["models"]["oe"]["n_samples"] == 1200 - 3 * 2
+
+
+def test_detrend_removes_an_offset(tmp_path, capsys):
+    # a speed sensor with a +50 rad/s offset and a drive with a 0.5 V bias: the data do not
+    # start at rest, and the offsets are not part of the motor
+    from motorid.ident.study import paper_true_model
+
+    u, y = _paper_prbs(3000, 2)
+    _write_csv(tmp_path / "offset.csv", {"u": u + 0.5, "y": y + 50.0 + 0.4 * 0.5})
+    args = ["fit", "--csv", str(tmp_path / "offset.csv"), "--u", "u", "--y", "y", "--dt", "0.1",
+            "--method", "oe", "--json"]
+    assert main(args) == 0
+    raw = json.loads(capsys.readouterr().out)
+    assert main([*args, "--detrend"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    gain = paper_true_model().static_gain
+    assert abs(raw["metrics"]["oe"]["static_gain"] / gain - 1) > 0.2
+    assert abs(doc["metrics"]["oe"]["static_gain"] / gain - 1) < 0.01
+    assert doc["detrended"]["y_mean"][0] == pytest.approx(50.2 + np.mean(y), abs=1e-9)
+    assert doc["initial_states"]["not_at_rest"] == 1
+
+
+def test_detrend_on_the_dc_motor_generator_file(datasets_dir, tmp_path, capsys):
+    # its output sits at −144 with the input at 0 V: fitted as is, the offset is taken for
+    # dynamics; detrended, the model simulates the held-out half better
+    rows = np.loadtxt(datasets_dir / "dcmotor-generator" / "decimated500.csv", delimiter=",",
+                      skiprows=2)
+    for name, part in (("train", rows[:500]), ("valid", rows[500:])):
+        _write_csv(tmp_path / f"{name}.csv", {"u": part[:, 1], "y": part[:, 2]})
+    base = ["fit", "--csv", str(tmp_path / "train.csv"), "--u", "u", "--y", "y", "--dt", "1",
+            "--orders", "1", "1", "1", "--method", "oe", "--validate",
+            str(tmp_path / "valid.csv"), "--json"]
+    assert main(base) == 0
+    raw = json.loads(capsys.readouterr().out)
+    assert main([*base, "--detrend"]) == 0
+    det = json.loads(capsys.readouterr().out)
+    assert det["detrended"]["y_mean"][0] > 4000
+    assert det["validation"]["models"]["oe"]["fit_percent"] > \
+        raw["validation"]["models"]["oe"]["fit_percent"] + 10
+
+
+def test_fit_json_is_strict_and_documented_keys_are_there(tmp_path, capsys):
+    u, y = _paper_prbs(1000, 3)
+    _write_csv(tmp_path / "d.csv", {"u": u, "y": y})
+    assert main(["fit", "--csv", str(tmp_path / "d.csv"), "--u", "0", "--y", "1", "--dt",
+                 "0.1", "--json"]) == 0
+    text = capsys.readouterr().out
+    assert "NaN" not in text and "Infinity" not in text
+    doc = json.loads(text)
+    assert doc["format"] == 1 and doc["command"] == "fit"
+    assert doc["source"] == {"kind": "csv", "path": str(tmp_path / "d.csv")}
+    for key in ("orders", "dt", "param_names", "models", "metrics", "findings",
+                "initial_states", "validation", "experiments", "failures", "crb"):
+        assert key in doc, key
+    oe = doc["models"]["oe"]
+    assert oe["converged"] is True and oe["iterations"] >= 0 and oe["cost_ratio"] < 1
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--experiment-column", "run"], "no column 'run' for --experiment-column"),
+    (["--validate", "missing.csv"], "no such session folder or CSV file"),
+    (["--t", "u"], "must increase strictly"),
+])
+def test_bad_fit_input_is_one_line_and_exit_2(tmp_path, capsys, extra, message):
+    u, y = _paper_prbs(300, 4)
+    _write_csv(tmp_path / "d.csv", {"u": u, "y": y})
+    argv = ["fit", "--csv", str(tmp_path / "d.csv"), "--u", "u", "--y", "y"]
+    argv += extra if "--t" in extra else ["--dt", "0.1", *extra]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_validating_on_another_sample_period_is_refused(tmp_path, capsys):
+    u, y = _paper_prbs(300, 5)
+    _write_csv(tmp_path / "a.csv", {"t": 0.1 * np.arange(300), "u": u, "y": y})
+    _write_csv(tmp_path / "b.csv", {"t": 0.2 * np.arange(300), "u": u, "y": y})
+    assert main(["fit", "--csv", str(tmp_path / "a.csv"), "--u", "u", "--y", "y", "--t", "t",
+                 "--validate", str(tmp_path / "b.csv")]) == 2
+    assert "sampled every 0.2 s, the fit every 0.1 s" in capsys.readouterr().err
