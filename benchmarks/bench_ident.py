@@ -1,7 +1,8 @@
 """Identification speed and accuracy, measured side by side in one run.
 
-    python benchmarks/bench_ident.py            # full size, rewrites docs/performance.md#ident
-    python benchmarks/bench_ident.py --quick    # smaller, prints only
+    python benchmarks/bench_ident.py               # full size, rewrites docs/performance.md#ident
+    python benchmarks/bench_ident.py --print-only  # full size, prints only
+    python benchmarks/bench_ident.py --quick       # smaller, prints only
 
 Compared on the same data in the same process (best of several interleaved repeats):
 
@@ -15,6 +16,9 @@ Compared on the same data in the same process (best of several interleaved repea
    reference OE fit), against batched ``fit_each(method="sriv"|"oe")``.
 3. One record of 1e6 samples: ``fit(method="arx")`` against ``fit(method="oe")``.
 4. Accuracy: MSE / trace(CRB) of every estimator on the paper's Monte Carlo study.
+5. Lost samples: the paper's study with one sample lost in 10 % of the experiments, pooled
+   OE with the initial state of every piece after a gap estimated, against the same pieces
+   simulated from rest; MSE / trace(CRB of the complete design), target ≤ 1.5.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from _report import update_section  # noqa: E402
 from motorid.ident import DEFAULT_METHOD, Experiment, fit, fit_each  # noqa: E402
 from motorid.ident import threads as ident_threads  # noqa: E402
 from motorid.ident.arx import PARALLEL_MIN  # noqa: E402
+from motorid.ident.crb import cramer_rao_bound  # noqa: E402
 from motorid.ident.study import paper_step_input, paper_study, paper_true_model  # noqa: E402
 
 
@@ -98,9 +103,53 @@ def oe_least_squares_loop(u: np.ndarray, y: np.ndarray, start: np.ndarray) -> np
     return out
 
 
+def lost_sample_study(repetitions: int, lost_share: float = 0.1, n_experiments: int = 200,
+                      sigma: float = 0.012, seed: int = 0) -> dict[str, float]:
+    """Pooled OE on the paper's study where ``lost_share`` of the experiments lose a sample.
+
+    Every experiment that loses one (at k = 1 … 30, uniformly) is split there into two
+    pieces, as the runner records it; pieces of 6 samples or fewer cannot be fitted and are
+    left out (as ``motorid.analysis`` does). Returns the MSE over ``trace(CRB)`` of the
+    complete design, with the pieces after a gap fitted from their estimated initial state
+    (``"estimated"``) and, for contrast, simulated as if at rest (``"from_rest"``).
+    """
+    truth = paper_true_model()
+    u = paper_step_input()
+    crb = cramer_rao_bound(truth, [u] * n_experiments, sigma)
+    rng = np.random.default_rng(seed)
+    errors: dict[str, list[np.ndarray]] = {"estimated": [], "from_rest": []}
+    for _ in range(repetitions):
+        y = truth.simulate(np.tile(u, (n_experiments, 1)))
+        y = y + sigma * rng.standard_normal(y.shape)
+        hit = set(rng.choice(n_experiments, int(round(lost_share * n_experiments)),
+                             replace=False).tolist())
+        pieces = {"estimated": [], "from_rest": []}
+        for i in range(n_experiments):
+            bounds = [(0, 32)]
+            if i in hit:
+                k = int(rng.integers(1, 31))
+                bounds = [(0, k), (k + 1, 32)]
+            for a, b in bounds:
+                if b - a > 6:
+                    pieces["estimated"].append(Experiment(u[a:b], y[i, a:b], 0.1,
+                                                          at_rest=a == 0))
+                    pieces["from_rest"].append(Experiment(u[a:b], y[i, a:b], 0.1))
+        for name, data in pieces.items():
+            errors[name].append(fit(data, method="oe").theta - truth.theta)
+    out = {}
+    std = np.sqrt(np.diag(crb))
+    for name, errs in errors.items():
+        e = np.array(errs)
+        out[name] = float(np.mean(np.sum(e**2, axis=1)) / np.trace(crb))
+        out[f"{name}_bias"] = float(np.max(np.abs(e.mean(axis=0) / std)))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="smaller sizes; do not write docs")
+    parser.add_argument("--print-only", action="store_true",
+                        help="full sizes, but print only (docs/performance.md untouched)")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     warnings.simplefilter("ignore", RuntimeWarning)
@@ -194,8 +243,24 @@ def main() -> None:
     lines.append(str(table))
     lines.append(f"  ({t_study:.1f} s; default estimator {DEFAULT_METHOD!r}: MSE/CRB "
                  f"{table['OE pooled'].mse_over_crb:.2f}, target ≤ 1.1)")
+
+    # 5. lost samples ---------------------------------------------------------------------
+    reps_lost = 30 if args.quick else 100
+    start_t = time.perf_counter()
+    lost = lost_sample_study(reps_lost)
+    t_lost = time.perf_counter() - start_t
+    lines.append(f"Lost samples: the paper's study with one sample lost in 10 % of the "
+                 f"experiments, {reps_lost} repetitions ({t_lost:.1f} s):")
+    lines.append(f"  OE pooled, initial state after a gap estimated  MSE/CRB "
+                 f"{lost['estimated']:8.2f}  (largest bias {lost['estimated_bias']:.2f} σ; "
+                 "target ≤ 1.5)")
+    lines.append(f"  OE pooled, every piece simulated from rest      MSE/CRB "
+                 f"{lost['from_rest']:8.2f}  (largest bias {lost['from_rest_bias']:.2f} σ)")
+    rows += [("OE, 10 % of the paper's experiments lose a sample (initial state estimated)",
+              f"MSE/CRB **{lost['estimated']:.2f}** (pieces simulated from rest: "
+              f"{lost['from_rest']:.0f})")]
     print("\n".join(lines))
-    if args.quick:
+    if args.quick or args.print_only:
         return
     body = ["| measurement | result |", "|---|---|"]
     body += [f"| {name} | {value} |" for name, value in rows]

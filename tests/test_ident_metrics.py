@@ -102,7 +102,8 @@ def test_select_order_finds_the_arx_structure():
     u = rng.standard_normal(3000)
     # equation-error data: A y = B u + e
     y = lfilter(truth.b, truth.a, u) + lfilter([1.0], truth.a, 0.01 * rng.standard_normal(3000))
-    sel = select_order(Experiment(u, y, 0.1), na=range(1, 4), nb=range(1, 4), nk=(0, 1, 2))
+    sel = select_order(Experiment(u, y, 0.1), na=range(1, 4), nb=range(1, 4), nk=(0, 1, 2),
+                       method="arx")       # the estimator whose noise model this is
     assert sel.orders == (2, 2, 1)
     assert len(sel.table) == 27 and sel.table[0]["value"] == min(r["value"] for r in sel.table)
     with pytest.raises(ValueError, match="criterion must be one of"):
