@@ -13,8 +13,9 @@ first-order (delta-method) propagation of that covariance.
 It then searches, over the kinds and over experiment lengths (from an eighth to eight times
 the config's, or ``samples`` when given), the design that brings the relative standard
 deviation of the gain and of every time constant of at least one sample period below a
-target in the fewest samples: every experiment of a design is the same, so the covariance
-falls as one over the number of experiments.
+target in the fewest samples, with every pole determined well enough
+(:data:`POLE_STD_LIMIT`) for the prediction's linearisation to hold: every experiment of a
+design is the same, so the covariance falls as one over the number of experiments.
 
 The prediction assumes the linear model: friction, saturation and loads are not in it.
 """
@@ -44,6 +45,17 @@ LENGTH_FACTORS = (0.125, 0.25, 0.5, 1, 2, 4, 8)
 
 MIN_SAMPLES = 16
 """Shortest experiment the recommendation considers."""
+
+POLE_STD_LIMIT = 0.05
+"""Largest standard deviation of a pole (in ``z``) of a design the recommendation accepts.
+
+The prediction is a linearisation about the true model; when the data leave a pole
+uncertain by more than this, the output-error estimate is no longer near-Gaussian (it can
+wander to other poles, or fail), whatever the gain and the slow time constant look like."""
+
+QUANTISATION_MAX_SAMPLES = 2048
+"""Longest experiment searched when the noise is an encoder's quantisation (its covariance
+costs ``samples²`` operations)."""
 
 
 @dataclass(frozen=True)
@@ -75,14 +87,18 @@ class Noise:
 
 def config_model(cfg: Config) -> Model:
     """The exact discrete model of what the config's rig measures, at its sample period."""
+    theta, na, nb, nk = _rig(cfg).true_theta()
+    return Model(theta, na, nb, nk, cfg.experiment.sample_period, "true")
+
+
+def _rig(cfg: Config, rig: Any = None) -> Any:
     from motorid.rig import MotorRig
 
-    dt = cfg.experiment.sample_period
-    theta, na, nb, nk = MotorRig(cfg.sim.motor, dt, cfg.sim.rig).true_theta()
-    return Model(theta, na, nb, nk, dt, "true")
+    return rig if rig is not None else MotorRig(cfg.sim.motor, cfg.experiment.sample_period,
+                                                cfg.sim.rig)
 
 
-def design_input(cfg: Config, kind: str, samples: int) -> np.ndarray:
+def design_input(cfg: Config, kind: str, samples: int, rig: Any = None) -> np.ndarray:
     """The input one experiment of ``kind`` applies: generated, limited and PWM-quantised.
 
     Raises
@@ -90,25 +106,55 @@ def design_input(cfg: Config, kind: str, samples: int) -> np.ndarray:
     ConfigError
         The kind is unknown or asks for more than the config's voltage limit.
     """
-    from motorid.rig import MotorRig
-
     exc = cfg.with_overrides(excitation=kind).excitation
     dt = cfg.experiment.sample_period
     u = np.clip(exc.generate(samples, dt), -cfg.experiment.voltage_limit,
                 cfg.experiment.voltage_limit)
-    return MotorRig(cfg.sim.motor, dt, cfg.sim.rig).applied_voltage(u)
+    return _rig(cfg, rig).applied_voltage(u)
 
 
-def config_noise(cfg: Config, kind: str) -> Noise:
+def config_noise(cfg: Config, kind: str, rig: Any = None) -> Noise:
     """The noise the config's rig adds for an experiment of ``kind`` (its peak voltage)."""
-    from motorid.rig import MotorRig
-
     exc = cfg.with_overrides(excitation=kind).excitation
     dt = cfg.experiment.sample_period
-    rig = MotorRig(cfg.sim.motor, dt, cfg.sim.rig)
-    white = rig.noise_for_peak(min(exc.peak, cfg.experiment.voltage_limit))
+    white = _rig(cfg, rig).noise_for_peak(min(exc.peak, cfg.experiment.voltage_limit))
     cpr = cfg.sim.rig.encoder_cpr
     return Noise(float(white), 2 * math.pi / (cpr * dt) if cpr else 0.0)
+
+
+QUANTISATION_BLOCK = 512
+"""Rows per block of the quantisation covariance (memory: this × samples doubles)."""
+
+
+def _quantisation_meat(model: Model, u: np.ndarray, psi: np.ndarray,
+                       quantum: float) -> np.ndarray:
+    """``Ψᵀ R Ψ`` for the encoder's quantisation noise of one experiment (``Ψ`` scaled).
+
+    The shaft follows the model's trajectory from rest and the encoder's phase is uniform
+    and unknown: the position error of sample ``j`` is ``e_j = frac(x_j + φ) − ½`` counts,
+    whose covariance is ``B₂(frac(x_l − x_j)) / 2`` (``B₂(t) = t² − t + 1/6``, the Bernoulli
+    polynomial); the count difference of sample ``k`` carries ``e_{k−1} − e_k``. Consecutive
+    errors are therefore as alike as the shaft's motion makes them, not independent.
+    """
+    dt = model.dt
+    speed = model.simulate(u)                               # mean speed over each period
+    x = np.r_[0.0, np.cumsum(speed) * dt / (quantum * dt)]  # positions k = −1 … n−1, counts
+    k0 = model.orders.first_row
+    n = len(u)
+    h = np.zeros((n + 1, psi.shape[1]))
+    h[k0:n] += psi                                          # e_{k−1}: position index k
+    h[k0 + 1:n + 1] -= psi                                  # e_k: position index k + 1
+    meat = np.zeros((psi.shape[1], psi.shape[1]))
+    frac = (x - np.floor(x)).astype(np.float32)    # only the fractional parts matter
+    h32 = h.astype(np.float32)
+    for s in range(0, n + 1, QUANTISATION_BLOCK):
+        t = frac[None, :] - frac[s:s + QUANTISATION_BLOCK, None]
+        t -= np.floor(t)
+        c = t * t
+        c -= t
+        c += np.float32(1.0 / 6.0)
+        meat += h[s:s + QUANTISATION_BLOCK].T @ (c @ h32).astype(float)
+    return 0.5 * quantum**2 * meat
 
 
 def predict_covariance(model: Model, u: np.ndarray, experiments: int,
@@ -116,8 +162,9 @@ def predict_covariance(model: Model, u: np.ndarray, experiments: int,
     """Covariance of pooled OE over ``experiments`` repeats of input ``u`` from rest.
 
     White noise: the Cramér–Rao bound ``σ² (ΨᵀΨ)⁻¹ / N``. With an encoder quantum, the
-    sandwich ``(ΨᵀΨ)⁻¹ Ψᵀ R Ψ (ΨᵀΨ)⁻¹ / N`` for the noise covariance ``R`` (``σ² + q²/6``
-    on the diagonal, ``−q²/12`` beside it).
+    sandwich ``(ΨᵀΨ)⁻¹ Ψᵀ R Ψ (ΨᵀΨ)⁻¹ / N`` for the noise covariance ``R`` of the count
+    differences along the model's trajectory (see :func:`_quantisation_meat`), each
+    experiment with its own encoder phase.
 
     Raises
     ------
@@ -135,10 +182,9 @@ def predict_covariance(model: Model, u: np.ndarray, experiments: int,
         raise ValueError(f"the input does not determine every parameter (reciprocal "
                          f"condition {(sv[-1] / sv[0]) ** 2:.1e})")
     inv = (vt.T / sv**2) @ vt                    # (Ψsᵀ Ψs)⁻¹
-    meat = noise.variance * (ps.T @ ps)
+    meat = noise.white**2 * (ps.T @ ps)
     if noise.quantum:
-        lag = ps[1:].T @ ps[:-1]
-        meat -= noise.quantum**2 / 12.0 * (lag + lag.T)
+        meat += _quantisation_meat(model, u, ps, noise.quantum)
     cov = inv @ meat @ inv / experiments
     return cov / np.outer(scale, scale)
 
@@ -199,6 +245,22 @@ class Prediction:
         return np.isfinite(tc) & (tc >= self.dt)
 
     @property
+    def pole_std(self) -> np.ndarray:
+        """Standard deviation of each real pole ``z = exp(−h/τ)``, by the time constants."""
+        tc, sd = self.time_constants, self.time_constants_std
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            return np.where(np.isfinite(tc) & (tc > 0),
+                            np.exp(-self.dt / tc) * self.dt / tc**2 * sd, np.nan)
+
+    @property
+    def linear(self) -> bool:
+        """Whether every pole is determined to :data:`POLE_STD_LIMIT` (the prediction's
+        linearisation then holds)."""
+        ps = self.pole_std
+        return bool(np.all(np.isfinite(self.time_constants)) and
+                    np.all(np.nan_to_num(ps, nan=np.inf) <= POLE_STD_LIMIT))
+
+    @property
     def relative(self) -> float:
         """The largest relative standard deviation of the gain and the targeted time
         constants."""
@@ -239,6 +301,7 @@ class Prediction:
                 "gain_std": self.gain_std, "time_constants": self.time_constants.tolist(),
                 "time_constants_std": self.time_constants_std.tolist(),
                 "time_constants_targeted": [bool(x) for x in self.targeted],
+                "pole_std": [None if not np.isfinite(x) else float(x) for x in self.pole_std],
                 "relative_std": self.relative}
 
 
@@ -267,9 +330,9 @@ class Plan:
 
 
 def _prediction(cfg: Config, model: Model, kind: str, samples: int, experiments: int,
-                noise: Noise | None) -> Prediction:
-    u = design_input(cfg, kind, samples)
-    nz = noise if noise is not None else config_noise(cfg, kind)
+                noise: Noise | None, rig: Any = None) -> Prediction:
+    u = design_input(cfg, kind, samples, rig)
+    nz = noise if noise is not None else config_noise(cfg, kind, rig)
     if nz.variance <= 0:
         raise ValueError("the config's rig has no measurement noise (noise_std, "
                          "noise_percent and encoder_cpr all 0): every design is exact")
@@ -330,6 +393,7 @@ def plan(cfg: Config, *, model: Model | None = None, noise: Noise | None = None,
     elif not math.isclose(model.dt, dt, rel_tol=1e-9):
         raise ValueError(f"the model is sampled every {model.dt:g} s but config {cfg.name} "
                          f"every {dt:g} s")
+    rig = _rig(cfg)
     notes = []
     if cfg.sim.rig.friction and noise is None:
         notes.append(f"the rig's Coulomb friction ({cfg.sim.rig.friction:g} N·m) is not in the "
@@ -337,22 +401,30 @@ def plan(cfg: Config, *, model: Model | None = None, noise: Noise | None = None,
     rows, refused = [], {}
     for k in kinds:
         try:
-            rows.append(_prediction(cfg, model, k, n_samples, n_exp, noise))
+            rows.append(_prediction(cfg, model, k, n_samples, n_exp, noise, rig))
         except (ConfigError, ValueError) as err:
             refused[k] = str(err)
     candidates = []
     shortest = max(MIN_SAMPLES, 2 * (model.na + model.nb) + model.orders.first_row)
+    longest = MAX_SAMPLES
+    if (noise.quantum if noise is not None else cfg.sim.rig.encoder_cpr):
+        longest = max(QUANTISATION_MAX_SAMPLES, n_samples)
     lengths = [n_samples] if samples is not None else sorted(
-        {min(max(int(n_samples * f), shortest), MAX_SAMPLES) for f in LENGTH_FACTORS})
+        {min(max(int(n_samples * f), shortest), longest) for f in LENGTH_FACTORS})
     for k in kinds:
         if k in refused:
             continue
         for n in lengths:
             try:
-                one = _prediction(cfg, model, k, n, 1, noise)
+                one = _prediction(cfg, model, k, n, 1, noise, rig)
             except (ConfigError, ValueError):
                 continue
-            if math.isfinite(one.relative):
-                candidates.append(one.scaled(one.experiments_for(target)))
+            if not math.isfinite(one.relative):
+                continue
+            design = one.scaled(one.experiments_for(target))
+            while not design.linear and design.experiments < 10**7:
+                design = one.scaled(2 * design.experiments)   # until every pole is pinned
+            if design.linear:
+                candidates.append(design)
     best = min(candidates, key=lambda p: (p.total_samples, p.experiments), default=None)
     return Plan(cfg.name, source or "the given model", model, target, rows, refused, best, notes)

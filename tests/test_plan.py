@@ -41,6 +41,27 @@ def test_predicted_standard_deviations_match_a_monte_carlo_of_the_design(kind):
                   < 3 * predicted.theta_std / np.sqrt(reps))
 
 
+@pytest.mark.parametrize("kind", ["prbs", "chirp"])
+def test_encoder_quantisation_predictions_match_a_monte_carlo(kind):
+    # the can rig: a 16,384-count encoder's count difference at 1 kHz is the only noise;
+    # each experiment follows the motor's exact trajectory with its own encoder phase
+    cfg = load_config("can")
+    result = plan(cfg, kinds=[kind], experiments=2, samples=1000)
+    predicted, truth = result.rows[0], result.model
+    u = design_input(cfg, kind, 1000)
+    angle = np.cumsum(truth.simulate(u)) * truth.dt
+    q = 2 * np.pi / cfg.sim.rig.encoder_cpr
+    phase = np.random.default_rng(7).uniform(0, q, (400, 2, 1))
+    counts = np.floor((angle + phase) / q)
+    before = np.concatenate([np.floor(phase / q), counts[..., :-1]], axis=-1)
+    y = (counts - before) * q / truth.dt
+    res = fit_groups([y], [np.broadcast_to(u, y.shape)], "oe", 2, 3, 1)
+    assert res.ok.all()
+    np.testing.assert_allclose(res.theta.std(axis=0, ddof=1), predicted.theta_std, rtol=0.1)
+    gains = res.theta[:, 2:].sum(axis=1) / (1 + res.theta[:, :2].sum(axis=1))
+    assert gains.std(ddof=1) == pytest.approx(predicted.gain_std, rel=0.15)
+
+
 def test_the_recommendation_meets_the_target_in_the_fewest_samples():
     cfg = load_config("paper")
     result = plan(cfg, target=0.02)
