@@ -12,7 +12,7 @@ from typing import Any
 from motorid.argtypes import positive_float
 from motorid.cli.common import EXIT_OK, EXIT_USAGE, UsageError, err
 
-__all__ = ["add_parser", "cmd", "JSON_FORMAT", "dump_json", "strict"]
+__all__ = ["add_parser", "cmd", "JSON_FORMAT", "dump_json", "strict", "ExamplesFormatter"]
 
 JSON_FORMAT = 1
 """Version of the ``--json`` output (the keys are documented in docs/identification.md)."""
@@ -20,20 +20,31 @@ JSON_FORMAT = 1
 CSV_ONLY = ("u", "y", "t", "dt", "save", "experiment_column")
 
 
+class ExamplesFormatter(argparse.HelpFormatter):
+    """Wraps the description like argparse does, keeps the examples' lines as written."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        if text.startswith("examples:"):
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+        return super()._fill_text(text, width, indent)
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Add ``fit`` and its options."""
     f = sub.add_parser(
         "fit", help="re-fit a session, or fit a CSV file",
-        description="Re-fit a session from its samples.csv (rewrites models.json, models.mat "
-                    "and report.md), or fit someone else's data with --csv. With --validate, "
-                    "every model is also scored on data it was not fitted to.",
+        description="Re-fit a session from its samples.csv (rewrites models.json, models.mat, "
+                    "report.md and the recording's model views; estimates of the same orders "
+                    "that this fit does not compute are kept, a models.json of other orders "
+                    "is kept as models-<time>.json), or fit someone else's data with --csv. "
+                    "With --validate, every model is also scored on data it was not fitted to.",
         epilog="examples:\n"
                "  motorid fit sessions/20240101-120000\n"
                "  motorid fit --csv run.csv --u volts --y speed --t time --method oe\n"
                "  motorid fit --csv train.csv --u 1 --y 2 --dt 0.01 --validate test.csv\n"
                "  motorid fit --csv runs.csv --u u --y y --dt 0.001 --experiment-column run "
                "--json",
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        formatter_class=ExamplesFormatter)
     f.add_argument("session", nargs="?", help="session folder (sessions/<id>)")
     f.add_argument("--method", nargs="+", metavar="M",
                    help="estimators to run: arx iv sriv oe (default: the config's [fit] methods)")
@@ -171,24 +182,47 @@ def _fit_csv(args: argparse.Namespace) -> int:
 
 
 def _refit(args: argparse.Namespace) -> int:
-    from motorid.analysis import refit_session, session_config, with_orders
-    from motorid.report import print_results, write_results
+    from motorid.analysis import (
+        detrend_records,
+        fit_records,
+        refit_session,
+        session_config,
+        session_records,
+        study_views,
+        with_orders,
+    )
+    from motorid.report import keep_earlier_estimates, print_results, write_results
     from motorid.session import load_session, update_summary
+    from motorid.viz import update_model_views
 
     data = load_session(args.session)
     cfg = session_config(data.meta)
-    result = refit_session(data, with_orders(cfg.fit, args.orders, args.method), config=cfg,
-                           detrend=args.detrend)
+    fit = with_orders(cfg.fit, args.orders, args.method)
+    result = refit_session(data, fit, config=cfg, detrend=args.detrend)
     if args.validate:
         _validate(args, result)
-    write_results(data.path, result, data.meta, plots=not args.no_plots)
+    kept = keep_earlier_estimates(data.path, result)
+    records = session_records(data)
+    if args.detrend:
+        records, _ = detrend_records(records)
+    fit_records(records, fit, data.sample_period)
+    views = study_views(records, result)
+    write_results(data.path, result, data.meta, plots=not args.no_plots, records=records,
+                  views=views)
     update_summary(data.path, data.meta, result.summary())
-    written = [str(data.path / name) for name in ("models.json", "models.mat", "report.md")]
+    rrd = data.path / "recording.rrd"
+    if rrd.is_file():
+        update_model_views(rrd, result, records, views)
     if args.json:
-        _emit_json(result, {"kind": "session", "path": str(data.path)}, written)
+        written = [str(data.path / name) for name in ("models.json", "models.mat", "report.md")]
+        _emit_json(result, {"kind": "session", "path": str(data.path)},
+                   written + ([str(rrd)] if rrd.is_file() else []))
         return EXIT_OK
     print_results(result)
-    print(f"re-fitted {args.session}: models.json, models.mat and report.md rewritten")
+    if kept:
+        print(kept)
+    print(f"re-fitted {args.session}: models.json, models.mat, report.md"
+          f"{' and the recording' if rrd.is_file() else ''} rewritten")
     return EXIT_OK
 
 

@@ -8,6 +8,7 @@ from typing import Any
 
 from motorid.argtypes import positive_int
 from motorid.cli.common import EXIT_OK, EXIT_USAGE, UsageError, err
+from motorid.cli.fit import ExamplesFormatter
 
 __all__ = ["add_parser", "cmd", "percent", "JSON_FORMAT"]
 
@@ -46,7 +47,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                "  motorid plan --config paper\n"
                "  motorid plan --config uno --excitation prbs --experiments 5 --target 0.5%\n"
                "  motorid plan --model sessions/20240101-120000 --json",
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        formatter_class=ExamplesFormatter)
     p.add_argument("--config", metavar="NAME",
                    help="study config (shipped name or TOML file): sample period, "
                         "excitations, rest, voltage limit and, without --model, the motor "
