@@ -5,12 +5,17 @@ batched; pooled over the contiguous pieces when a gap split an experiment). The 
 calls it as experiments end, and :func:`analyse` calls it only for records that have no
 fit yet, so nothing is fitted twice. :func:`analyse` then fits the pooled estimators of
 the config (LS, IV, SRIV, OE) on every piece of every experiment, with metrics against the
-data (and against the true model of a simulated rig) and the Cramér–Rao bound.
+data (and against the true model of a simulated rig) and the Cramér–Rao bound. A piece
+after a gap, and an experiment whose first sample shows the motor turning, is fitted with
+its initial state estimated (``initial_states`` counts them); :func:`warning_lines` gives
+the one-line findings (unconverged fits, fits far from the noise floor, an integrator,
+closed-loop data) and :func:`validate_result` scores the models on held-out data.
 
 The same functions re-fit a saved session (:func:`refit_session`, what ``motorid fit
 SESSION`` runs: re-fitting reproduces the session's ``models.json``) and fit someone
-else's data from a CSV file (:func:`read_csv_columns`, :func:`fit_csv`). Nothing here
-prints or writes files; :mod:`motorid.report` presents and writes the results.
+else's data from a CSV file (:func:`read_csv_records`, :func:`fit_csv`; several
+experiments per file, ``detrend``). Nothing here prints or writes files;
+:mod:`motorid.report` presents and writes the results.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Public API::
 
-    Experiment(u, y, dt, t=None)
+    Experiment(u, y, dt, t=None, at_rest=True)   # at_rest=False: initial state estimated
     fit(experiments, method=DEFAULT_METHOD, na=2, nb=2, nk=1) -> Model      # pooled
     fit_each(experiments, method="arx", na=2, nb=2, nk=1) -> ModelBatch     # batched
     average(models) -> AveragedModel          # the paper's mean, with spread
@@ -10,8 +10,11 @@ Public API::
     RecursiveLeastSquares(na, nb, nk, forgetting=1.0)
 
 ``theta = [a1 … a_na, b1 … b_nb]`` for
-``y_k + a1 y_{k−1} + … = b1 u_{k−nk} + … + b_nb u_{k−nk−nb+1}``. See also
-:mod:`motorid.ident.metrics`, :mod:`motorid.ident.crb` and :mod:`motorid.ident.study`.
+``y_k + a1 y_{k−1} + … = b1 u_{k−nk} + … + b_nb u_{k−nk−nb+1}``. Every :class:`Model` says
+whether its estimator converged, in how many iterations, and its cost over the noise
+estimate (``converged``, ``iterations``, ``cost_ratio``). See also
+:mod:`motorid.ident.metrics`, :mod:`motorid.ident.crb`, :mod:`motorid.ident.validation`,
+:mod:`motorid.ident.diagnostics` and :mod:`motorid.ident.study`.
 """
 
 from motorid.ident.combine import average, merge

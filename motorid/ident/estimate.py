@@ -151,11 +151,20 @@ def _run(method: str, orders: Orders, blocks_y, blocks_u, blocks_free, options: 
     # with u and y of every group scaled to unit RMS: their instrument matrices and normal
     # equations then do not depend on the units of the signals
     sy, su = _signal_scales(blocks_y, blocks_u)
-    blocks_y = [np.ascontiguousarray(np.moveaxis(y, -1, 0)) / sy[:, None] for y in blocks_y]
-    blocks_u = [np.ascontiguousarray(np.moveaxis(u, -1, 0)) / su[:, None] for u in blocks_u]
+    blocks_y = [_sample_major(y, 1.0 / sy) for y in blocks_y]
+    blocks_u = [_sample_major(u, 1.0 / su) for u in blocks_u]
     fit0 = _rescaled(fit0, orders, su / sy, 1.0 / sy)
     result = _iterative(method, orders, fit0, blocks_y, blocks_u, blocks_free, options, solver)
     return _rescaled(result, orders, sy / su, sy)
+
+
+def _sample_major(x: np.ndarray, factor: np.ndarray) -> np.ndarray:
+    """``x`` (groups, experiments, samples) as contiguous (samples, groups, experiments),
+    each group multiplied by its ``factor``, in one pass."""
+    g, e, n = x.shape
+    out = np.empty((n, g, e))
+    np.multiply(np.moveaxis(x, -1, 0), factor[:, None], out=out)
+    return out
 
 
 def _signal_scales(blocks_y: list[np.ndarray], blocks_u: list[np.ndarray]
@@ -181,11 +190,14 @@ def _rescaled(fit: LinearFit, orders: Orders, b_factor: np.ndarray,
     d = np.concatenate([np.ones((len(b_factor), orders.na)),
                         np.repeat(b_factor[:, None], orders.nb, axis=1)], axis=1)
     cov = fit.covariance
-    if callable(cov):
-        cov = cov()
-    return LinearFit(fit.theta * d, fit.ok, fit.rss * y_factor**2, fit.n_rows,
-                     cov * d[:, :, None] * d[:, None, :], fit.reason, fit.converged,
-                     fit.iterations, fit.nuisance, fit.reference * y_factor**2)
+    if callable(cov):                   # computed only if asked for (a start never is)
+        def scaled_cov(cov=cov) -> np.ndarray:
+            return cov() * d[:, :, None] * d[:, None, :]
+    else:
+        scaled_cov = cov * d[:, :, None] * d[:, None, :]
+    return LinearFit(fit.theta * d, fit.ok, fit.rss * y_factor**2, fit.n_rows, scaled_cov,
+                     fit.reason, fit.converged, fit.iterations, fit.nuisance,
+                     fit.reference * y_factor**2)
 
 
 def _iterative(method: str, orders: Orders, fit0: LinearFit, blocks_y, blocks_u, blocks_free,

@@ -15,8 +15,9 @@ cost, ``δᵀ Jᵀe``, equals ``δᵀ (JᵀJ) δ``, the squared length of the st
 parameter standard errors times ``σ̂²``. A group has converged when that step would move θ
 by less than :data:`STATISTICAL_TOLERANCE` standard errors (or, with an explicit
 ``tolerance``, by less than ``tolerance · (1 + max |θ|)``), or when the decrease it
-predicts is below rounding. A group that reaches ``max_iterations`` first, or for which no
-damped step lowers the cost, is returned with ``converged = False``.
+predicts is below rounding. A group that reaches ``max_iterations`` first, for which no
+damped step lowers the cost, or whose cost has stalled (:data:`STALL_ITERATIONS`), is returned
+with ``converged = False``.
 """
 
 from __future__ import annotations
@@ -54,6 +55,19 @@ PRECISION = 1e-13
 
 MAX_DAMPING = 1e10
 """Marquardt factor beyond which no damped step lowers the cost: the search stops there."""
+
+BOUNDARY = 1e-3
+"""A pole within this of the unit circle touches the stability boundary."""
+
+BOUNDARY_SCALE = (1.0 - BOUNDARY) ** -np.arange(64)
+"""``a_i / ρ^i``: the polynomial whose roots are those of ``A`` over ``ρ = 1 − BOUNDARY``."""
+
+STALL_ITERATIONS = 5
+"""A search whose cost fell by less than ``STATISTICAL_TOLERANCE² σ̂²`` over the last this
+many iterations has stalled: its steps no longer change the fit by anything the noise would
+show, though the Gauss–Newton model still predicts more (a flat, curved valley). It stops
+there, with ``converged`` false. A slow but real search (the curved valleys of slow poles)
+lowers its cost by far more."""
 
 
 def _take(blocks, idx):
@@ -100,33 +114,51 @@ def _levenberg_marquardt(start: np.ndarray, ok: np.ndarray, orders: Orders, bloc
         conv_all[pos[done]] = conv[done]
         iters_all[pos[done]] = it[done]
 
+    ref_cost = cost.copy()                  # the cost STALL_ITERATIONS iterations ago
+    pinned = np.zeros(pos.size, dtype=bool)  # a pole on the stability boundary
     for _ in range(options.max_iterations + 1):
         diag = np.einsum("gii->gi", jtj)
-        # the stopping rule looks at the undamped Gauss–Newton step (a trace of damping
-        # keeps it defined where the model is over-parametrised)
-        gn, solved, _ = solve_spd(jtj + (1e-12 * diag)[:, :, None] * eye, jte)
-        gn = np.where(solved[:, None], gn, 0.0)
-        decrement = np.einsum("gi,gi->g", gn, jte)
         scale = 1.0 + np.max(np.abs(th), axis=1)
+        threshold = STATISTICAL_TOLERANCE**2 * cost / dof
+        damped = jtj + (m[:, None] * diag)[:, :, None] * eye
+        step, solved_step, _ = solve_spd(damped, jte)
+        step = np.where(solved_step[:, None], step, 0.0)
+        # the stopping rule looks at the undamped Gauss–Newton step (a trace of damping
+        # keeps it defined where the model is over-parametrised); its decrease is never
+        # smaller than the damped step's, so only groups whose damped step would pass need it
         if options.statistical:
-            done = decrement <= STATISTICAL_TOLERANCE**2 * cost / dof
-            done |= np.max(np.abs(gn), axis=1) <= options.step_tolerance * scale
+            maybe = solved_step & ((np.einsum("gi,gi->g", step, jte) <= threshold)
+                                   | (np.max(np.abs(step), axis=1)
+                                      <= options.step_tolerance * scale))
         else:
-            done = np.max(np.abs(gn), axis=1) <= options.step_tolerance * scale
-        done = solved & (done | (decrement <= PRECISION * cost))
+            maybe = np.ones(pos.size, dtype=bool)
+        done = np.zeros(pos.size, dtype=bool)
+        idx = np.flatnonzero(maybe)
+        if idx.size:
+            jtj_c = jtj[idx]
+            gn, solved, _ = solve_spd(jtj_c + (1e-12 * diag[idx])[:, :, None] * eye, jte[idx])
+            gn = np.where(solved[:, None], gn, 0.0)
+            decrement = np.einsum("gi,gi->g", gn, jte[idx])
+            small = np.max(np.abs(gn), axis=1) <= options.step_tolerance * scale[idx]
+            rule = (decrement <= threshold[idx]) | small if options.statistical else small
+            done[idx] = solved & (rule | (decrement <= PRECISION * cost[idx]))
         conv = done
         act = ~done & (m <= MAX_DAMPING) & (it < options.max_iterations)
+        # a search that has lowered its cost by less than the statistical threshold over the
+        # last STALL_ITERATIONS iterations has stalled: it stops, unconverged
+        check = (it > 0) & (it % STALL_ITERATIONS == 0)
+        stall = threshold if options.statistical else PRECISION * cost
+        act &= ~(check & (ref_cost - cost <= stall)) & ~pinned
+        ref_cost = np.where(check, cost, ref_cost)
         if not act.any():
             break
         if np.count_nonzero(act) < 0.7 * act.size:
             retire(~act)
             keep = np.flatnonzero(act)
-            pos, th, cost, jtj, jte, m, nu, act, it, conv, dof = (
-                x[keep] for x in (pos, th, cost, jtj, jte, m, nu, act, it, conv, dof))
-            diag = diag[keep]
+            (pos, th, cost, jtj, jte, m, nu, act, it, conv, dof, step, solved_step, ref_cost,
+             pinned, diag) = (x[keep] for x in (pos, th, cost, jtj, jte, m, nu, act, it, conv,
+                                                dof, step, solved_step, ref_cost, pinned, diag))
             sub_y, sub_u, sub_f = _take(sub_y, keep), _take(sub_u, keep), _take(sub_f, keep)
-        damped = jtj + (m[:, None] * diag)[:, :, None] * eye
-        step, solved_step, _ = solve_spd(damped, jte)
         step = np.where((act & solved_step)[:, None], step, 0.0)
         trial = th + step
         stable = is_stable(denominators(trial, orders.na))
@@ -134,8 +166,17 @@ def _levenberg_marquardt(start: np.ndarray, ok: np.ndarray, orders: Orders, bloc
         trial_cost, trial_jtj, trial_jte = output_error_sums(trial, orders, sub_y, sub_u,
                                                              sub_f)
         accept = act & solved_step & stable & (trial_cost < cost)
+        # the optimum lies beyond the stability boundary when a step out of a model whose pole
+        # already touches it is refused: the search ends there, unconverged
+        touching = act & ~stable
+        if touching.any():
+            edge = np.flatnonzero(touching)
+            near = ~is_stable(denominators(th[edge], orders.na)
+                              * BOUNDARY_SCALE[: orders.na + 1])
+            pinned[edge[near]] = True
         # Nielsen's damping update: by how well the quadratic model predicted the decrease
-        predicted = np.einsum("gi,gi->g", step, 2.0 * jte - np.einsum("gij,gj->gi", jtj, step))
+        # (JᵀJ + mD) δ = Jᵀe, so the predicted decrease 2δᵀJᵀe − δᵀJᵀJδ = δᵀJᵀe + m δᵀDδ
+        predicted = np.einsum("gi,gi->g", step, jte + m[:, None] * diag * step)
         with np.errstate(divide="ignore", invalid="ignore"):
             rho = np.where(predicted > 0, (cost - trial_cost) / predicted, 0.0)
         shrink = np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.clip(rho, 0.0, 1.0) - 1.0) ** 3)
