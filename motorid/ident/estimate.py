@@ -43,6 +43,11 @@ METHODS = ("arx", "iv", "sriv", "oe")
 DEFAULT_METHOD = "oe"
 """The estimator that reaches the Cramér–Rao bound under white output noise."""
 
+SCALE_RATIO = 1e3
+"""Beyond this ratio between the RMS of ``y`` and of ``u`` the iterative estimators scale
+both to unit RMS before they form their equations (within it, the equilibration of the
+small systems they solve takes care of the units, and the data are not copied again)."""
+
 MAX_ITERATIONS = {"iv": 30, "sriv": 30, "oe": 100}
 """Default iteration limits (the estimators stop earlier on their own rule): IV and SRIV
 iterate to a fixed point, which they reach in a few iterations or not at all; the damped
@@ -147,10 +152,16 @@ def _run(method: str, orders: Orders, blocks_y, blocks_u, blocks_free, options: 
             return least_squares_pooled(pooled, orders, refine=True)
         return least_squares_batch(blocks_y, blocks_u, orders)
     fit0 = _start(blocks_y, blocks_u, blocks_free, orders, pooled)
-    # the iterative estimators work on sample-major blocks (samples, groups, experiments),
-    # with u and y of every group scaled to unit RMS: their instrument matrices and normal
-    # equations then do not depend on the units of the signals
+    # the iterative estimators work on sample-major blocks (samples, groups, experiments);
+    # where y and u are of very different sizes, both are scaled to unit RMS first, so that
+    # their instrument matrices and normal equations do not depend on the units
     sy, su = _signal_scales(blocks_y, blocks_u)
+    ratio = sy / su
+    if np.all((ratio >= 1.0 / SCALE_RATIO) & (ratio <= SCALE_RATIO)):
+        blocks_y = [np.ascontiguousarray(np.moveaxis(y, -1, 0)) for y in blocks_y]
+        blocks_u = [np.ascontiguousarray(np.moveaxis(u, -1, 0)) for u in blocks_u]
+        return _iterative(method, orders, fit0, blocks_y, blocks_u, blocks_free, options,
+                          solver)
     blocks_y = [_sample_major(y, 1.0 / sy) for y in blocks_y]
     blocks_u = [_sample_major(u, 1.0 / su) for u in blocks_u]
     fit0 = _rescaled(fit0, orders, su / sy, 1.0 / sy)

@@ -243,9 +243,10 @@ def solve_general(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
     Gaussian elimination with partial pivoting on the row/column-equilibrated matrix,
     vectorised over the groups; a group whose smallest pivot is below
-    :data:`IV_RANK_TOLERANCE` times its largest is flagged. (The estimators scale ``u`` and
-    ``y`` to unit RMS before they form these matrices, so that what is left to equilibrate
-    does not depend on the units of the signals.)
+    :data:`IV_RANK_TOLERANCE` times its largest is flagged. (Where ``u`` and ``y`` differ in
+    size by more than :data:`motorid.ident.estimate.SCALE_RATIO`, the estimators scale them
+    to unit RMS before they form these matrices, so that what is left to equilibrate does
+    not depend on the units of the signals.)
 
     Parameters
     ----------
