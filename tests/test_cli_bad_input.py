@@ -165,7 +165,8 @@ def _write(path: Path, u: np.ndarray, y: np.ndarray) -> Path:
 def test_exit_2_and_one_line_when_no_requested_estimate_succeeded(good_csv, tmp_path, capsys,
                                                                   rows, orders, const, words):
     data = np.loadtxt(good_csv, delimiter=",", skiprows=1, ndmin=2)[:rows]
-    u = np.ones(rows) if const else data[:, 0]
+    # (a zero input: a constant one from sample 0 is a step from rest, which OE fits)
+    u = np.zeros(rows) if const else data[:, 0]
     csv = _write(tmp_path / "d.csv", u, data[:, 1])
     args = ["fit", "--csv", str(csv), "--u", "u", "--y", "y", "--dt", "0.01",
             "--save", str(tmp_path / "m.json")]
@@ -198,8 +199,8 @@ def test_one_requested_estimate_is_enough_and_nothing_else_reaches_stderr(tmp_pa
 def test_a_run_from_which_nothing_could_be_fitted_exits_2_and_keeps_its_session(
         tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "flat.toml").write_text('[excitation]\nkind = "step"\namplitude = 1.0\n'
-                                        'delay = 0\n')  # u constant from the first sample
+    (tmp_path / "flat.toml").write_text('[excitation]\nkind = "step"\namplitude = 0.0\n'
+                                        'delay = 0\n')  # no input (a step at 0 is fitted)
     assert run_main(["run", "--config", "flat.toml", "--experiments", "3", "--no-plots",
                      "--quiet"]) == EXIT_USAGE
     line = one_line(capsys.readouterr().err)
