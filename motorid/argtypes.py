@@ -12,7 +12,7 @@ import math
 from collections.abc import Callable
 
 __all__ = ["positive_int", "count", "positive_float", "can_node", "tcp_port", "nonempty",
-           "int_in"]
+           "int_in", "probability"]
 
 
 def _whole_number(text: str) -> int:
@@ -64,6 +64,17 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
+    return value
+
+
+def probability(text: str) -> float:
+    """A number in 0..1."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in 0..1, got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in 0..1, got {text}")
     return value
 
 
