@@ -231,8 +231,11 @@ def inverse_spd(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return inv, ok
 
 
-IV_RANK_TOLERANCE = 1e-10
-"""Smallest ``|u_jj| / max |u_ii|`` of the LU factor of the equilibrated IV matrix accepted."""
+IV_RANK_TOLERANCE = 1e-13
+"""Smallest ``|u_jj| / max |u_ii|`` of the LU factor of the equilibrated IV matrix accepted.
+
+Below this (about 500 rounding errors) the instruments do not determine the parameters.
+"""
 
 
 def solve_general(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -240,7 +243,10 @@ def solve_general(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
     Gaussian elimination with partial pivoting on the row/column-equilibrated matrix,
     vectorised over the groups; a group whose smallest pivot is below
-    :data:`IV_RANK_TOLERANCE` times its largest is flagged.
+    :data:`IV_RANK_TOLERANCE` times its largest is flagged. (Where ``u`` and ``y`` differ in
+    size by more than :data:`motorid.ident.estimate.SCALE_RATIO`, the estimators scale them
+    to unit RMS before they form these matrices, so that what is left to equilibrate does
+    not depend on the units of the signals.)
 
     Parameters
     ----------
