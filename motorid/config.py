@@ -7,7 +7,9 @@ A config has four tables (``[report]`` is optional)::
                   parameters used when another kind is chosen (``--excitation prbs``)
     [fit]         na nb nk methods
     [sim]         motor parameters J b R L K1 K2, seed, and rig options: noise_std
-                  noise_percent encoder_cpr supply_voltage pwm_max friction, [sim.load]
+                  noise_percent encoder_cpr supply_voltage pwm_max friction
+                  friction_negative viscous_negative torque_offset deadzone substeps,
+                  [sim.load]
 
 Every error is a :class:`ConfigError` whose message is one line naming the file, the key,
 the value and what is allowed. Configs shipped with motorid (``configs/*.toml``, installed as
@@ -222,7 +224,8 @@ _EXPERIMENT_KEYS = {f.name for f in dataclasses.fields(ExperimentConfig)}
 _FIT_KEYS = {"na", "nb", "nk", "methods"}
 _MOTOR_KEYS = ("J", "b", "R", "L", "K1", "K2")
 _RIG_KEYS = ("noise_std", "noise_percent", "encoder_cpr", "supply_voltage", "pwm_max",
-             "friction", "substeps")
+             "friction", "substeps", "friction_negative", "viscous_negative", "torque_offset",
+             "deadzone")
 _SIM_KEYS = {*_MOTOR_KEYS, *_RIG_KEYS, "seed", "load"}
 _LOAD_KEYS = {f.name for f in dataclasses.fields(LoadTorque)}
 
@@ -330,9 +333,14 @@ def _sim(s: dict[str, Any], where: str) -> SimConfig:
                           "load and must be ≥ 0")
     rd = RigOptions()
     rig_kw: dict[str, Any] = {}
-    for key in ("noise_std", "noise_percent", "supply_voltage", "friction"):
+    for key in ("noise_std", "noise_percent", "supply_voltage", "friction", "deadzone"):
         rig_kw[key] = _check_float(f"{where}: [sim] {key}", s.get(key, getattr(rd, key)),
                                    0.0, None)
+    for key in ("friction_negative", "viscous_negative"):  # unset: as the positive direction
+        if s.get(key) is not None:
+            rig_kw[key] = _check_float(f"{where}: [sim] {key}", s[key], 0.0, None)
+    rig_kw["torque_offset"] = _check_float(f"{where}: [sim] torque_offset",
+                                           s.get("torque_offset", 0.0), None, None)
     if rig_kw["noise_percent"] > 100:
         raise ConfigError(f"{where}: [sim] noise_percent = {rig_kw['noise_percent']!r} is out of "
                           "range; allowed 0 to 100 (%)")

@@ -1,14 +1,28 @@
 """The simulated rig: the one plant behind ``--sim``, the emulator and the tests.
 
 :class:`MotorRig` adds what a real rig has around the linear motor of :mod:`motorid.motor`:
-a supply that saturates, PWM that quantises the voltage, Coulomb friction, a load torque
-(constant, step or random), an incremental encoder that quantises the angle, and
-measurement noise; all seeded. The motor's state is carried from block to block and across
-rests, so a rig behaves like one physical motor over a whole session.
+a supply that saturates, PWM that quantises the voltage, a driver dead zone, Coulomb friction
+with stiction (optionally different in each direction, with direction-dependent viscous
+friction), a constant torque offset, a load torque (constant, step or random), an incremental
+encoder that quantises the angle, and measurement noise; all seeded. The motor's state is
+carried from block to block and across rests, so a rig behaves like one physical motor over a
+whole session.
+
+The equations are those of :mod:`motorid.ident.physical`, which fits them::
+
+    u_eff = dz(u, u_dz) = sgn(u) · max(|u| − u_dz, 0)
+    L di/dt = u_eff − R i − K1 ω
+    J dω/dt = K2 i − b_d ω − Fc_d · d − τ0 − τ_load      (d = sgn ω, moving)
+    ω = 0 while −Fc₋ ≤ K2 i − τ0 − τ_load ≤ Fc₊          (stuck)
+
+with ``b_d, Fc_d`` the viscous and Coulomb terms of the direction of motion. With friction the
+period is integrated in ``substeps`` exact zero-order-hold steps, the friction torque held in
+each; a step that would reverse the shaft stops it instead (see :meth:`MotorRig._friction_rows`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -83,7 +97,19 @@ class RigOptions:
         ``supply_voltage / pwm_max`` steps; 0 means a continuous voltage. Needs a supply.
     friction : float
         Coulomb friction torque, N·m (stiction equal to it: a stopped shaft stays stopped
-        while the motor torque is below it).
+        while the motor torque is below it). With ``friction_negative`` set, the torque for
+        positive speeds.
+    friction_negative : float or None
+        Coulomb friction for negative speeds, N·m; ``None``: the same as ``friction``.
+    viscous_negative : float or None
+        Viscous friction for negative speeds, N·m·s/rad; ``None``: the motor's ``b`` in both
+        directions.
+    torque_offset : float
+        Constant torque τ0 opposing positive speed, N·m, in every direction and at rest
+        (gravity on an arm, a preloaded spring, brush asymmetry).
+    deadzone : float
+        Driver dead zone u_dz, V: the motor sees ``sgn(u) · max(|u| − u_dz, 0)`` (a bipolar
+        H-bridge's voltage drop, PWM dead time). The applied (recorded) voltage is ``u``.
     load : LoadTorque
         Load torque profile.
     substeps : int
@@ -99,12 +125,22 @@ class RigOptions:
     friction: float = 0.0
     load: LoadTorque = field(default_factory=LoadTorque)
     substeps: int = 20
+    friction_negative: float | None = None
+    viscous_negative: float | None = None
+    torque_offset: float = 0.0
+    deadzone: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("noise_std", "noise_percent", "supply_voltage", "friction"):
+        for name in ("noise_std", "noise_percent", "supply_voltage", "friction", "deadzone"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
+        for name in ("friction_negative", "viscous_negative"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number ≥ 0 (or unset), got {value!r}")
+        if not math.isfinite(self.torque_offset):
+            raise ValueError(f"torque_offset must be finite, got {self.torque_offset!r}")
         for name in ("encoder_cpr", "pwm_max"):
             value = getattr(self, name)
             if int(value) != value or value < 0:
@@ -123,8 +159,21 @@ class RigOptions:
     @property
     def is_linear(self) -> bool:
         """True when the rig is the linear motor of eq. (1) plus output noise only."""
-        return (not self.supply_voltage and not self.pwm_max and not self.friction
+        return (not self.supply_voltage and not self.pwm_max and not self.has_friction
+                and not self.deadzone and self.viscous_negative is None
                 and not self.encoder_cpr and self.load.kind in ("none", "constant"))
+
+    @property
+    def has_friction(self) -> bool:
+        """True when Coulomb friction acts in either direction."""
+        return bool(self.friction or self.friction_negative)
+
+    def dead_zone(self, u: np.ndarray) -> np.ndarray:
+        """The voltage the motor sees for the applied ``u``: ``sgn(u) · max(|u| − u_dz, 0)``."""
+        u = np.asarray(u, dtype=float)
+        if not self.deadzone:
+            return u
+        return np.sign(u) * np.maximum(np.abs(u) - self.deadzone, 0.0)
 
 
 @dataclass(frozen=True)
@@ -267,10 +316,19 @@ class MotorRig:
         self._count_prev = 0
         self.noise_sigma = 0.0
         self._rest_cache: dict[tuple[float, float], np.ndarray] = {}
-        sub = self.options.substeps
+        o = self.options
+        sub = o.substeps
         fine = motor.discretize(self.dt / sub)
         self._fine = (fine.Ad, fine.Bd)
+        b_neg = motor.b if o.viscous_negative is None else o.viscous_negative
+        if b_neg != motor.b:
+            fine_neg = dataclasses.replace(motor, b=b_neg).discretize(self.dt / sub)
+            self._fine_neg = (fine_neg.Ad, fine_neg.Bd)
+        else:
+            self._fine_neg = self._fine
         self._elec_decay = math.exp(-motor.R * self.dt / sub / motor.L)
+        # Coulomb friction or a viscous term that depends on the direction: integrate in substeps
+        self._directional = o.has_friction or b_neg != motor.b
 
     def with_period(self, dt: float) -> MotorRig:
         """This rig discretised at another sample period, carrying its state and generator.
@@ -425,7 +483,8 @@ class MotorRig:
     def _coast(self, duration: float) -> None:
         load = self.options.load
         tau = load.torque if load.kind == "constant" else 0.0
-        if self.options.friction == 0.0:
+        if not self._directional:
+            tau += self.options.torque_offset
             # exact: x(t + T) = e^{AT} x + ∫ e^{As} ds B τ, in one matrix exponential
             key = (float(duration), float(tau))
             E = self._rest_cache.get(key)
@@ -441,19 +500,26 @@ class MotorRig:
         else:
             steps = max(1, min(int(round(duration / self.dt)), 400))
             h = duration / steps
-            sub = MotorRig(self.motor, h, RigOptions(friction=self.options.friction,
-                                                     substeps=self.options.substeps))
+            o = self.options
+            sub = MotorRig(self.motor, h, RigOptions(
+                friction=o.friction, friction_negative=o.friction_negative,
+                viscous_negative=o.viscous_negative, torque_offset=o.torque_offset,
+                substeps=o.substeps))
             sub.x = self.x
             sub._advance(np.zeros(steps), np.full(steps, tau))
             self.x = sub.x
 
     # -- integration -----------------------------------------------------------------------
     def _advance(self, u: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """Advance over the applied voltages ``u`` and load torques ``tau``, one per period."""
         n = len(u)
         out = np.empty((n + 1, 3))
         out[0] = self.x
-        if self.options.friction == 0.0:
-            rows = self._linear_rows(self.discrete.Ad, self.discrete.Bd, u, tau)
+        u = self.options.dead_zone(u)
+        if not self._directional:
+            offset = self.options.torque_offset
+            rows = self._linear_rows(self.discrete.Ad, self.discrete.Bd, u,
+                                     tau + offset if offset else tau)
         else:
             rows = self._friction_rows(u, tau)
         if n:
@@ -475,37 +541,123 @@ class MotorRig:
         return rows
 
     def _friction_rows(self, u: np.ndarray, tau: np.ndarray) -> list[tuple[float, float, float]]:
-        """Coulomb friction with stiction, integrated in ``substeps`` exact ZOH steps a period.
+        """Coulomb friction with stiction, integrated exactly: ``substeps`` exact ZOH steps a
+        period detect the events, and each event is placed at its own instant.
 
-        In each substep the friction torque is held at ``friction · sgn(ω)`` (or, at rest,
-        the shaft stays stuck while the motor torque is below it); a substep that would
-        reverse the shaft stops it instead.
+        ``u`` is the voltage the motor sees (after the dead zone), ``tau`` the load torque. A
+        stopped shaft (ω = 0) stays stuck while the drive ``K2 i − τ0 − τ_load`` lies in
+        ``[−Fc₋, Fc₊]`` (only the current moves: ω = 0, no back-EMF); when the drive leaves
+        the band it breaks away at that instant. A moving shaft has the friction torque
+        ``τ0 + τ_load + Fc_d · d`` and the viscous term of its direction ``d``; when its speed
+        reaches zero it sticks or, if the drive is outside the band, reverses — at the instant
+        of the zero crossing. (Two zero crossings inside one substep are not resolved.)
         """
-        m, tc, sub = self.motor, self.options.friction, self.options.substeps
-        Ad, Bd = self._fine
-        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = Ad.tolist()
-        (bu0, bt0), (bu1, bt1), (bu2, bt2) = Bd.tolist()
+        m, o, sub = self.motor, self.options, self.options.substeps
+        fp = o.friction
+        fn = o.friction if o.friction_negative is None else o.friction_negative
+        offset = o.torque_offset
+        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = self._fine[0].tolist()
+        (pu0, pt0), (pu1, pt1), (pu2, pt2) = self._fine[1].tolist()
+        (n00, n01, n02), (n10, n11, n12), (n20, n21, n22) = self._fine_neg[0].tolist()
+        (nu0, nt0), (nu1, nt1), (nu2, nt2) = self._fine_neg[1].tolist()
         decay, k2, r = self._elec_decay, m.K2, m.R
         x0, x1, x2 = self.x.tolist()
         rows = []
         for uk, tk in zip(u.tolist(), tau.tolist(), strict=True):
+            tk = tk + offset
+            i_ss = uk / r
             for _ in range(sub):
                 if x1 == 0.0:
                     drive = k2 * x0 - tk
-                    if abs(drive) <= tc:
-                        # stuck: only the current moves (ω = 0, no back-EMF)
-                        i_ss = uk / r
-                        x0 = i_ss + (x0 - i_ss) * decay
+                    if -fn <= drive <= fp:
+                        n0 = i_ss + (x0 - i_ss) * decay
+                        if -fn <= k2 * n0 - tk <= fp:   # stuck all through the substep
+                            x0 = n0
+                            continue
+                        x0, x1, x2 = self._exact_substep(x0, x1, x2, uk, tk, fp, fn)
                         continue
-                    direction = 1.0 if drive > 0 else -1.0
+                    positive = drive > 0
                 else:
-                    direction = 1.0 if x1 > 0 else -1.0
-                te = tk + tc * direction
-                n0 = a00 * x0 + a01 * x1 + a02 * x2 + bu0 * uk + bt0 * te
-                n1 = a10 * x0 + a11 * x1 + a12 * x2 + bu1 * uk + bt1 * te
-                n2 = a20 * x0 + a21 * x1 + a22 * x2 + bu2 * uk + bt2 * te
-                if n1 * direction < 0.0:  # friction would reverse the shaft: it stops instead
-                    n1 = 0.0
+                    positive = x1 > 0
+                if positive:
+                    te = tk + fp
+                    n1 = p10 * x0 + p11 * x1 + p12 * x2 + pu1 * uk + pt1 * te
+                    if n1 <= 0.0:  # the speed reaches zero inside the substep
+                        x0, x1, x2 = self._exact_substep(x0, x1, x2, uk, tk, fp, fn)
+                        continue
+                    n0 = p00 * x0 + p01 * x1 + p02 * x2 + pu0 * uk + pt0 * te
+                    n2 = p20 * x0 + p21 * x1 + p22 * x2 + pu2 * uk + pt2 * te
+                else:
+                    te = tk - fn
+                    n1 = n10 * x0 + n11 * x1 + n12 * x2 + nu1 * uk + nt1 * te
+                    if n1 >= 0.0:
+                        x0, x1, x2 = self._exact_substep(x0, x1, x2, uk, tk, fp, fn)
+                        continue
+                    n0 = n00 * x0 + n01 * x1 + n02 * x2 + nu0 * uk + nt0 * te
+                    n2 = n20 * x0 + n21 * x1 + n22 * x2 + nu2 * uk + nt2 * te
                 x0, x1, x2 = n0, n1, n2
             rows.append((x0, x1, x2))
         return rows
+
+    def _moving(self, direction: int, uk: float, tk: float, fp: float, fn: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Continuous ``ẋ = A x + g`` of ``[i, ω, θ]`` moving in ``direction``."""
+        m, o = self.motor, self.options
+        b = m.b if direction > 0 or o.viscous_negative is None else o.viscous_negative
+        te = tk + (fp if direction > 0 else -fn)
+        A = np.array([[-m.R / m.L, -m.K1 / m.L, 0.0], [m.K2 / m.J, -b / m.J, 0.0],
+                      [0.0, 1.0, 0.0]])
+        return A, np.array([uk / m.L, -te / m.J, 0.0])
+
+    def _exact_substep(self, x0: float, x1: float, x2: float, uk: float, tk: float,
+                       fp: float, fn: float) -> tuple[float, float, float]:
+        """One substep in which the shaft stops, sticks, breaks away or reverses, each event
+        at its own instant (see :mod:`motorid.ident.physical.events`)."""
+        from motorid.ident.physical.events import breakaway_time, crossing_time, expm_small
+
+        m = self.motor
+        k2 = m.K2
+        remaining = self.dt / self.options.substeps
+        x = np.array([x0, x1, x2])
+        i_ss = uk / m.R
+        tau_e = m.L / m.R
+        forced = 0
+        for _ in range(8):
+            if remaining <= 0.0:
+                break
+            if x[1] == 0.0 and not forced:
+                drive = k2 * x[0] - tk
+                if -fn <= drive <= fp:
+                    i_end = i_ss + (x[0] - i_ss) * math.exp(-remaining / tau_e)
+                    d_end = k2 * i_end - tk
+                    if -fn <= d_end <= fp:
+                        x[0] = i_end
+                        break
+                    edge = fp if d_end > fp else -fn
+                    i_edge = (edge + tk) / k2
+                    t_b = min(max(breakaway_time(x[0], i_ss, i_edge, tau_e), 0.0), remaining)
+                    x[0] = i_edge
+                    remaining -= t_b
+                    forced = 1 if d_end > fp else -1
+                    continue
+                direction = 1 if drive > 0 else -1
+            else:
+                direction = forced or (1 if x[1] > 0 else -1)
+            forced = 0
+            A, g = self._moving(direction, uk, tk, fp, fn)
+            Z = np.zeros((4, 4))
+            Z[:3, :3] = A * remaining
+            Z[:3, 3] = g * remaining
+            E = expm_small(Z)
+            end = E[:3, :3] @ x + E[:3, 3]
+            if end[1] * direction > 0.0:
+                x = end
+                break
+            t = crossing_time(A[:2, :2], g[:2], x[:2], 1, remaining)
+            Z[:3, :3] = A * t
+            Z[:3, 3] = g * t
+            E = expm_small(Z)
+            x = E[:3, :3] @ x + E[:3, 3]
+            x[1] = 0.0
+            remaining -= t
+        return float(x[0]), float(x[1]), float(x[2])

@@ -102,6 +102,10 @@ class Experiment:
         Sample period in seconds, > 0.
     t : array_like, optional
         Sample times in seconds (same length as the samples); default ``dt * arange(n)``.
+    i : array_like, optional
+        Measured armature current (A), same shape as ``u``: a second output that the
+        physical estimator (:func:`motorid.ident.physical.fit_physical`) uses; the linear
+        estimators fit ``y`` only.
 
     Raises
     ------
@@ -114,11 +118,14 @@ class Experiment:
     >>> e = Experiment(np.ones(32), np.zeros(32), dt=0.1)
     >>> e.n_samples, e.n_experiments
     (32, 1)
+    >>> Experiment(np.ones(32), np.zeros(32), dt=0.1, i=np.full(32, 0.5)).has_current
+    True
     """
 
-    __slots__ = ("u", "y", "dt", "_t")
+    __slots__ = ("u", "y", "dt", "_t", "i")
 
-    def __init__(self, u: object, y: object, dt: float, t: object | None = None) -> None:
+    def __init__(self, u: object, y: object, dt: float, t: object | None = None,
+                 i: object | None = None) -> None:
         u_arr, y_arr = _finite_pair(u, y)
         if u_arr.shape != y_arr.shape:
             raise ValueError(f"u and y must have the same shape, got u {u_arr.shape} and "
@@ -133,8 +140,16 @@ class Experiment:
                                  f"shape {t_arr.shape}")
             if not np.isfinite(t_arr).all():
                 raise ValueError("t contains NaN or inf")
+        i_arr = None
+        if i is not None:
+            i_arr = _finite_array("i", i)
+            if i_arr.shape != u_arr.shape:
+                raise ValueError(f"i (current) must have the shape of u, got i {i_arr.shape} and "
+                                 f"u {u_arr.shape}")
+            i_arr.setflags(write=False)
         u_arr.setflags(write=False)
         y_arr.setflags(write=False)
+        object.__setattr__(self, "i", i_arr)
         object.__setattr__(self, "u", u_arr)
         object.__setattr__(self, "y", y_arr)
         object.__setattr__(self, "dt", float(dt))
@@ -153,6 +168,11 @@ class Experiment:
         if self._t is not None:
             return self._t
         return self.dt * np.arange(self.n_samples)
+
+    @property
+    def has_current(self) -> bool:
+        """True when the record carries the measured current ``i``."""
+        return self.i is not None
 
     @property
     def is_batch(self) -> bool:
@@ -178,9 +198,10 @@ class Experiment:
             yield self
             return
         t = self._t
-        for i in range(self.n_experiments):
-            ti = None if t is None else (t[i] if t.ndim == 2 else t)
-            yield Experiment(self.u[i], self.y[i], self.dt, ti)
+        for j in range(self.n_experiments):
+            tj = None if t is None else (t[j] if t.ndim == 2 else t)
+            yield Experiment(self.u[j], self.y[j], self.dt, tj,
+                             None if self.i is None else self.i[j])
 
     def __getitem__(self, index: int) -> Experiment:
         if not self.is_batch:
@@ -189,7 +210,8 @@ class Experiment:
             raise IndexError(f"experiment index {index} out of range for 1 experiment")
         t = self._t
         return Experiment(self.u[index], self.y[index], self.dt,
-                          None if t is None else (t[index] if t.ndim == 2 else t))
+                          None if t is None else (t[index] if t.ndim == 2 else t),
+                          None if self.i is None else self.i[index])
 
 
 @dataclass

@@ -1,0 +1,854 @@
+"""``fit_physical``: output-error estimation of a physical structure, with its uncertainty.
+
+The criterion is the simulation (output) error on the sampled data,
+``Σ (y − ŷ)² / w_y² [+ Σ (i − î)² / w_i²]``, ``ŷ`` simulated from the input alone, from
+rest, by :mod:`motorid.ident.physical.simulate` (the linear dynamics discretised exactly,
+friction switching integrated in substeps). It is minimised by
+:func:`scipy.optimize.least_squares` (dogbox trust regions; bounds keep the parameters
+physical) with the Jacobian from the forward sensitivities — never finite differences.
+
+Start: the linear output-error model of motorid (:func:`motorid.ident.fit`, ``"oe"``) gives
+the static gain and the poles, which fix the three identifiable combinations of the linear
+motor; the physical start honours every known value and the measured current, and friction
+and dead zone start from a steady-state regression.
+
+Uncertainty: the residuals of each channel get an autoregressive noise model (Yule–Walker,
+order by AIC). The covariance is the output-error sandwich ``H⁻¹ Jᵀ Σ J H⁻¹`` with
+``H = JᵀJ`` and ``Σ`` that noise model's covariance (it reduces to ``σ² (JᵀJ)⁻¹`` for white
+residuals); the Cramér–Rao bound beside it is ``(Jᵀ Σ⁻¹ J)⁻¹`` for the same noise, at the true
+parameters when they are given, else at the estimate.
+
+Identifiability: a singular value decomposition of the Jacobian (columns scaled to relative
+changes) finds the directions the data cannot see at all; a parameter with a component on
+them, or whose standard deviation exceeds half its value, is reported as not determined,
+with what would determine it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.signal import lfilter
+
+from motorid.ident.experiment import Experiment, as_experiments
+from motorid.ident.physical.model import (
+    RPM_PER_RAD_S,
+    PhysicalModel,
+    Quantity,
+    derived_quantities,
+)
+from motorid.ident.physical.simulate import simulate_structure
+from motorid.ident.physical.structure import Structure
+
+__all__ = ["fit_physical", "normalise_known", "delta_method", "UNDETERMINED_RELATIVE_STD",
+           "NULL_TOLERANCE", "MAX_NOISE_ORDER"]
+
+UNDETERMINED_RELATIVE_STD = 0.5
+"""A positive parameter whose standard deviation exceeds this share of its value is reported
+as not determined by the data (its ± would span most of its range)."""
+
+NULL_TOLERANCE = 1e-7
+"""Singular values below this share of the largest (of the relatively scaled Jacobian) are
+directions the data cannot see at all (an exact symmetry of the model)."""
+
+MAX_NOISE_ORDER = 20
+"""Highest order of the autoregressive model of the residuals."""
+
+_ALIASES = {"Kt": "K"}
+
+
+def normalise_known(structure: Structure, known: Mapping[str, float] | None) -> dict[str, float]:
+    """``known`` checked against ``structure``: names, finite values, signs.
+
+    ``Kt`` (N·m/A) and ``Kv`` (rpm/V) are accepted for ``K``.
+
+    Raises
+    ------
+    ValueError
+        An unknown name, a non-finite or wrongly signed value; the message names it.
+    """
+    out: dict[str, float] = {}
+    info = structure.info
+    for name, value in dict(known or {}).items():
+        if isinstance(value, bool) or not isinstance(value, int | float | np.floating):
+            raise ValueError(f"known {name} = {value!r} must be a number")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ValueError(f"known {name} = {value!r} must be finite")
+        key = _ALIASES.get(name, name)
+        if name == "Kv":
+            if value <= 0:
+                raise ValueError(f"known Kv = {value:g} rpm/V must be > 0")
+            key, value = "K", RPM_PER_RAD_S / value
+        if key not in info:
+            raise ValueError(f"known {name!r} is not a parameter of this structure; it has "
+                             f"{', '.join(structure.parameters)}"
+                             + (" (and Kt, Kv for K)" if structure.kind == "motor" else ""))
+        sign = info[key].sign
+        if sign == "positive" and value <= 0 or sign == "nonnegative" and value < 0:
+            rel = "> 0" if sign == "positive" else "≥ 0"
+            raise ValueError(f"known {name} = {value:g} must be {rel}")
+        if key in out:
+            raise ValueError(f"known gives {key} twice (as {name} and another name)")
+        out[key] = value
+    return out
+
+
+# -- data ------------------------------------------------------------------------------------
+
+class _Batch:
+    """Experiments of one length: ``u``, ``y`` (and ``i``) as experiments × samples."""
+
+    def __init__(self, items: list[Experiment]) -> None:
+        self.u = np.concatenate([np.atleast_2d(e.u) for e in items])
+        self.y = np.concatenate([np.atleast_2d(e.y) for e in items])
+        self.i = (np.concatenate([np.atleast_2d(e.i) for e in items])
+                  if items[0].i is not None else None)
+
+
+def _batches(items: list[Experiment]) -> list[_Batch]:
+    by_len: dict[int, list[Experiment]] = {}
+    for e in items:
+        by_len.setdefault(e.n_samples, []).append(e)
+    return [_Batch(v) for _n, v in sorted(by_len.items())]
+
+
+# -- the start -------------------------------------------------------------------------------
+
+def _linear_start(items: list[Experiment], structure: Structure
+                  ) -> tuple[float, float, float | None]:
+    """Static gain, slow (mechanical) pole and fast (electrical) pole of motorid's linear
+    output-error model; the fast pole is ``None`` where the model does not resolve it (a
+    discrete pole at or left of zero: an electrical time constant below the sample period)."""
+    from motorid import ident
+
+    if structure.kind == "motor":
+        orders = (2, 2, 1) if structure.measurement == "speed" else (2, 3, 1)
+    else:
+        orders = (1, 1, 1) if structure.measurement == "speed" else (1, 2, 1)
+    plain = [Experiment(e.u, e.y, e.dt) for e in items]
+    last: Exception | None = None
+    dt = items[0].dt
+    for method in ("oe", "sriv", "arx"):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                m = ident.fit(plain, method=method, na=orders[0], nb=orders[1], nk=orders[2])
+        except (ValueError, RuntimeError, np.linalg.LinAlgError) as err:
+            last = err
+            continue
+        z = np.asarray(m.poles, dtype=complex)
+        gain = float(m.static_gain)
+        good = (np.abs(z) < 1) & (np.abs(z.imag) < 1e-9) & (z.real > 0)
+        if not good.any() or not (math.isfinite(gain) and gain != 0):
+            continue
+        s = np.log(z[good].real) / dt
+        slow = float(s.max())
+        fast = float(s.min()) if good.sum() > 1 else None
+        if len(z) == 2 and not good.all():
+            fast = None
+        return gain, slow, fast
+    raise ValueError("no stable linear model of these data to start the physical fit from "
+                     f"({last or 'the linear fits were unstable'}); check that u drives y and "
+                     "that the records start at rest")
+
+
+def _speed_derivative(y: np.ndarray, dt: float) -> np.ndarray:
+    return np.gradient(y, dt, axis=-1) if y.shape[-1] > 2 else np.zeros_like(y)
+
+
+def _steady_friction(batches: list[_Batch], dt: float, structure: Structure,
+                     gain: float) -> dict[str, float]:
+    """Voltage-equivalent friction from a regression of ``u`` on ``[ω̇, ω, sgn ω (, 1)]``."""
+    rows, target = [], []
+    for b in batches:
+        y = b.y
+        dy = _speed_derivative(y, dt)
+        move = np.abs(y) > 0.02 * (np.abs(y).max() + 1e-300)
+        cols = [dy[move], y[move]]
+        if structure.friction == "asymmetric":
+            cols += [(y[move] > 0).astype(float), -(y[move] < 0).astype(float)]
+        else:
+            cols.append(np.sign(y[move]))
+        if structure.offset:
+            cols.append(np.ones(np.count_nonzero(move)))
+        rows.append(np.column_stack(cols))
+        target.append(b.u[move])
+    X = np.concatenate(rows)
+    t = np.concatenate(target)
+    umax = float(max(np.abs(b.u).max() for b in batches)) or 1.0
+    out = {"pos": 0.05 * umax, "neg": 0.05 * umax, "offset": 0.0}
+    if len(t) < X.shape[1] + 2:
+        return out
+    coef, *_ = np.linalg.lstsq(X, t, rcond=None)
+    if structure.friction == "asymmetric":
+        out["pos"], out["neg"] = coef[2], coef[3]
+        k = 4
+    else:
+        out["pos"] = out["neg"] = coef[2]
+        k = 3
+    if structure.offset:
+        out["offset"] = float(coef[k])
+    for side in ("pos", "neg"):
+        v = float(out[side])
+        out[side] = v if 0.002 * umax < v < 0.8 * umax else 0.05 * umax
+    return out
+
+
+def _motor_combos(p: Mapping[str, float]) -> np.ndarray:
+    """``c0 = K/(JL)``, ``c1 = R/L + b/J``, ``c2 = (bR + K²)/(JL)`` of eq. (1)."""
+    R, L, K, J, b = (p[n] for n in ("R", "L", "K", "J", "b"))
+    return np.array([K / (J * L), R / L + b / J, (b * R + K * K) / (J * L)])
+
+
+def _electrical_regression(batches: list[_Batch], dt: float) -> dict[str, float] | None:
+    """``u ≈ R i + L di/dt + K ω`` by least squares (when the current is measured)."""
+    X, t = [], []
+    for b in batches:
+        di = _speed_derivative(b.i, dt)
+        X.append(np.column_stack([b.i.ravel(), di.ravel(), b.y.ravel()]))
+        t.append(b.u.ravel())
+    coef, *_ = np.linalg.lstsq(np.concatenate(X), np.concatenate(t), rcond=None)
+    R, L, K = (float(c) for c in coef)
+    if R > 0 and K > 0:
+        return {"R": R, "L": L if L > 0 else None, "K": K}
+    return None
+
+
+def _start(items: list[Experiment], batches: list[_Batch], structure: Structure,
+           known: dict[str, float], has_current: bool) -> dict[str, float]:
+    dt = items[0].dt
+    gain, slow, fast = _linear_start(items, structure)
+    p: dict[str, float] = {}
+    if structure.kind == "mechanical":
+        g = float(structure.input_gain)
+        s = slow
+        fv = known.get("Fv", known.get("Fv_pos", g / gain)) if gain > 0 else abs(g / gain)
+        fv = abs(fv)
+        M = known.get("M", fv / -s)
+        p["M"] = M
+        fr = _mechanical_friction(batches, dt, structure, M, g)
+        p.update(fr)
+    else:
+        if fast is None:   # not resolved: an electrical time constant of a fifth of a period
+            fast = -5.0 / dt
+        c1 = -(fast + slow)
+        c2 = fast * slow
+        c0 = gain * c2
+        prior = {"R": known.get("R", 1.0)}
+        if has_current:
+            reg = _electrical_regression(batches, dt)
+            if reg:
+                prior["R"] = known.get("R", reg["R"])
+                prior["K"] = known.get("K", reg["K"])
+                if reg["L"]:
+                    prior["L"] = known.get("L", reg["L"])
+        tau_e = 1.0 / abs(fast)
+        prior.setdefault("L", known.get("L", prior["R"] * tau_e))
+        prior.setdefault("K", known.get("K", 1.0 / abs(gain)))
+        prior.setdefault("J", known.get("J", prior["K"] ** 2 / (prior["R"] * abs(slow))))
+        prior.setdefault("b", known.get("b", 0.01 * prior["K"] ** 2 / prior["R"]))
+        free = [n for n in ("R", "L", "K", "J", "b") if n not in known and
+                not (n == "b" and "b_pos" in known)]
+        target = np.log([c0, c1, c2])
+
+        def resid(z):
+            q = dict(prior)
+            q.update({n: math.exp(v) for n, v in zip(free, z, strict=True)})
+            return np.concatenate([np.log(_motor_combos(q)) - target,
+                                   1e-2 * (z - np.log([prior[n] for n in free]))])
+
+        if free:
+            res = least_squares(resid, np.log([prior[n] for n in free]), method="lm")
+            prior.update({n: math.exp(v) for n, v in zip(free, res.x, strict=True)})
+        p.update({n: prior[n] for n in ("R", "L", "K", "J")})
+        b = prior["b"]
+        if structure.friction == "asymmetric":
+            p["b_pos"] = p["b_neg"] = b
+        else:
+            p["b"] = b
+        fr = _steady_friction(batches, dt, structure, gain)
+        split = 0.5 if structure.deadzone and structure.friction != "none" else 1.0
+        k_over_r = p["K"] / p["R"]
+        if structure.friction == "coulomb":
+            p["Fc"] = split * 0.5 * (fr["pos"] + fr["neg"]) * k_over_r
+        elif structure.friction == "asymmetric":
+            p["Fc_pos"] = split * fr["pos"] * k_over_r
+            p["Fc_neg"] = split * fr["neg"] * k_over_r
+        if structure.offset:
+            p["tau0"] = fr["offset"] * k_over_r
+        if structure.deadzone:
+            share = 1.0 - split if structure.friction != "none" else 1.0
+            p["u_dz"] = share * 0.5 * (fr["pos"] + fr["neg"])
+    if structure.deadzone and "u_dz" not in p:
+        p["u_dz"] = 0.02 * float(max(np.abs(b.u).max() for b in batches))
+    p.update(known)
+    return {n: float(p[n]) for n in structure.parameters}
+
+
+def _mechanical_friction(batches, dt, structure, M, g) -> dict[str, float]:
+    """Friction of the mechanical structure given ``M``: ``g u − M v̇`` regressed on the
+    friction terms (the inverse model, as in the EMPS benchmark's IDIM)."""
+    X, t = [], []
+    for b in batches:
+        v = b.y.ravel()
+        a = _speed_derivative(b.y, dt).ravel()
+        cols = []
+        if structure.friction == "asymmetric":
+            cols += [np.where(v > 0, v, 0.0), np.where(v < 0, v, 0.0),
+                     (v > 0).astype(float), -(v < 0).astype(float)]
+        else:
+            cols.append(v)
+            if structure.friction == "coulomb":
+                cols.append(np.sign(v))
+        if structure.offset:
+            cols.append(np.ones_like(v))
+        X.append(np.column_stack(cols))
+        u = b.u.ravel()
+        t.append(g * u - M * a)
+    coef, *_ = np.linalg.lstsq(np.concatenate(X), np.concatenate(t), rcond=None)
+    names = list(structure.parameters[1:])
+    if structure.deadzone:
+        names.remove("u_dz")
+    out = {n: float(c) for n, c in zip(names, coef, strict=True)}
+    scale = abs(g) * float(max(np.abs(b.u).max() for b in batches))
+    for n in names:
+        if n != "offset" and not out[n] > 0:
+            out[n] = 0.01 * scale if n.startswith("Fc") else abs(out[n]) or 1e-3 * scale
+    return out
+
+
+# -- the criterion ---------------------------------------------------------------------------
+
+class _Problem:
+    """Residuals and Jacobian of the output-error criterion, with one simulation per point."""
+
+    def __init__(self, structure, batches, dt, free, fixed, scale, weights, rows_from=1):
+        self.st, self.batches, self.dt = structure, batches, dt
+        self.free, self.fixed, self.scale = free, fixed, scale
+        self.weights = weights
+        self.k0 = rows_from
+        self._cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
+        self.evaluations = 0
+        self.switches = 0
+
+    def point(self, x: np.ndarray) -> dict[str, float]:
+        p = dict(self.fixed)
+        p.update({n: float(v) * s for n, v, s in zip(self.free, x, self.scale, strict=True)})
+        return p
+
+    def evaluate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = np.asarray(x, dtype=float).tobytes()
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1], self._cache[2]
+        p = self.point(x)
+        res, jac = self.residuals(p, sensitivities=True)
+        jac = jac * self.scale[None, :]
+        self._cache = (key, res, jac)
+        return res, jac
+
+    def residuals(self, p: Mapping[str, float], sensitivities: bool
+                  ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Weighted residuals (and their derivatives by the free parameters, physical units)
+        over every batch and channel, in the order of :meth:`channels`."""
+        self.evaluations += 1
+        k0 = self.k0
+        wy, wi = self.weights
+        res, jac = [], []
+        for b in self.batches:
+            sim = simulate_structure(self.st, p, b.u, self.dt, self.free,
+                                     sensitivities=sensitivities)
+            self.switches += sim.switches
+            res.append(((b.y - sim.speed())[:, k0:] / wy).ravel())
+            if sensitivities:
+                jac.append((-sim.speed_sensitivity()[:, k0:] / wy).reshape(-1, len(self.free)))
+            if b.i is not None:
+                res.append(((b.i - sim.current())[:, k0:] / wi).ravel())
+                if sensitivities:
+                    jac.append((-sim.current_sensitivity()[:, k0:] / wi)
+                               .reshape(-1, len(self.free)))
+        r = np.concatenate(res)
+        if not np.all(np.isfinite(r)):
+            r = np.where(np.isfinite(r), r, 1e150)
+        J = np.concatenate(jac) if sensitivities else None
+        return r, J
+
+    def channels(self, r: np.ndarray, J: np.ndarray | None = None
+                 ) -> dict[str, list[tuple[np.ndarray, np.ndarray | None]]]:
+        """Split stacked residuals (and Jacobian rows) per channel and per experiment."""
+        out: dict[str, list[tuple[np.ndarray, np.ndarray | None]]] = {"speed": [], "current": []}
+        pos = 0
+        for b in self.batches:
+            E, n = b.y.shape
+            m = n - self.k0
+            for name in ("speed", "current") if b.i is not None else ("speed",):
+                for e in range(E):
+                    sl = slice(pos + e * m, pos + (e + 1) * m)
+                    out[name].append((r[sl], None if J is None else J[sl]))
+                pos += E * m
+        return {k: v for k, v in out.items() if v}
+
+
+# -- noise model and covariance ---------------------------------------------------------------
+
+def _ar_noise(pieces: Sequence[np.ndarray], max_order: int = MAX_NOISE_ORDER
+              ) -> tuple[np.ndarray, float, int]:
+    """Autoregressive model ``a(q) e = ε`` of residual pieces: Yule–Walker by Levinson–Durbin
+    on the pooled biased autocovariances, order by AIC. Returns ``a`` (``a[0] = 1``), the
+    innovation variance and the order."""
+    n_total = sum(len(x) for x in pieces)
+    h_max = int(min(max_order, max(0, min(len(x) for x in pieces) // 4)))
+    gamma = np.zeros(h_max + 1)
+    for x in pieces:
+        x = np.asarray(x, dtype=float)
+        for h in range(h_max + 1):
+            gamma[h] += float(x[h:] @ x[: len(x) - h])
+    gamma /= max(n_total, 1)
+    if gamma[0] <= 0:
+        return np.ones(1), 0.0, 0
+    best = (n_total * math.log(gamma[0]), np.ones(1), gamma[0], 0)
+    a = np.ones(1)
+    err = gamma[0]
+    for m in range(1, h_max + 1):
+        acc = gamma[m] + a[1:] @ gamma[m - 1:0:-1] if m > 1 else gamma[1]
+        k = -acc / err
+        a = np.concatenate([a, [0.0]])
+        a = a + k * a[::-1]
+        err *= 1.0 - k * k
+        if err <= 0:
+            break
+        aic = n_total * math.log(err) + 2 * m
+        if aic < best[0]:
+            best = (aic, a.copy(), err, m)
+    return best[1], float(best[2]), int(best[3])
+
+
+def _noise_terms(problem: _Problem, r: np.ndarray, J: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, dict[str, dict[str, float]]]:
+    """The Jacobian through the AR noise model of each channel's residuals: ``A⁻ᵀ J σ``
+    (whose Gram matrix is the sandwich's middle ``Jᵀ Σ J``) and ``A J / σ`` (whose Gram
+    matrix is the Fisher information ``Jᵀ Σ⁻¹ J``), stacked over experiments and channels."""
+    P = J.shape[1]
+    middle, whitened = [], []
+    noise = {}
+    for name, pieces in problem.channels(r, J).items():
+        a, s2, order = _ar_noise([x for x, _ in pieces])
+        noise[name] = {"innovation_std": math.sqrt(max(s2, 0.0)), "ar_order": order,
+                       "residual_std": float(np.sqrt(np.mean(np.concatenate(
+                           [x for x, _ in pieces]) ** 2)))}
+        if s2 <= 0:
+            continue
+        sd = math.sqrt(s2)
+        for _x, Jp in pieces:
+            Jw = lfilter(a, [1.0], Jp, axis=0) if order else Jp            # A J
+            Jb = lfilter([1.0], a, Jp[::-1], axis=0)[::-1] if order else Jp  # A⁻ᵀ J
+            middle.append(Jb * sd)
+            whitened.append(Jw / sd)
+    if not middle:
+        return np.zeros((0, P)), np.zeros((0, P)), noise
+    return np.concatenate(middle), np.concatenate(whitened), noise
+
+
+def _gram_inverse(M: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """``(Kᵀ MᵀM K)⁻¹`` mapped back, ``K`` = ``keep``'s orthonormal columns: from the SVD of
+    ``M K`` (never forming ``MᵀM``, whose condition is the square)."""
+    P = M.shape[1]
+    if keep.shape[1] == 0 or M.shape[0] == 0:
+        return np.zeros((P, P))
+    _, sv, Vt = np.linalg.svd(M @ keep, full_matrices=False)
+    good = sv > 1e-14 * sv[0]
+    W = keep @ Vt[good].T / sv[good]
+    return W @ W.T
+
+
+# -- the fit ---------------------------------------------------------------------------------
+
+def fit_physical(experiments: Experiment | Sequence[Experiment],
+                 structure: Structure | str = "motor",
+                 known: Mapping[str, float] | None = None, *,
+                 true: Mapping[str, float] | None = None,
+                 start: Mapping[str, float] | None = None,
+                 max_evaluations: int = 200) -> PhysicalModel:
+    """Fit a physical structure to experiments by output error.
+
+    Parameters
+    ----------
+    experiments : Experiment or list of Experiment
+        Records that start at rest (``u`` in volts, or the mechanical structure's input
+        units; ``y`` the speed as ``structure.measurement`` says). A record with ``i``
+        (the measured current) adds the current channel; give it for all records or none.
+    structure : Structure or {"motor", "mechanical"}
+        The model; a name means that structure with its defaults (the linear motor).
+    known : dict, optional
+        Parameters to hold at given values, e.g. ``{"R": 2.1}`` (an ohmmeter reading);
+        ``Kt`` or ``Kv`` (rpm/V) may stand for ``K``.
+    true : dict, optional
+        The true parameters (a simulated rig): compared in the result, and the Cramér–Rao
+        bound is evaluated there.
+    start : dict, optional
+        Start values overriding the automatic ones.
+    max_evaluations : int
+        Most simulations the optimiser may spend.
+
+    Returns
+    -------
+    PhysicalModel
+
+    Raises
+    ------
+    ValueError
+        Bad structure, known values, mixed current channels, or no linear start.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from motorid.ident import Experiment
+    >>> from motorid.ident.physical import Structure, fit_physical, simulate_physical
+    >>> truth = {"R": 3.0, "L": 1.5e-3, "K": 0.1, "J": 2e-4, "b": 1e-5}
+    >>> u = np.repeat(np.random.default_rng(0).choice([3.0, 9.0], 100), 10)
+    >>> y = simulate_physical(Structure(), truth, u, 1e-3)
+    >>> m = fit_physical(Experiment(u, y, 1e-3), known={"R": 3.0, "L": 1.5e-3})
+    >>> round(m["K"].value, 6), round(m["J"].value, 9)
+    (0.1, 0.0002)
+    >>> fit_physical(Experiment(u, y, 1e-3))["R"].status
+    'not determined'
+    """
+    t_start = time.perf_counter()
+    if isinstance(structure, str):
+        structure = Structure(kind=structure)
+    if not isinstance(structure, Structure):
+        raise ValueError(f"structure must be a Structure or 'motor'/'mechanical', got "
+                         f"{type(structure).__name__}")
+    items = as_experiments(experiments)
+    expanded: list[Experiment] = []
+    for e in items:
+        expanded.extend(list(e) if e.is_batch else [e])
+    items = expanded
+    dt = items[0].dt
+    with_i = [e.i is not None for e in items]
+    if any(with_i) and not all(with_i):
+        missing = [j for j, w in enumerate(with_i) if not w]
+        raise ValueError(f"experiments {missing[:5]} have no current but others do; give the "
+                         "current (i=...) for every experiment or for none")
+    has_current = all(with_i)
+    if has_current and structure.kind != "motor":
+        raise ValueError("the mechanical structure has no current channel; drop i=...")
+    for j, e in enumerate(items):
+        if e.n_samples < 3:
+            raise ValueError(f"experiments[{j}] has {e.n_samples} samples; a fit needs ≥ 3")
+    known = normalise_known(structure, known)
+    free = tuple(n for n in structure.parameters if n not in known)
+    batches = _batches(items)
+
+    p0 = _start(items, batches, structure, known, has_current)
+    if start:
+        for n, v in start.items():
+            if n not in p0:
+                raise ValueError(f"start value for {n!r}: not a parameter of this structure")
+            p0[n] = float(v)
+    info = structure.info
+    scale = np.array([abs(p0[n]) if abs(p0[n]) > 0 else 1.0 for n in free])
+    for q, n in enumerate(free):
+        if info[n].sign == "any":
+            torque = _torque_scale(structure, p0, batches)
+            scale[q] = max(abs(p0[n]), 0.01 * torque)
+    lower = np.array([1e-9 if info[n].sign == "positive" else
+                      (0.0 if info[n].sign == "nonnegative" else -np.inf) for n in free])
+    x0 = np.array([p0[n] for n in free]) / scale
+    x0 = np.maximum(x0, np.where(np.isfinite(lower), lower + 1e-12, -np.inf))
+
+    wy = float(np.sqrt(np.mean(np.concatenate([b.y.ravel() for b in batches]) ** 2))) or 1.0
+    wi = (float(np.sqrt(np.mean(np.concatenate([b.i.ravel() for b in batches]) ** 2))) or 1.0
+          ) if has_current else 1.0
+    fixed = {n: known[n] for n in known}
+    problem = _Problem(structure, batches, dt, free, fixed, scale, (wy, wi))
+    x = x0
+    nfev = 0
+    status = "no free parameters"
+    if free:
+        passes = 2 if has_current else 1
+        for _ in range(passes):
+            x, n_used, status = _optimise(problem, x, lower, max_evaluations)
+            nfev += n_used
+            if has_current:   # weight each channel by its residual spread, fit again
+                r, _ = problem.evaluate(x)
+                ch = problem.channels(r)
+                sy = float(np.sqrt(np.mean(np.concatenate([a for a, _ in ch["speed"]]) ** 2)))
+                si = float(np.sqrt(np.mean(np.concatenate([a for a, _ in ch["current"]]) ** 2)))
+                if sy > 0 and si > 0:
+                    problem.weights = (problem.weights[0] * sy, problem.weights[1] * si)
+                    problem._cache = None
+    point = problem.point(x)
+    return _assemble(structure, problem, point, known, free, dt, items, true, nfev, status,
+                     time.perf_counter() - t_start)
+
+
+FIRST_STAGE_EVALUATIONS = 40
+"""Evaluations of the first, unrestricted search; if it has not converged by then it is
+following a direction the data hardly determine, and the search goes on in the subspace
+they do determine."""
+
+
+def _optimise(problem: _Problem, x0: np.ndarray, lower: np.ndarray, max_evaluations: int
+              ) -> tuple[np.ndarray, int, str]:
+    """Minimise the criterion from ``x0`` (scaled coordinates); returns ``x``, evaluations
+    and the optimiser's message.
+
+    First :func:`scipy.optimize.least_squares` on every free parameter (dogbox, bounds). If
+    that has not converged within :data:`FIRST_STAGE_EVALUATIONS`, the singular value
+    decomposition of the Jacobian there gives the directions the data determine (standard
+    deviation below :data:`UNDETERMINED_RELATIVE_STD` of the scaled parameters); the search
+    continues in that subspace (Levenberg–Marquardt), where the problem is well conditioned,
+    and the other directions keep their values. Parameters on those directions are reported
+    as not determined.
+    """
+    opts = dict(ftol=1e-12, xtol=1e-12, gtol=1e-12)
+    res = least_squares(lambda z: problem.evaluate(z)[0], x0,
+                        jac=lambda z: problem.evaluate(z)[1], bounds=(lower, np.inf),
+                        method="dogbox", x_scale="jac",
+                        max_nfev=min(FIRST_STAGE_EVALUATIONS, max_evaluations), **opts)
+    x, nfev = res.x, res.nfev
+    if res.status > 0 or nfev >= max_evaluations:
+        return x, nfev, res.message
+    r, J = problem.evaluate(x)
+    _, sv, Vt = np.linalg.svd(J, full_matrices=False)
+    dof = max(len(r) - len(x), 1)
+    sigma = math.sqrt(float(r @ r) / dof)
+    with np.errstate(divide="ignore"):
+        spread = np.where(sv > 0, sigma / sv, np.inf)     # std along each direction (scaled)
+    keep = (spread < UNDETERMINED_RELATIVE_STD) & (sv > NULL_TOLERANCE * sv[0])
+    if not keep.any():
+        return x, nfev, res.message
+    V = Vt[keep].T
+
+    def at(z):
+        return np.maximum(x + V @ z, lower)
+
+    res2 = least_squares(lambda z: problem.evaluate(at(z))[0], np.zeros(V.shape[1]),
+                         jac=lambda z: problem.evaluate(at(z))[1] @ V, method="lm",
+                         max_nfev=max(max_evaluations - nfev, 1), **opts)
+    return at(res2.x), nfev + res2.nfev, (f"{res2.message} (in the {V.shape[1]} directions "
+                                          f"the data determine, of {len(x)})")
+
+
+def _torque_scale(structure: Structure, p: Mapping[str, float], batches: list[_Batch]) -> float:
+    umax = float(max(np.abs(b.u).max() for b in batches)) or 1.0
+    if structure.kind == "motor":
+        return abs(p["K"] * umax / p["R"])
+    return abs(float(structure.input_gain) * umax)
+
+
+def _assemble(structure, problem, point, known, free, dt, items, true, nfev, status, seconds):
+    P = len(free)
+    r, J = problem.residuals(point, sensitivities=True) if P else problem.residuals(point, False)
+    crb_point = point
+    info = structure.info
+    # relative scaling: a unit column means "this parameter changes by 100 %"
+    rel = np.array([max(abs(point[n]), s) for n, s in zip(free, problem.scale, strict=True)])
+    if P:
+        Js = J * rel[None, :]
+        _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
+        null = sv < NULL_TOLERANCE * (sv[0] if sv.size and sv[0] > 0 else 1.0)
+        keep = Vt[~null].T
+        V_null = Vt[null]
+        middle, whitened, noise = _noise_terms(problem, r, Js)
+        Hinv = _gram_inverse(Js, keep)
+        cov_rel = Hinv @ (middle.T @ middle) @ Hinv
+        cov = cov_rel * np.outer(rel, rel)
+        if true is not None and all(n in true for n in structure.parameters):
+            crb_point = {n: float(true[n]) for n in structure.parameters}
+            _, Jt = problem.residuals(crb_point, True)
+            _m, whitened, _n = _noise_terms(problem, r, Jt * rel[None, :])
+        crb = _gram_inverse(whitened, keep) * np.outer(rel, rel)
+        on_null = (V_null ** 2).sum(axis=0) if V_null.size else np.zeros(P)
+    else:
+        cov = crb = None
+        on_null = np.zeros(0)
+        _m, _w, noise = _noise_terms(problem, r, np.zeros((len(r), 0)))
+        V_null = np.zeros((0, 0))
+    structural = {n for q, n in enumerate(free) if on_null[q] > 1e-6}
+
+    params: dict[str, Quantity] = {}
+    practical: set[str] = set()
+    for n in structure.parameters:
+        pi = info[n]
+        if n in known:
+            params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, known[n], None, "known",
+                                 note="given")
+            continue
+        q = free.index(n)
+        std = math.sqrt(max(cov[q, q], 0.0))
+        crb_std = math.sqrt(max(crb[q, q], 0.0))
+        value = point[n]
+        if n in structural:
+            params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, None, None,
+                                 "not determined", note="the data cannot distinguish it (an "
+                                 "exact symmetry of the model)")
+            continue
+        if pi.sign != "any" and std > UNDETERMINED_RELATIVE_STD * max(abs(value), 1e-300):
+            practical.add(n)
+            pct = 100.0 * std / abs(value) if value else float("inf")
+            params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, None, None,
+                                 "not determined", note=f"the data determine it only to "
+                                 f"±{pct:.0f} %")
+            continue
+        params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, value, std, "estimated",
+                             crb_std)
+
+    model = PhysicalModel(structure, dt, dict(point), params, {}, free, cov, crb, {}, {},
+                          dict(known))
+    derived = {}
+    for name, (symbol, unit, desc, f, how) in derived_quantities(structure).items():
+        value, std, ok, why = _derived(model, f, V_null, problem.scale, rel)
+        crb_std = None
+        if ok and crb is not None:
+            _, crb_std, _, _ = _derived(model, f, V_null, problem.scale, rel, crb, crb_point)
+        if ok and std is not None and value and std > UNDETERMINED_RELATIVE_STD * abs(value) \
+                and not name.startswith("u_breakaway") and "offset" not in name:
+            ok, why = False, f"the data determine it only to ±{100 * std / abs(value):.0f} %"
+        derived[name] = Quantity(name, symbol, unit, desc, value if ok else None,
+                                 std if ok else None,
+                                 "estimated" if ok and std is not None else
+                                 ("known" if ok else "not determined"),
+                                 crb_std if ok else None, note=how if ok else why)
+    undetermined = [n for n, q in params.items() if q.value is None]
+    advice = _advice(structure, known, free, structural, practical, bool(items[0].i is not None))
+    ident_info = {
+        "null_dimension": int(V_null.shape[0]) if P else 0,
+        "undetermined": undetermined,
+        "structural": sorted(structural),
+        "practical": sorted(practical),
+        "advice": advice,
+        "summary": _summary(structure, params, derived, undetermined),
+    }
+    ch = problem.channels(r)
+    fit_info: dict[str, Any] = {"experiments": len(items),
+                                "samples": int(sum(e.n_samples for e in items)),
+                                "evaluations": int(problem.evaluations), "nfev": int(nfev),
+                                "switching_periods": int(problem.switches),
+                                "optimizer": str(status), "seconds": round(seconds, 3),
+                                "noise": noise, "channels": {}}
+    wy, wi = problem.weights
+    for name, pieces in ch.items():
+        w = wy if name == "speed" else wi
+        e = np.concatenate([x for x, _ in pieces]) * w
+        meas = np.concatenate([(b.y if name == "speed" else b.i)[:, problem.k0:].ravel()
+                               for b in problem.batches])
+        spread = float(np.linalg.norm(meas - meas.mean()))
+        fit_info["channels"][name] = {
+            "rmse": float(np.sqrt(np.mean(e ** 2))),
+            "fit_percent": float(100.0 * (1.0 - np.linalg.norm(e) / spread)) if spread else None,
+            "relative_error": float(np.linalg.norm(e) / (np.linalg.norm(meas) or 1.0)),
+            "rows": int(e.size)}
+    model = PhysicalModel(structure, dt, dict(point), params, derived, free, cov, crb,
+                          ident_info, fit_info, dict(known))
+    if true is not None:
+        model = model.compare(true)
+    return model
+
+
+def delta_method(model: PhysicalModel, f: Callable[[Mapping[str, float]], float],
+                 cov: np.ndarray | None = None) -> tuple[float | None, float | None, bool]:
+    """``f(point)`` with its standard deviation by the delta method (numerical gradient);
+    ``ok`` is False when ``f`` depends on an undetermined parameter."""
+    undetermined = set(model.undetermined)
+    p = model.point
+    try:
+        value = float(f(p))
+    except (ZeroDivisionError, ValueError, KeyError, np.linalg.LinAlgError):
+        return None, None, False
+    if not math.isfinite(value):
+        return None, None, False
+    cov = model.covariance if cov is None else cov
+    if not model.free or cov is None:
+        return value, None, not undetermined
+    g = np.zeros(len(model.free))
+    for q, n in enumerate(model.free):
+        h = 1e-6 * (abs(p[n]) or 1e-9)
+        up, dn = dict(p), dict(p)
+        up[n] += h
+        dn[n] -= h
+        g[q] = (float(f(up)) - float(f(dn))) / (2 * h)
+    for q, n in enumerate(model.free):
+        if n in undetermined and abs(g[q]) * (abs(p[n]) or 1.0) > 1e-9 * (abs(value) or 1.0):
+            return value, None, False
+    return value, math.sqrt(max(float(g @ cov @ g), 0.0)), True
+
+
+def _derived(model, f, V_null, scale, rel, cov=None, at=None):
+    """A derived quantity: value, std, determined?, why not (the gradient ``at`` the point
+    where ``cov`` was evaluated, default the estimate)."""
+    p = model.point if at is None else at
+    try:
+        value = float(f(p))
+    except (ZeroDivisionError, ValueError, KeyError, np.linalg.LinAlgError):
+        return None, None, False, "cannot be computed at this point"
+    if not math.isfinite(value):
+        return None, None, False, "not finite at this point"
+    free = model.free
+    if not free:
+        return value, None, True, None
+    g = np.zeros(len(free))
+    for q, n in enumerate(free):
+        h = 1e-6 * rel[q]
+        up, dn = dict(p), dict(p)
+        up[n] += h
+        dn[n] -= h
+        try:
+            g[q] = (float(f(up)) - float(f(dn))) / (2 * h)
+        except (ZeroDivisionError, ValueError, np.linalg.LinAlgError):
+            return value, None, False, "not differentiable at this point"
+    g_rel = g * rel
+    if V_null.size:
+        along = np.abs(V_null @ g_rel)
+        if np.any(along > 1e-5 * (np.linalg.norm(g_rel) + 1e-300)):
+            return None, None, False, "depends on what the data cannot determine"
+    c = model.covariance if cov is None else cov
+    if not np.any(g):
+        return value, None, True, None
+    return value, math.sqrt(max(float(g @ c @ g), 0.0)), True, None
+
+
+def _advice(structure, known, free, structural, practical, has_current) -> list[str]:
+    """What would determine the undetermined parameters, in plain sentences."""
+    out = []
+    if structure.kind != "motor" or not (structural | practical):
+        return out
+    scale = {"R", "L", "J"} & structural
+    if scale and not has_current:
+        out.append("From voltage and speed alone a common scale is missing: R·a, L·a, J/a, "
+                   "b/a and the friction torques /a (K unchanged) give the same speed for any "
+                   "a > 0. Give one of them — an ohmmeter reading of R is easiest (known R, "
+                   "--known R=2.1) — or measure the current.")
+    rest = (structural | practical) - {"R"} - ({"L", "J", "b", "b_pos", "b_neg", "Fc", "Fc_pos",
+                                               "Fc_neg", "tau0"} if scale else set())
+    if rest & {"L", "K", "J", "b", "b_pos", "b_neg"}:
+        have = set(known)
+        options = [n for n in ("L", "K", "J", "b") if n not in have]
+        hint = ", ".join("Kv (rpm/V, datasheet)" if n == "K" else n for n in options)
+        out.append("The split of the damping between viscous friction b and the back-EMF "
+                   "K²/R is not determined: the linear part of the speed gives only the gain "
+                   "and two poles. Coulomb friction acting on the shaft (reversals, stops) "
+                   f"can separate them, but not in these data. Give one more of {hint}, "
+                   "or measure the current.")
+    if {"u_dz", "Fc", "Fc_pos", "Fc_neg"} & practical and not out:
+        out.append("The dead zone and Coulomb friction are hard to tell apart when the input "
+                   "never opposes the motion; excite both directions (reversals) or hold the "
+                   "dead zone at a known value.")
+    return out
+
+
+def _summary(structure, params, derived, undetermined) -> str:
+    if not undetermined:
+        return "every parameter of the structure is determined"
+    det = [n for n, q in params.items() if q.status == "estimated"]
+    combos = [q.symbol for n, q in derived.items() if q.status == "estimated"]
+    return (f"not determined: {', '.join(undetermined)}; determined: "
+            f"{', '.join(det) or 'no parameter'}"
+            + (f"; and the combinations {', '.join(combos)}" if combos else ""))
