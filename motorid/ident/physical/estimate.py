@@ -57,6 +57,19 @@ NULL_TOLERANCE = 1e-7
 """Singular values below this share of the largest (of the relatively scaled Jacobian) are
 directions the data cannot see at all (an exact symmetry of the model)."""
 
+UNCONVERGED_STEP = 1.0
+"""A parameter that one more Gauss–Newton step from the final point would move by more than
+this many standard errors (and by more than :data:`NOISE_FLOOR` of its value) has not
+converged — the search ran out of evaluations along a valley: it is reported as not
+determined, never as a measurement."""
+
+NOISE_FLOOR = 1e-6
+"""Noise level (a share of each channel's RMS) below which residuals count as exact: whether
+a parameter is determined is judged at the measured noise or at this floor, whichever is
+larger. A parameter that only residuals below a millionth of the signal could determine is
+not determined by any real measurement (and noise-free data fit to rounding would otherwise
+make every direction look determined)."""
+
 MAX_NOISE_ORDER = 20
 """Highest order of the autoregressive model of the residuals."""
 
@@ -334,9 +347,16 @@ class _Problem:
         self.free, self.fixed, self.scale = free, fixed, scale
         self.weights = weights
         self.k0 = rows_from
+        self.rms = weights            # the channels' RMS: the weights start there
         self._cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
         self.evaluations = 0
         self.switches = 0
+
+    @property
+    def floor(self) -> float:
+        """:data:`NOISE_FLOOR` in weighted residual units (the smaller of the channels')."""
+        return NOISE_FLOOR * min(r / w for r, w in zip(self.rms, self.weights, strict=True)
+                                 if w > 0)
 
     def point(self, x: np.ndarray) -> dict[str, float]:
         p = dict(self.fixed)
@@ -581,12 +601,45 @@ def fit_physical(experiments: Experiment | Sequence[Experiment],
                 ch = problem.channels(r)
                 sy = float(np.sqrt(np.mean(np.concatenate([a for a, _ in ch["speed"]]) ** 2)))
                 si = float(np.sqrt(np.mean(np.concatenate([a for a, _ in ch["current"]]) ** 2)))
-                if sy > 0 and si > 0:
-                    problem.weights = (problem.weights[0] * sy, problem.weights[1] * si)
-                    problem._cache = None
+                # a residual below 1e-6 of the data's RMS is rounding: do not weight by it
+                wy_new = max(problem.weights[0] * sy, 1e-6 * wy)
+                wi_new = max(problem.weights[1] * si, 1e-6 * wi)
+                problem.weights = (wy_new, wi_new)
+                problem._cache = None
     point = problem.point(x)
     return _assemble(structure, problem, point, known, free, dt, items, true, nfev, status,
                      time.perf_counter() - t_start)
+
+
+STATISTICAL_TOLERANCE = 0.05
+"""The search stops when two successive iterations each improve the fit by less than this
+many standard errors: a cost decrease ``ΔF < ½ (0.05)² σ̂²`` (``σ̂²`` the residual variance,
+``F = ½ Σ r²``). The criterion is piecewise smooth — it has kinks where a stick or a
+break-away appears or vanishes — so its gradient need not vanish at the optimum, and the
+trust region can shrink at a kink; neither then means "not converged"."""
+
+
+class _StatisticalStop:
+    """``least_squares`` callback: stop when iterations no longer improve the fit."""
+
+    def __init__(self, problem: _Problem) -> None:
+        self.problem = problem
+        self.cost: float | None = None
+        self.small = 0
+        self.stopped = False
+
+    def __call__(self, intermediate_result) -> None:
+        cost = float(intermediate_result.cost)
+        n = sum(b.y.shape[0] * (b.y.shape[1] - self.problem.k0) *
+                (2 if b.i is not None else 1) for b in self.problem.batches)
+        sigma2 = 2.0 * cost / max(n - len(intermediate_result.x), 1)
+        if self.cost is not None:
+            small = self.cost - cost < 0.5 * STATISTICAL_TOLERANCE**2 * sigma2
+            self.small = self.small + 1 if small else 0
+            if self.small >= 2:
+                self.stopped = True
+                raise StopIteration
+        self.cost = cost
 
 
 FIRST_STAGE_EVALUATIONS = 40
@@ -609,32 +662,44 @@ def _optimise(problem: _Problem, x0: np.ndarray, lower: np.ndarray, max_evaluati
     as not determined.
     """
     opts = dict(ftol=1e-12, xtol=1e-12, gtol=1e-12)
+    stop = _StatisticalStop(problem)
     res = least_squares(lambda z: problem.evaluate(z)[0], x0,
                         jac=lambda z: problem.evaluate(z)[1], bounds=(lower, np.inf),
-                        method="dogbox", x_scale="jac",
+                        method="dogbox", x_scale="jac", callback=stop,
                         max_nfev=min(FIRST_STAGE_EVALUATIONS, max_evaluations), **opts)
     x, nfev = res.x, res.nfev
+    if stop.stopped:
+        return x, nfev, (f"the fit improved by less than {STATISTICAL_TOLERANCE:g} "
+                         "standard errors in two iterations")
     if res.status > 0 or nfev >= max_evaluations:
         return x, nfev, res.message
-    r, J = problem.evaluate(x)
-    _, sv, Vt = np.linalg.svd(J, full_matrices=False)
-    dof = max(len(r) - len(x), 1)
-    sigma = math.sqrt(float(r @ r) / dof)
-    with np.errstate(divide="ignore"):
-        spread = np.where(sv > 0, sigma / sv, np.inf)     # std along each direction (scaled)
-    keep = (spread < UNDETERMINED_RELATIVE_STD) & (sv > NULL_TOLERANCE * sv[0])
-    if not keep.any():
-        return x, nfev, res.message
-    V = Vt[keep].T
+    message = res.message
+    kept = -1
+    for _ in range(4):   # the subspace grows as the residual falls (noise-free data: to all)
+        r, J = problem.evaluate(x)
+        _, sv, Vt = np.linalg.svd(J, full_matrices=False)
+        dof = max(len(r) - len(x), 1)
+        sigma = max(math.sqrt(float(r @ r) / dof), problem.floor)
+        with np.errstate(divide="ignore"):
+            spread = np.where(sv > 0, sigma / sv, np.inf)  # std along each direction (scaled)
+        keep = (spread < UNDETERMINED_RELATIVE_STD) & (sv > NULL_TOLERANCE * sv[0])
+        if not keep.any() or int(keep.sum()) <= kept or nfev >= max_evaluations:
+            break
+        kept = int(keep.sum())
+        V = Vt[keep].T
+        base = x.copy()
 
-    def at(z):
-        return np.maximum(x + V @ z, lower)
+        def at(z, base=base, V=V):
+            return np.maximum(base + V @ z, lower)
 
-    res2 = least_squares(lambda z: problem.evaluate(at(z))[0], np.zeros(V.shape[1]),
-                         jac=lambda z: problem.evaluate(at(z))[1] @ V, method="lm",
-                         max_nfev=max(max_evaluations - nfev, 1), **opts)
-    return at(res2.x), nfev + res2.nfev, (f"{res2.message} (in the {V.shape[1]} directions "
-                                          f"the data determine, of {len(x)})")
+        res2 = least_squares(lambda z, at=at: problem.evaluate(at(z))[0], np.zeros(V.shape[1]),
+                             jac=lambda z, at=at, V=V: problem.evaluate(at(z))[1] @ V,
+                             method="lm", x_scale="jac",
+                             max_nfev=max(max_evaluations - nfev, 1), **opts)
+        x, nfev = at(res2.x), nfev + res2.nfev
+        message = (f"{res2.message} (in the {kept} directions the data determine, of "
+                   f"{len(x)})")
+    return x, nfev, message
 
 
 def _torque_scale(structure: Structure, p: Mapping[str, float], batches: list[_Batch]) -> float:
@@ -653,7 +718,15 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
     rel = np.array([max(abs(point[n]), s) for n, s in zip(free, problem.scale, strict=True)])
     if P:
         Js = J * rel[None, :]
-        _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
+        # the directions no channel sees: each channel's block normalised, so that the test
+        # does not depend on how the channels are weighted against each other
+        blocks = []
+        for pieces in problem.channels(r, Js).values():
+            Jc = np.concatenate([j for _, j in pieces])
+            norm = np.linalg.norm(Jc, 2)
+            if norm > 0:
+                blocks.append(Jc / norm)
+        _, sv, Vt = np.linalg.svd(np.concatenate(blocks) if blocks else Js, full_matrices=False)
         null = sv < NULL_TOLERANCE * (sv[0] if sv.size and sv[0] > 0 else 1.0)
         keep = Vt[~null].T
         V_null = Vt[null]
@@ -661,6 +734,12 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
         Hinv = _gram_inverse(Js, keep)
         cov_rel = Hinv @ (middle.T @ middle) @ Hinv
         cov = cov_rel * np.outer(rel, rel)
+        # what a residual at the noise floor would leave (judging determinedness only)
+        floor_cov = problem.floor ** 2 * Hinv * np.outer(rel, rel)
+        floor_var = np.diag(floor_cov)
+        # the Gauss–Newton step still left at this point, in physical units: a parameter it
+        # would move by more than its standard error has not converged
+        gn_step = -(Hinv @ (Js.T @ r)) * rel
         if true is not None and all(n in true for n in structure.parameters):
             crb_point = {n: float(true[n]) for n in structure.parameters}
             _, Jt = problem.residuals(crb_point, True)
@@ -669,6 +748,7 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
         on_null = (V_null ** 2).sum(axis=0) if V_null.size else np.zeros(P)
     else:
         cov = crb = None
+        gn_step = floor_cov = None
         on_null = np.zeros(0)
         _m, _w, noise = _noise_terms(problem, r, np.zeros((len(r), 0)))
         V_null = np.zeros((0, 0))
@@ -676,6 +756,7 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
 
     params: dict[str, Quantity] = {}
     practical: set[str] = set()
+    unconverged: set[str] = set()
     for n in structure.parameters:
         pi = info[n]
         if n in known:
@@ -685,15 +766,25 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
         q = free.index(n)
         std = math.sqrt(max(cov[q, q], 0.0))
         crb_std = math.sqrt(max(crb[q, q], 0.0))
+        judged = max(std, math.sqrt(max(floor_var[q], 0.0)))
         value = point[n]
+        if abs(gn_step[q]) > max(UNCONVERGED_STEP * judged, NOISE_FLOOR * abs(value)) \
+                and n not in structural:
+            unconverged.add(n)
+            params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, None, None,
+                                 "not determined", note="the search did not converge along it "
+                                 f"(one more step would move it by {abs(gn_step[q]) / judged:.0f} "
+                                 "standard errors); give more knowledge or more evaluations")
+            continue
         if n in structural:
             params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, None, None,
                                  "not determined", note="the data cannot distinguish it (an "
                                  "exact symmetry of the model)")
             continue
-        if pi.sign != "any" and std > UNDETERMINED_RELATIVE_STD * max(abs(value), 1e-300):
+        if pi.sign != "any" and judged > UNDETERMINED_RELATIVE_STD * max(abs(value),
+                                                                          1e-300):
             practical.add(n)
-            pct = 100.0 * std / abs(value) if value else float("inf")
+            pct = 100.0 * judged / abs(value) if value else float("inf")
             params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, None, None,
                                  "not determined", note=f"the data determine it only to "
                                  f"±{pct:.0f} %")
@@ -705,7 +796,9 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
                           dict(known))
     derived = {}
     for name, (symbol, unit, desc, f, how) in derived_quantities(structure).items():
-        value, std, ok, why = _derived(model, f, V_null, problem.scale, rel)
+        value, std, ok, why = _derived(model, f, V_null, problem.scale, rel,
+                                       gn=gn_step if P else None,
+                                       floor_cov=floor_cov if P else None)
         crb_std = None
         if ok and crb is not None:
             _, crb_std, _, _ = _derived(model, f, V_null, problem.scale, rel, crb, crb_point)
@@ -724,6 +817,7 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
         "undetermined": undetermined,
         "structural": sorted(structural),
         "practical": sorted(practical),
+        "unconverged": sorted(unconverged),
         "advice": advice,
         "summary": _summary(structure, params, derived, undetermined),
     }
@@ -732,7 +826,8 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
                                 "samples": int(sum(e.n_samples for e in items)),
                                 "evaluations": int(problem.evaluations), "nfev": int(nfev),
                                 "switching_periods": int(problem.switches),
-                                "optimizer": str(status), "seconds": round(seconds, 3),
+                                "optimizer": str(status), "converged": not unconverged,
+                                "seconds": round(seconds, 3),
                                 "noise": noise, "channels": {}}
     wy, wi = problem.weights
     for name, pieces in ch.items():
@@ -781,9 +876,11 @@ def delta_method(model: PhysicalModel, f: Callable[[Mapping[str, float]], float]
     return value, math.sqrt(max(float(g @ cov @ g), 0.0)), True
 
 
-def _derived(model, f, V_null, scale, rel, cov=None, at=None):
+def _derived(model, f, V_null, scale, rel, cov=None, at=None, gn=None, floor_cov=None):
     """A derived quantity: value, std, determined?, why not (the gradient ``at`` the point
-    where ``cov`` was evaluated, default the estimate)."""
+    where ``cov`` was evaluated, default the estimate). With ``gn`` (the Gauss–Newton step
+    left) and ``floor_cov`` (the covariance a residual at the noise floor would give), a
+    quantity that step would still move by more than its standard error is not converged."""
     p = model.point if at is None else at
     try:
         value = float(f(p))
@@ -812,7 +909,12 @@ def _derived(model, f, V_null, scale, rel, cov=None, at=None):
     c = model.covariance if cov is None else cov
     if not np.any(g):
         return value, None, True, None
-    return value, math.sqrt(max(float(g @ c @ g), 0.0)), True, None
+    std = math.sqrt(max(float(g @ c @ g), 0.0))
+    if gn is not None:
+        judged = max(std, math.sqrt(max(float(g @ floor_cov @ g), 0.0)))
+        if abs(float(g @ gn)) > max(UNCONVERGED_STEP * judged, NOISE_FLOOR * abs(value)):
+            return None, None, False, "the search did not converge along it"
+    return value, std, True, None
 
 
 def _advice(structure, known, free, structural, practical, has_current) -> list[str]:

@@ -49,23 +49,46 @@ def crossing_time(A: np.ndarray, g: np.ndarray, x0: np.ndarray, index: int,
     """The first ``t`` in ``(0, t_max]`` at which ``x(t)[index] = 0`` under ``ẋ = A x + g``.
 
     ``x0[index]`` and ``x(t_max)[index]`` must not have the same strict sign (the caller saw
-    the crossing at the end of a substep). Safeguarded Newton iterations on the exact
-    solution, to rounding.
+    the crossing at the end of a substep). One state: in closed form. Two: safeguarded
+    Newton iterations on the modal solution ``x_ss + Σ c_j e^{λ_j t}``, or on the matrix
+    exponential where the modes are (nearly) defective; to rounding.
     """
     x0 = np.asarray(x0, dtype=float)
     f0 = float(x0[index])
     if f0 == 0.0:
         return 0.0
+    n = A.shape[0]
+    if n == 1:
+        a, b = float(A[0, 0]), float(g[0])
+        if a == 0.0:
+            t = -f0 / b if b != 0.0 else t_max
+        else:
+            ratio = b / (b + a * f0)          # e^{a t} = −x_ss / (x0 − x_ss), x_ss = −b/a
+            t = math.log(ratio) / a if ratio > 0 else t_max
+        return float(min(max(t, 0.0), t_max))
+    lam, V = np.linalg.eig(A)
+    modal = n == 2 and abs(lam[0] - lam[1]) > 1e-6 * (abs(lam[0]) + abs(lam[1])) \
+        and np.linalg.cond(V) < 1e8 and np.all(lam != 0)
+    if modal:
+        x_ss = -np.linalg.solve(A, g)
+        c = np.linalg.solve(V, x0 - x_ss) * V[index]
+        w_ss = float(x_ss[index])
+
+        def value(t):
+            e = np.exp(lam * t)
+            return float((w_ss + c @ e).real), float(((c * lam) @ e).real)
+    else:
+        def value(t):
+            x, dx = _state_at(A, g, x0, t)
+            return float(x[index]), float(dx[index])
     lo, hi = 0.0, float(t_max)
-    x_hi, _ = _state_at(A, g, x0, hi)
-    f_hi = float(x_hi[index])
+    f_hi, _ = value(hi)
     if f_hi == 0.0 or f_hi * f0 > 0:
         return hi
     f_lo = f0
     t = hi * f0 / (f0 - f_hi)                       # secant start
     for _ in range(60):
-        x, dx = _state_at(A, g, x0, t)
-        f, df = float(x[index]), float(dx[index])
+        f, df = value(t)
         if f == 0.0:
             return t
         if f * f_lo > 0:

@@ -58,24 +58,11 @@ class _Maps:
 
 @dataclass
 class _Mode:
-    full: _Maps
-    sub: _Maps
-    check: np.ndarray  # (N, ns + 2): substep speeds (moving) or drive states (stuck)
+    full: _Maps        # one period
+    powers: _Maps      # q substeps for q = 0..N, stacked on a leading axis
+    check: np.ndarray  # (N or N + 1, ns + 2): substep speeds (moving) or drives (stuck)
     tau: float
     dtau: np.ndarray   # (P,)
-
-
-def _power(E: np.ndarray, n: int) -> np.ndarray:
-    """``E^n`` by binary powering."""
-    out = None
-    base = E
-    while n:
-        if n & 1:
-            out = base if out is None else out @ base
-        n >>= 1
-        if n:
-            base = base @ base
-    return out
 
 
 def _block(structure: Structure, A: np.ndarray, B: np.ndarray, dAB: dict,
@@ -102,28 +89,33 @@ def _block(structure: Structure, A: np.ndarray, B: np.ndarray, dAB: dict,
 
 
 def _unpack(structure: Structure, Ebig: np.ndarray, entering: list[int], P: int) -> _Maps:
+    """Split block exponentials (one, or stacked on leading axes) into the maps."""
     ns = structure.n_states
     n = ns + 3
-    E = Ebig[:n, :n]
-    dE = np.zeros((P, n, n))
+    E = Ebig[..., :n, :n]
+    lead = Ebig.shape[:-2]
+    dE = np.zeros((*lead, P, n, n))
     for j, q in enumerate(entering, start=1):
-        dE[q] = Ebig[:n, j * n:(j + 1) * n]
-    return _Maps(E[:ns, :ns].copy(), E[:ns, ns:ns + 2].copy(), E[ns + 2, :ns].copy(),
-                 E[ns + 2, ns:ns + 2].copy(), dE[:, :ns, :ns].copy(), dE[:, :ns, ns:ns + 2].copy(),
-                 dE[:, ns + 2, :ns].copy(), dE[:, ns + 2, ns:ns + 2].copy())
+        dE[..., q, :, :] = Ebig[..., :n, j * n:(j + 1) * n]
+    return _Maps(E[..., :ns, :ns].copy(), E[..., :ns, ns:ns + 2].copy(),
+                 E[..., ns + 2, :ns].copy(), E[..., ns + 2, ns:ns + 2].copy(),
+                 dE[..., :ns, :ns].copy(), dE[..., :ns, ns:ns + 2].copy(),
+                 dE[..., ns + 2, :ns].copy(), dE[..., ns + 2, ns:ns + 2].copy())
 
 
 def _maps(structure: Structure, A: np.ndarray, B: np.ndarray, dAB: dict, free: tuple[str, ...],
-          dt: float, sens: bool) -> tuple[_Maps, _Maps, np.ndarray]:
-    """The substep and full-period maps of one mode, with derivatives by ``free``; the full
-    period is the substep map to the power ``substeps`` (what the rig composes)."""
+          dt: float, sens: bool) -> tuple[_Maps, _Maps]:
+    """The maps of one mode over ``q`` substeps for ``q = 0..N`` (stacked) and over the
+    period (``q = N``, the composition of its substeps, as the rig integrates)."""
     N = structure.substeps
     Esub, entering = _block(structure, A, B, dAB, free, dt / N, sens)
-    Efull = _power(Esub, N)
-    n = structure.n_states + 3
-    P = len(free)
-    return (_unpack(structure, Esub, entering, P), _unpack(structure, Efull, entering, P),
-            Esub[:n, :n])
+    seq = np.empty((N + 1, *Esub.shape))
+    seq[0] = np.eye(Esub.shape[0])
+    for q in range(1, N + 1):
+        seq[q] = seq[q - 1] @ Esub
+    powers = _unpack(structure, seq, entering, len(free))
+    full = _Maps(*(getattr(powers, f)[N] for f in _Maps.__dataclass_fields__))
+    return powers, full
 
 
 def _recurse(Phi: np.ndarray, x0: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -248,7 +240,6 @@ def simulate_structure(structure: Structure, params: Mapping[str, float], u: np.
     free = tuple(free) if sensitivities else ()
     P = len(free)
     sensitivities = sensitivities and P > 0
-    N = structure.substeps
     u_dz = float(params["u_dz"]) if structure.deadzone else 0.0
     ueff, dueff = dead_zone(u, u_dz)
     q_dz = free.index("u_dz") if "u_dz" in free else -1
@@ -257,21 +248,17 @@ def simulate_structure(structure: Structure, params: Mapping[str, float], u: np.
     continuous: dict[int, tuple] = {}
     for m in structure.modes:
         A, B, dAB = structure.matrices(params, m, free)
-        sub, full, Es = _maps(structure, A, B, dAB, free, dt, sensitivities)
+        powers, full = _maps(structure, A, B, dAB, free, dt, sensitivities)
         tau, grad = structure.torque(params, m)
         dtau = np.array([grad.get(name, 0.0) for name in free])
-        check = np.empty((N + 1 if m == 0 else N, ns + 2))
-        if structure.directional:
-            power = np.eye(ns + 3)
+        step = np.concatenate([powers.Phi, powers.Gam], axis=-1)     # (N + 1, ns, ns + 2)
+        if m == 0:   # stuck: the drive at the substep boundaries 0..N
             cx, cu, _c0 = structure.drive_coefficients(params)
-            for j in range(N + 1 if m == 0 else N):
-                if m == 0:   # stuck: the drive at substep boundary j (0..N)
-                    check[j] = cx @ power[:ns, :ns + 2]
-                    check[j, ns] += cu
-                power = Es @ power
-                if m != 0:   # moving: the speed at the end of substep j
-                    check[j] = power[om, :ns + 2]
-        modes[m] = _Mode(full, sub, check, tau, dtau)
+            check = cx @ step
+            check[:, ns] += cu
+        else:        # moving: the speed at the ends of substeps 1..N
+            check = step[1:, om]
+        modes[m] = _Mode(full, powers, check, tau, dtau)
         continuous[m] = (A, B, dAB, tau, dtau)
 
     x = np.zeros((E, n + 1, ns))
@@ -292,6 +279,7 @@ def simulate_structure(structure: Structure, params: Mapping[str, float], u: np.
     w0 = x[:, 0, om]
     mode = np.where(w0 > 0, 1, np.where(w0 < 0, -1, 0))
     pending = np.zeros(E, dtype=bool)
+    run = np.full(E, chunk)          # clean periods in each record's last linear step
     while True:
         active = k < n
         if not active.any():
@@ -301,9 +289,13 @@ def simulate_structure(structure: Structure, params: Mapping[str, float], u: np.
         for m in (1, -1, 0):
             rows = np.flatnonzero(linear & (mode == m))
             if rows.size:
-                steps, flagged = ctx.linear(rows, k[rows], m, chunk)
+                # twice these records' typical clean stretch (a slowly fading memory of
+                # the long ones): long stretches take few rounds, little work is wasted
+                size = int(np.clip(2 * run[rows].max(), 32, 8192))
+                steps, flagged = ctx.linear(rows, k[rows], m, size)
                 k[rows] += steps
                 pending[rows] = flagged
+                run[rows] = np.maximum(run[rows] // 2, steps)
         rows = np.flatnonzero(switching)
         if rows.size:
             mode[rows] = ctx.switch(rows, k[rows])
@@ -398,76 +390,88 @@ class _Context:
 
     # -- a switching period, substep by substep ---------------------------------------------
     def _stacked(self) -> tuple:
-        """The substep maps of the three modes stacked (index 0: forward, 1: backward,
-        2: stuck), built on first use."""
+        """The maps of ``q = 0..N`` substeps of the three modes stacked (mode index 0:
+        forward, 1: backward, 2: stuck), built on first use."""
         if getattr(self, "_stack", None) is None:
-            subs = [self.modes[m].sub for m in (1, -1, 0)]
-            st = [np.stack([getattr(f, name) for f in subs]) for name in
+            pw = [self.modes[m].powers for m in (1, -1, 0)]
+            st = [np.stack([getattr(f, name) for f in pw]) for name in
                   ("Phi", "Gam", "cbar", "dbar", "dPhi", "dGam", "dcbar", "ddbar")]
             tau = np.array([self.modes[m].tau for m in (1, -1, 0)])
             dtau = np.stack([self.modes[m].dtau for m in (1, -1, 0)])
-            self._stack = (*st, tau, dtau)
+            checks = np.stack([self.modes[1].check, self.modes[-1].check,
+                               self.modes[0].check[1:]])        # (3, N, ns + 2): ends 1..N
+            self._stack = (*st, tau, dtau, checks)
         return self._stack
 
     def _in_band(self, drive: np.ndarray | float) -> np.ndarray | bool:
         return (drive >= -self.fn) & (drive <= self.fp)
 
     def switch(self, rows: np.ndarray, k: np.ndarray) -> np.ndarray:
-        """Integrate period ``k`` of each of ``rows`` in substeps; returns the new modes."""
+        """Integrate period ``k`` of each of ``rows``: clean substeps many at a time (the map
+        of ``q`` substeps), each substep with an event piece by piece; returns the new modes.
+        """
         st, sim = self.st, self.sim
-        om = st.speed_index
-        Phi, Gam, cbar, dbar, dPhi, dGam, dcbar, ddbar, tau, dtau = self._stacked()
+        om, N = st.speed_index, st.substeps
+        Phi, Gam, cbar, dbar, dPhi, dGam, dcbar, ddbar, tau, dtau, checks = self._stacked()
         G = rows.size
         x = sim.x[rows, k].copy()                               # (G, ns)
         ue = self.ueff[rows, k]
         disp = np.zeros(G)
         sens = self.sens
         P = len(self.free)
-        s = np.swapaxes(sim.sx[rows, k], -1, -2).copy() if sens else np.zeros((G, 0, st.n_states))
+        s = np.swapaxes(sim.sx[rows, k], -1, -2).copy() if sens else None   # (G, P, ns)
         sd = np.zeros((G, P))
         du = self.dueff[rows, k] if (sens and self.q_dz >= 0) else None
-        W = np.empty((G, 2))
-        W[:, 0] = ue
-        for _ in range(st.substeps):
-            w = x[:, om]
-            drive = x @ self.cx + self.cu * ue + self.c0
+        j = np.zeros(G, dtype=int)                              # substeps done
+        steps = np.arange(N)
+        for _ in range(4 * N + 4):
+            a = np.flatnonzero(j < N)
+            if a.size == 0:
+                break
+            xa, uea = x[a], ue[a]
+            w = xa[:, om]
+            drive = xa @ self.cx + self.cu * uea + self.c0
             d = np.where(w > 0, 1, np.where(w < 0, -1,
                          np.where(drive > self.fp, 1, np.where(drive < -self.fn, -1, 0))))
             mi = np.where(d > 0, 0, np.where(d < 0, 1, 2))
-            Ph, Ga = Phi[mi], Gam[mi]
-            W[:, 1] = tau[mi]
-            nx = (Ph @ x[:, :, None])[..., 0] + (Ga @ W[:, :, None])[..., 0]
-            # an event inside the substep: the speed reaches zero, or a stuck drive leaves
-            # the band
-            moving = d != 0
-            event = moving & (nx[:, om] * d <= 0.0)
-            if st.kind == "motor":
-                drive_end = nx @ self.cx + self.c0
-                event |= ~moving & ~self._in_band(drive_end)
-            ok = ~event
-            disp += np.where(ok, np.einsum("gj,gj->g", cbar[mi], x)
-                             + np.einsum("gj,gj->g", dbar[mi], W), 0.0)
+            W = np.stack([uea, tau[mi]], axis=-1)
+            # the first substep (of those left) with an event: the speed reaches zero, or a
+            # stuck drive leaves the band at its end
+            vals = np.einsum("gqc,gc->gq", checks[mi], np.concatenate([xa, W], axis=-1))
+            left = steps[None, :] < (N - j[a])[:, None]
+            moving = (d != 0)[:, None]
+            bad = np.where(moving, vals * d[:, None] <= 0.0,
+                           ~self._in_band(vals + self.c0)) & left
+            event = bad.any(axis=1)
+            q = np.where(event, bad.argmax(axis=1), N - j[a])   # clean substeps first
+            x[a] = (Phi[mi, q] @ xa[:, :, None])[..., 0] + (Gam[mi, q] @ W[:, :, None])[..., 0]
+            disp[a] += np.einsum("gj,gj->g", cbar[mi, q], xa) + np.einsum("gj,gj->g",
+                                                                          dbar[mi, q], W)
             if sens:
-                dt_ = dtau[mi][:, :, None]                        # (G, P, 1)
-                nsd = ((dcbar[mi] @ x[:, :, None])[..., 0] + (ddbar[mi] @ W[:, :, None])[..., 0]
-                       + dbar[mi][:, 1, None] * dt_[..., 0] + (s @ cbar[mi][:, :, None])[..., 0])
-                ns_ = (np.einsum("gij,gpj->gpi", Ph, s) + (dPhi[mi] @ x[:, None, :, None])[..., 0]
-                       + (dGam[mi] @ W[:, None, :, None])[..., 0] + Ga[:, None, :, 1] * dt_)
+                sa = s[a]
+                Ga = Gam[mi, q]
+                dt_ = dtau[mi]                                   # (g, P)
+                sd[a] += ((dcbar[mi, q] @ xa[:, :, None])[..., 0]
+                          + (ddbar[mi, q] @ W[:, :, None])[..., 0]
+                          + dbar[mi, q][:, 1, None] * dt_ + (sa @ cbar[mi, q][:, :, None])[..., 0])
+                ns_ = (np.einsum("gij,gpj->gpi", Phi[mi, q], sa)
+                       + (dPhi[mi, q] @ xa[:, None, :, None])[..., 0]
+                       + (dGam[mi, q] @ W[:, None, :, None])[..., 0]
+                       + Ga[:, None, :, 1] * dt_[:, :, None])
                 if du is not None:
-                    nsd[:, self.q_dz] += dbar[mi][:, 0] * du
-                    ns_[:, self.q_dz] += du[:, None] * Ga[:, None, :, 0][:, 0]
-                sd += np.where(ok[:, None], nsd, 0.0)
-            for g in np.flatnonzero(event):
-                xg, sg, dd, dsd = self._exact(x[g], s[g], ue[g],
+                    ns_[:, self.q_dz] += du[a][:, None] * Ga[:, :, 0]
+                    sd[a, self.q_dz] += dbar[mi, q][:, 0] * du[a]
+                s[a] = ns_
+            j[a] += q
+            for g in a[event]:
+                xg, sg, dd, dsd = self._exact(x[g], None if s is None else s[g], ue[g],
                                               None if du is None else du[g])
-                nx[g] = xg
+                x[g] = xg
                 disp[g] += dd
                 if sens:
-                    ns_[g] = sg
+                    s[g] = sg
                     sd[g] += dsd
-            x = nx
-            if sens:
-                s = ns_
+                j[g] += 1
         sim.x[rows, k + 1] = x
         sim.disp[rows, k] = disp
         if sens:
@@ -498,7 +502,7 @@ class _Context:
         nx = f.Phi @ x + f.Gam @ w
         dd = float(f.cbar @ x + f.dbar @ w)
         if not self.sens:
-            return nx, s, dd, None
+            return nx, None, dd, None
         ns_ = s @ f.Phi.T + f.dPhi @ x + f.dGam @ w + np.outer(dtau, f.Gam[:, 1])
         dsd = f.dcbar @ x + f.ddbar @ w + f.dbar[1] * dtau + s @ f.cbar
         if du is not None:
@@ -517,7 +521,7 @@ class _Context:
         om = st.speed_index
         remaining = self.h
         x = x.copy()
-        s = s.copy()
+        s = s.copy() if s is not None else None
         disp = 0.0
         dsd = np.zeros(len(self.free))
         forced = 0
