@@ -435,14 +435,17 @@ def read_csv_columns(path: str | Path, cols: list[tuple[str, str]]) -> tuple[lis
     DataError
         Missing file, no data rows, an unknown column, non-numeric values.
     """
+    from motorid.datasets import open_text
+
     path = str(path)
     try:
-        with open(path, encoding="utf-8", newline="") as fh:
+        with open_text(path) as fh:   # .csv or .csv.gz
             lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
     except FileNotFoundError:
-        raise DataError(f"CSV file {path!r} not found") from None
-    except OSError as e:
-        raise DataError(f"cannot read {path!r}: {e.strerror or e}") from None
+        raise DataError(f"CSV file {path!r} not found (a path, or a dataset shipped with "
+                        "motorid: emps, emps-pulses)") from None
+    except (OSError, EOFError, UnicodeDecodeError) as e:
+        raise DataError(f"cannot read {path!r}: {getattr(e, 'strerror', None) or e}") from None
     if len(lines) < 2:
         raise DataError(f"{path}: needs a header line and data rows")
     header = [h.strip() for h in next(csv.reader([lines[0]]))]

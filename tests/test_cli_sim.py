@@ -179,7 +179,15 @@ def test_sessions_table_lists_the_run(paper_session, capsys):
 
 @pytest.mark.slow
 def test_prbs_run_on_the_uno_rig_fits_the_mean_speed_model(tmp_path):
-    r = motorid("run", "--sim", "--config", "uno", "--experiments", "2", "--quiet",
+    # the uno rig with a light Coulomb friction and no dead zone: nearly what a linear model
+    # can match (the shipped rig's realistic friction and dead zone are for the physical model)
+    from motorid.config import resolve_config_path
+
+    uno = resolve_config_path("uno").read_text(encoding="utf-8").splitlines()
+    linear = [("friction = 2.0e-3" if ln.startswith("friction =") else
+               "deadzone = 0.0" if ln.startswith("deadzone =") else ln) for ln in uno]
+    (tmp_path / "uno_linear.toml").write_text("\n".join(linear) + "\n", encoding="utf-8")
+    r = motorid("run", "--sim", "--config", "uno_linear.toml", "--experiments", "2", "--quiet",
                 "--no-plots", "--out", "out", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     folder = _only_session(tmp_path / "out")

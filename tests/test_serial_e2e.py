@@ -116,8 +116,10 @@ def paper_toml(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def uno_toml(tmp_path_factory) -> Path:
     # PRBS 3..9 V at 1 kHz, 1,000 samples per experiment, 32 per block; a rest of about
-    # 7 mechanical time constants, so the second experiment also starts from rest
-    return study_config(tmp_path_factory.mktemp("cfg"), "uno", experiments="2", rest="0.4")
+    # 7 mechanical time constants, so the second experiment also starts from rest; the rig
+    # with a light Coulomb friction and no dead zone, so that the linear models can match it
+    return study_config(tmp_path_factory.mktemp("cfg"), "uno", experiments="2", rest="0.4",
+                        friction="2.0e-3", deadzone="0.0")
 
 
 @pytest.fixture(scope="module")
@@ -162,7 +164,7 @@ def test_paper_study_over_the_emulator_matches_a_sim_session(tmp_path, emulator,
 
 @pytest.mark.slow
 def test_prbs_at_1khz_has_no_gaps_and_finds_the_motor(tmp_path, emulator, uno_toml):
-    emu = emulator("--config", "uno")
+    emu = emulator("--config", str(uno_toml))
     done = motorid_run("--port", emu.path, "--config", str(uno_toml), out=tmp_path)
     assert done.returncode == 0, done.stderr
     path, session = session_of(tmp_path)

@@ -669,11 +669,13 @@ def _optimise(problem: _Problem, x0: np.ndarray, lower: np.ndarray, max_evaluati
                         max_nfev=min(FIRST_STAGE_EVALUATIONS, max_evaluations), **opts)
     x, nfev = res.x, res.nfev
     if stop.stopped:
-        return x, nfev, (f"the fit improved by less than {STATISTICAL_TOLERANCE:g} "
+        return x, nfev, (f"converged: the fit improved by less than {STATISTICAL_TOLERANCE:g} "
                          "standard errors in two iterations")
-    if res.status > 0 or nfev >= max_evaluations:
-        return x, nfev, res.message
-    message = res.message
+    if res.status > 0:
+        return x, nfev, f"converged: {_plain(res.message)}"
+    if nfev >= max_evaluations:
+        return x, nfev, f"stopped after {nfev} evaluations"
+    message = f"stopped after {nfev} evaluations"
     kept = -1
     for _ in range(4):   # the subspace grows as the residual falls (noise-free data: to all)
         r, J = problem.evaluate(x)
@@ -697,9 +699,15 @@ def _optimise(problem: _Problem, x0: np.ndarray, lower: np.ndarray, max_evaluati
                              method="lm", x_scale="jac",
                              max_nfev=max(max_evaluations - nfev, 1), **opts)
         x, nfev = at(res2.x), nfev + res2.nfev
-        message = (f"{res2.message} (in the {kept} directions the data determine, of "
-                   f"{len(x)})")
+        done = "converged" if res2.status > 0 else f"stopped after {nfev} evaluations"
+        message = (f"{done} in the {kept} of {len(x)} directions the data determine"
+                   + (f": {_plain(res2.message)}" if res2.status > 0 else ""))
     return x, nfev, message
+
+
+def _plain(message: str) -> str:
+    """scipy's termination message without its backquotes and full stop."""
+    return message.replace("`", "").rstrip(".")
 
 
 def _torque_scale(structure: Structure, p: Mapping[str, float], batches: list[_Batch]) -> float:
@@ -928,17 +936,23 @@ def _advice(structure, known, free, structural, practical, has_current) -> list[
                    "b/a and the friction torques /a (K unchanged) give the same speed for any "
                    "a > 0. Give one of them — an ohmmeter reading of R is easiest (known R, "
                    "--known R=2.1) — or measure the current.")
-    rest = (structural | practical) - {"R"} - ({"L", "J", "b", "b_pos", "b_neg", "Fc", "Fc_pos",
-                                               "Fc_neg", "tau0"} if scale else set())
-    if rest & {"L", "K", "J", "b", "b_pos", "b_neg"}:
+    undetermined = structural | practical
+    rest = undetermined - {"R"} - ({"L", "J", "b", "b_pos", "b_neg", "Fc", "Fc_pos",
+                                    "Fc_neg", "tau0"} if scale else set())
+    if rest & {"K", "J", "b", "b_pos", "b_neg"}:
         have = set(known)
-        options = [n for n in ("L", "K", "J", "b") if n not in have]
-        hint = ", ".join("Kv (rpm/V, datasheet)" if n == "K" else n for n in options)
-        out.append("The split of the damping between viscous friction b and the back-EMF "
-                   "K²/R is not determined: the linear part of the speed gives only the gain "
-                   "and two poles. Coulomb friction acting on the shaft (reversals, stops) "
-                   f"can separate them, but not in these data. Give one more of {hint}, "
-                   "or measure the current.")
+        options = [n for n in ("K", "J", "b") if n not in have]
+        if "L" not in have and "L" in undetermined:
+            options.insert(0, "L")
+        hint = ", ".join("Kv (rpm/V, from the datasheet)" if n == "K" else
+                         ("b (b=0 when the viscous friction is small against the back-EMF "
+                          "damping K²/R, as in most small motors)" if n == "b" else n)
+                         for n in options)
+        out.append("The split of the damping between the viscous friction b and the "
+                   "back-EMF damping K²/R is not determined: the linear part of the speed "
+                   "gives only the gain and two poles, and the Coulomb friction acting on the "
+                   "shaft (at reversals and stops) did not separate them in these data. "
+                   f"Give one of {hint}; or measure the current.")
     if {"u_dz", "Fc", "Fc_pos", "Fc_neg"} & practical and not out:
         out.append("The dead zone and Coulomb friction are hard to tell apart when the input "
                    "never opposes the motion; excite both directions (reversals) or hold the "
