@@ -48,6 +48,10 @@ __all__ = [
     "min_fit_length",
     "PAPER_RESULTS",
     "LABELS",
+    "physical_experiments",
+    "physical_fit",
+    "physical_truth",
+    "physical_measurement",
 ]
 
 PAPER_RESULTS: dict[str, dict[str, Any]] = {
@@ -157,6 +161,8 @@ class StudyResult:
     """``(t, u, y)`` of one recorded experiment, for the report's plot of one experiment."""
     not_at_rest: list[dict[str, Any]] = field(default_factory=list)
     """Experiments whose first sample shows the motor still turning (see :data:`REST_TOLERANCE`)."""
+    physical: Any = None
+    """The physical model (:class:`motorid.ident.physical.PhysicalModel`), when one was fitted."""
 
     @property
     def param_names(self) -> list[str]:
@@ -226,6 +232,8 @@ class StudyResult:
         }
         if self.true is not None:
             out["true"] = {k: v for k, v in self.true.items() if k != "model"}
+        if self.physical is not None:
+            out["physical"] = self.physical.to_dict()
         return out
 
 
@@ -600,3 +608,72 @@ def _crb(result: StudyResult, data: list, true: Any) -> dict[str, Any] | None:
             "covariance": cov.tolist(), "n_experiments": len(result.experiment_ids),
             "note": "bound on the covariance of the pooled OE estimate; the OE row's "
                     "covariance should be close to it"}
+
+
+# -- the physical model ----------------------------------------------------------------------
+
+def physical_experiments(records: Sequence[ExperimentRecord], dt: float
+                         ) -> tuple[list[ident.Experiment], list[str]]:
+    """The records as experiments for :func:`motorid.ident.physical.fit_physical`, and notes.
+
+    The physical model is simulated from rest, so each record gives its first contiguous
+    piece only, and only when that piece starts at sample 0 (after a gap the motor's state is
+    unknown). A record that carries the current (``record.i``) passes it on.
+    """
+    out: list[ident.Experiment] = []
+    notes: list[str] = []
+    for rec in records:
+        pieces = rec.pieces_kt
+        if not pieces or len(pieces[0][0]) < 3 or int(pieces[0][0][0]) != 0:
+            notes.append(f"experiment {rec.experiment_id}: no samples from rest (its first "
+                         "samples were lost); left out of the physical fit")
+            continue
+        k, t, u, y = pieces[0]
+        i = getattr(rec, "i", None)
+        if i is not None:
+            i = np.asarray(i)[: len(k)]
+        out.append(ident.Experiment(u, y, dt, t=t, i=i))
+        if len(pieces) > 1:
+            notes.append(f"experiment {rec.experiment_id}: fitted up to its first gap "
+                         f"({len(k)} of {len(rec.k)} samples)")
+    return out, notes
+
+
+def physical_measurement(encoder_cpr: int | None) -> str:
+    """What a device's speed samples are: the encoder's mean speed, or ω at the instant."""
+    return "mean_speed" if encoder_cpr else "speed"
+
+
+def physical_truth(config: Config, structure: Any) -> dict[str, float] | None:
+    """The true parameters of a simulated rig in ``structure``'s names (``None`` when the
+    configured motor has K1 ≠ K2: no SI motor has, so nothing can be compared)."""
+    if structure.kind != "motor":
+        return None
+    m, rig = config.sim.motor, config.sim.rig
+    if not math.isclose(m.K1, m.K2, rel_tol=1e-12):
+        return None
+    load = rig.load.torque if rig.load.kind == "constant" else 0.0
+    fn = rig.friction if rig.friction_negative is None else rig.friction_negative
+    b_neg = m.b if rig.viscous_negative is None else rig.viscous_negative
+    truth = {"R": m.R, "L": m.L, "K": m.K1, "J": m.J, "b": m.b, "b_pos": m.b, "b_neg": b_neg,
+             "Fc": rig.friction, "Fc_pos": rig.friction, "Fc_neg": fn,
+             "tau0": rig.torque_offset + load, "u_dz": rig.deadzone}
+    return {n: float(truth[n]) for n in structure.parameters}
+
+
+def physical_fit(records: Sequence[ExperimentRecord], dt: float, structure: Any,
+                 known: dict[str, float] | None = None,
+                 true: dict[str, float] | None = None) -> tuple[Any, list[str]]:
+    """Fit the physical model to a run's records; returns the model and notes on the data.
+
+    Raises
+    ------
+    DataError
+        No record starts at rest.
+    """
+    from motorid.ident.physical import fit_physical
+
+    experiments, notes = physical_experiments(records, dt)
+    if not experiments:
+        raise DataError("no experiment has samples from rest to fit the physical model to")
+    return fit_physical(experiments, structure, known, true=true), notes

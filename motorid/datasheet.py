@@ -103,7 +103,10 @@ def format_value(value: float | None, std: float | None, unit: str, *,
     return f"{v:.{digits}f}", "" if s is None else f"{s:.{digits}f}", shown
 
 
-def _row(q: Quantity) -> CardRow:
+_MECHANICAL_LABELS = {"tau_m": "mechanical time constant M/Fv"}
+
+
+def _row(q: Quantity, kind: str = "motor") -> CardRow:
     ref = q.value if q.value is not None else q.true
     if q.value is not None:
         value, std, unit = format_value(q.value, q.std, q.unit)
@@ -115,12 +118,13 @@ def _row(q: Quantity) -> CardRow:
     true = ""
     if q.true is not None:
         # the digits of the estimate (or its std), the prefix of the estimate
-        true, _, _ = format_value(q.true, q.std, q.unit, like=ref)
-        if q.value is not None and q.std is None and "e" not in value:
-            digits = len(value.split(".")[1]) if "." in value else 0
-            true = f"{q.true / _scale(q.unit, ref)[0]:.{digits}f}"
+        if q.status == "known":   # its own digits: a given value may differ from the truth
+            true, _, _ = format_value(q.true, None, q.unit, like=ref or q.true)
+        else:
+            true, _, _ = format_value(q.true, q.std, q.unit, like=ref)
     z = "" if q.z is None else f"{q.z:+.1f}"
-    label = _LABELS.get(q.name, q.description)
+    label = (_MECHANICAL_LABELS.get(q.name) if kind != "motor" else None) or \
+        _LABELS.get(q.name, q.description)
     status = {"estimated": "", "known": "given", "not determined": "not determined"}[q.status]
     note = q.note if q.status == "not determined" else ""
     return CardRow(q.name, q.symbol, label, value, std, crb, unit, status, true, z, note or "")
@@ -131,7 +135,8 @@ def card_rows(model: PhysicalModel) -> list[CardRow]:
     quantities = {q.name: q for q in model.quantities()}
     order = _ORDER_MOTOR if model.structure.kind == "motor" else tuple(quantities)
     names = [n for n in order if n in quantities] + [n for n in quantities if n not in order]
-    return [_row(quantities[n]) for n in names if n != "Kt"]   # Kt is the row of K
+    kind = model.structure.kind
+    return [_row(quantities[n], kind) for n in names if n != "Kt"]   # Kt is the row of K
 
 
 def _title(model: PhysicalModel) -> str:

@@ -23,7 +23,7 @@ def _matlab_name(name: str) -> str:
     return out if out[:1].isalpha() else f"m_{out}"
 
 
-def export_mat(models: dict[str, Any], path: str | Path) -> Path:
+def export_mat(models: dict[str, Any], path: str | Path, physical: Any = None) -> Path:
     """Write ``models`` (key → Model) to a MATLAB ``.mat`` file.
 
     Parameters
@@ -32,6 +32,8 @@ def export_mat(models: dict[str, Any], path: str | Path) -> Path:
         Estimates by name (``Model`` objects, or their ``to_dict()`` form).
     path : path
         File to write.
+    physical : PhysicalModel, optional
+        Also written, as the struct ``physical`` (:meth:`PhysicalModel.to_mat`).
     """
     from scipy.io import savemat
 
@@ -49,6 +51,8 @@ def export_mat(models: dict[str, Any], path: str | Path) -> Path:
             "na": float(m.na), "nb": float(m.nb), "nk": float(m.nk),
             "method": str(m.method),
         }
+    if physical is not None:
+        out["physical"] = physical.to_mat()
     path = Path(path)
     savemat(path, out, oned_as="row")
     return path

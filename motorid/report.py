@@ -276,7 +276,7 @@ def write_results(folder: Path, result: StudyResult, meta: dict[str, Any],
     models = dict(result.models)
     if result.true is not None:
         models["true"] = result.true["model"]
-    export_mat(models, Path(folder) / "models.mat")
+    export_mat(models, Path(folder) / "models.mat", physical=result.physical)
     write_report(folder, result, meta, plots=plots)
 
 
@@ -320,6 +320,10 @@ def write_report(folder: Path, result: StudyResult, meta: dict[str, Any],
         markdown_table(result),
         "",
     ]
+    if result.physical is not None:   # the datasheet card of the physical model
+        from motorid.datasheet import card_markdown
+
+        lines += [card_markdown(result.physical), ""]
     if result.paper:
         lines += ["The paper's rows are its eq. (14)–(16), converted from its "
                   "P = [−a1, −a2, b1, b2].", ""]

@@ -143,6 +143,30 @@ def default_blueprint(param_names: list[str], methods: list[str]) -> Any:
     )
 
 
+def log_physical(rec: Any, result: Any) -> None:
+    """The physical model of a run, when there is one: its datasheet card (Markdown) at
+    ``physical/card`` and, at ``physical/speed`` on the ``t_exp`` timeline, the speed it
+    simulates for the example experiment (from the input alone, friction and dead zone
+    included), to set against ``y``."""
+    import rerun as rr
+
+    model = getattr(result, "physical", None)
+    if model is None:
+        return
+    from motorid.datasheet import card_markdown
+
+    rec.log("physical/card", rr.TextDocument(card_markdown(model),
+                                             media_type=rr.MediaType.MARKDOWN), static=True)
+    if result.example is not None and len(result.example[0]) > 1:
+        t, u, _y = result.example
+        rec.log("physical/speed", rr.SeriesLines(names=["physical model, simulated"],
+                                                 colors=[[230, 120, 0]], widths=[1.5]),
+                static=True)
+        rec.send_columns("physical/speed",
+                         indexes=[rr.TimeColumn("t_exp", duration=_td(np.asarray(t) - t[0]))],
+                         columns=_scalars(model.simulate(np.asarray(u, dtype=float))))
+
+
 class RerunSink(SinkBase):
     """Runner :class:`~motorid.sink.Sink` writing the session's Rerun recording.
 
@@ -298,6 +322,7 @@ class RerunSink(SinkBase):
                          static=True)
             self.rec.send_columns(f"step/{name}", indexes=[rr.TimeColumn("t_exp", duration=tt)],
                                   columns=_scalars(y))
+        log_physical(self.rec, result)
         if result.continuous_step is not None:
             tc, yc = result.continuous_step
             self.rec.log("step/continuous", rr.SeriesLines(names=[result.label("continuous")],

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from motorid.argtypes import positive_float
+from motorid.cli import physical
 from motorid.cli.common import EXIT_OK, EXIT_USAGE, UsageError, err
 
 __all__ = ["add_parser", "cmd"]
@@ -32,6 +33,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "position column)")
     f.add_argument("--save", metavar="FILE", help="--csv: write the models as JSON to FILE")
     f.add_argument("--no-plots", action="store_true", help="report.md without PNG plots")
+    physical.add_fit_arguments(f)
     f.set_defaults(func=cmd)
 
 
@@ -77,6 +79,8 @@ def cmd(args: argparse.Namespace) -> int:
     from motorid.config import ConfigError
     from motorid.session import SessionError
 
+    if physical.handles(args):
+        return physical.fit_command(args)
     try:
         if args.csv:
             if args.session:

@@ -7,6 +7,7 @@ import sys
 from typing import Any
 
 from motorid.argtypes import count, positive_int
+from motorid.cli import physical
 from motorid.cli.common import (
     EXIT_FAILED,
     EXIT_INTERRUPTED,
@@ -70,6 +71,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--no-plots", action="store_true",
                    help="write report.md without its PNG plots (faster)")
     r.add_argument("--quiet", action="store_true", help="no progress bar and no table")
+    physical.add_run_arguments(r)
     r.set_defaults(func=cmd)
 
 
@@ -105,7 +107,8 @@ def cmd(args: argparse.Namespace) -> int:
 
     try:
         cfg = load_study_config(args.config, args)
-    except ConfigError as e:
+        physical_sinks = physical.run_sinks(args, cfg)
+    except (ConfigError, physical.UsageError) as e:
         err(str(e))
         return EXIT_USAGE
     if args.realtime and (args.port is not None or args.can is not None):
@@ -145,7 +148,7 @@ def cmd(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     rerun = RerunSink(session.path / "recording.rrd", viewer=args.viewer, connect=args.connect)
     show = not args.quiet
-    sinks: list[Any] = [session, rerun] + ([ProgressBar()] if show else [])
+    sinks: list[Any] = [session, *physical_sinks, rerun] + ([ProgressBar()] if show else [])
     runner = Runner(transport, cfg, sinks=sinks)
     print(f"session {session.path}", file=sys.stderr)
     try:
@@ -169,5 +172,6 @@ def cmd(args: argparse.Namespace) -> int:
     write_results(session.path, result, session.meta, plots=not args.no_plots)
     if show:
         print_results(result)
+    physical.print_run(result, physical_sinks, show)
     print(f"session complete: {session.path}")
     return EXIT_OK

@@ -792,10 +792,12 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
         if pi.sign != "any" and judged > UNDETERMINED_RELATIVE_STD * max(abs(value),
                                                                           1e-300):
             practical.add(n)
-            pct = 100.0 * judged / abs(value) if value else float("inf")
+            if value:
+                why = f"the data determine it only to ±{100.0 * judged / abs(value):.0f} %"
+            else:
+                why = f"the data do not bound it away from 0 (± {judged:.2g} {pi.unit})"
             params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, None, None,
-                                 "not determined", note=f"the data determine it only to "
-                                 f"±{pct:.0f} %")
+                                 "not determined", note=why)
             continue
         params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, value, std, "estimated",
                              crb_std)
@@ -819,7 +821,8 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
                                  ("known" if ok else "not determined"),
                                  crb_std if ok else None, note=how if ok else why)
     undetermined = [n for n, q in params.items() if q.value is None]
-    advice = _advice(structure, known, free, structural, practical, bool(items[0].i is not None))
+    advice = _advice(structure, known, free, set(undetermined), bool(items[0].i is not None),
+                     problem.batches)
     ident_info = {
         "null_dimension": int(V_null.shape[0]) if P else 0,
         "undetermined": undetermined,
@@ -925,24 +928,23 @@ def _derived(model, f, V_null, scale, rel, cov=None, at=None, gn=None, floor_cov
     return value, std, True, None
 
 
-def _advice(structure, known, free, structural, practical, has_current) -> list[str]:
+def _advice(structure, known, free, undetermined, has_current, batches) -> list[str]:
     """What would determine the undetermined parameters, in plain sentences."""
-    out = []
-    if structure.kind != "motor" or not (structural | practical):
+    out: list[str] = []
+    if not undetermined:
         return out
-    scale = {"R", "L", "J"} & structural
-    if scale and not has_current:
+    u = np.concatenate([b.u.ravel() for b in batches])
+    y = np.concatenate([b.y.ravel() for b in batches])
+    magnitudes = np.unique(np.round(np.abs(u[np.abs(u) > 0]), 9))
+    both_ways = bool((u > 0).any() and (u < 0).any() or (y > 0).any() and (y < 0).any())
+    if structure.kind == "motor" and "R" in undetermined and not has_current:
         out.append("From voltage and speed alone a common scale is missing: R·a, L·a, J/a, "
                    "b/a and the friction torques /a (K unchanged) give the same speed for any "
-                   "a > 0. Give one of them — an ohmmeter reading of R is easiest (known R, "
-                   "--known R=2.1) — or measure the current.")
-    undetermined = structural | practical
-    rest = undetermined - {"R"} - ({"L", "J", "b", "b_pos", "b_neg", "Fc", "Fc_pos",
-                                    "Fc_neg", "tau0"} if scale else set())
-    if rest & {"K", "J", "b", "b_pos", "b_neg"}:
-        have = set(known)
-        options = [n for n in ("K", "J", "b") if n not in have]
-        if "L" not in have and "L" in undetermined:
+                   "a > 0. Give one of them — an ohmmeter reading of R is easiest (known "
+                   "R=2.1, --known R=2.1) — or measure the current.")
+    if structure.kind == "motor" and "K" in undetermined and not has_current:
+        options = [n for n in ("K", "J", "b") if n not in known]
+        if "L" not in known and "L" in undetermined:
             options.insert(0, "L")
         hint = ", ".join("Kv (rpm/V, from the datasheet)" if n == "K" else
                          ("b (b=0 when the viscous friction is small against the back-EMF "
@@ -953,10 +955,19 @@ def _advice(structure, known, free, structural, practical, has_current) -> list[
                    "gives only the gain and two poles, and the Coulomb friction acting on the "
                    "shaft (at reversals and stops) did not separate them in these data. "
                    f"Give one of {hint}; or measure the current.")
-    if {"u_dz", "Fc", "Fc_pos", "Fc_neg"} & practical and not out:
-        out.append("The dead zone and Coulomb friction are hard to tell apart when the input "
-                   "never opposes the motion; excite both directions (reversals) or hold the "
-                   "dead zone at a known value.")
+    if structure.deadzone and len(magnitudes) == 1 and (undetermined - {"R", "L"}):
+        out.append(f"The input takes one magnitude only (|u| = {magnitudes[0]:g}): a dead zone "
+                   "then acts as an input gain and cannot be told from K, J, b and the "
+                   "friction. Excite at two or more amplitudes (e.g. a PRBS between −4 V and "
+                   "+9 V).")
+    if structure.deadzone and structure.friction != "none" and not both_ways and \
+            {"u_dz", "Fc", "Fc_pos", "Fc_neg"} & undetermined:
+        out.append("The motor never reversed: the dead zone and the Coulomb friction then act "
+                   "as one offset (their sum, the break-away voltage, is determined). Drive "
+                   "both ways, or give one of them as known.")
+    if not out and undetermined:
+        out.append("Longer or richer excitation (both directions, several amplitudes, stops "
+                   "and reversals) or a known value of one of them would determine them.")
     return out
 
 

@@ -166,7 +166,8 @@ def derived_quantities(structure: Structure) -> dict[str, tuple[str, str, str, A
     else:
         fvpos = (lambda p: p["Fv_pos"]) if asym else (lambda p: p["Fv"])
         g = float(structure.input_gain)
-        out["gain"] = ("G0", "(speed)/(input)", "static gain (linear part)",
+        speed = "m/s" if structure.motion == "linear" else "rad/s"
+        out["gain"] = ("G0", f"({speed})/u", "static gain (linear part), per unit of input",
                        lambda p: g / fvpos(p), "G0 = g / Fv")
         out["tau_m"] = ("τm", "s", "mechanical time constant", lambda p: p["M"] / fvpos(p),
                         "τm = M / Fv")
@@ -377,6 +378,33 @@ class PhysicalModel:
             "identifiability": self.identifiability,
             "fit": self.fit,
             "linear": self.to_linear().to_dict(),
+        }
+
+    def to_mat(self) -> dict[str, Any]:
+        """A MATLAB struct (for :func:`scipy.io.savemat`): each quantity as a struct of
+        ``value``, ``std``, ``crb_std``, ``true`` (NaN where there is none), ``unit`` and
+        ``status``; the linear part as ``A``, ``B``, ``Ts``; ``covariance`` and ``crb`` of the
+        fitted parameters named in ``free``."""
+        def num(x):
+            return float("nan") if x is None else float(x)
+
+        def quantity(q: Quantity) -> dict[str, Any]:
+            return {"value": num(q.value), "std": num(q.std), "crb_std": num(q.crb_std),
+                    "true": num(q.true), "unit": q.unit, "status": q.status}
+
+        lin = self.to_linear()
+        P = len(self.free)
+        return {
+            "structure": self.structure.describe(),
+            "Ts": float(self.dt),
+            "parameters": {n: quantity(q) for n, q in self.parameters.items()},
+            "derived": {n: quantity(q) for n, q in self.derived.items()},
+            "free": " ".join(self.free),
+            "covariance": (np.zeros((P, P)) if self.covariance is None
+                           else np.asarray(self.covariance, dtype=float)),
+            "crb": np.zeros((P, P)) if self.crb is None else np.asarray(self.crb, dtype=float),
+            "A": np.asarray(lin.a, dtype=float).reshape(1, -1),
+            "B": np.asarray(lin.b, dtype=float).reshape(1, -1),
         }
 
     @staticmethod
