@@ -8,10 +8,14 @@ import numpy as np
 import pytest
 
 from motorid.cli import main
+from motorid.datasets import shipped_datasets
+
+EMPS = shipped_datasets()["emps"]
+"""The EMPS estimation set shipped with motorid (DATA_EMPS.csv.gz)."""
 
 
-def test_emps_velocity_from_position_gives_a_first_order_model(datasets_dir, tmp_path, capsys):
-    csv = datasets_dir / "emps" / "DATA_EMPS.csv"
+def test_emps_velocity_from_position_gives_a_first_order_model(tmp_path, capsys):
+    csv = EMPS
     out = tmp_path / "emps.json"
     code = main(["fit", "--csv", str(csv), "--u", "vir", "--y", "qm", "--t", "t",
                  "--derivative", "--orders", "1", "1", "1", "--method", "arx", "oe",
@@ -37,8 +41,8 @@ def test_emps_velocity_from_position_gives_a_first_order_model(datasets_dir, tmp
     assert m["metrics"]["oe"]["rmse_simulation"] < 0.3 * np.std(v)
 
 
-def test_csv_needs_exactly_one_time_base(datasets_dir, capsys):
-    csv = datasets_dir / "emps" / "DATA_EMPS.csv"
+def test_csv_needs_exactly_one_time_base(capsys):
+    csv = EMPS
     assert main(["fit", "--csv", str(csv), "--u", "vir", "--y", "qm"]) == 2
     assert "exactly one of --dt" in capsys.readouterr().err
 
@@ -55,10 +59,10 @@ def test_dcmotor_generator_by_column_index_and_dt(datasets_dir, tmp_path, capsys
     assert abs(m["models"]["arx"]["theta"][0]) < 1  # a stable first-order fit
 
 
-def test_oe_starts_from_iv_where_sriv_fails_on_too_high_orders(datasets_dir, tmp_path, capsys):
+def test_oe_starts_from_iv_where_sriv_fails_on_too_high_orders(tmp_path, capsys):
     # the EMPS velocity is close to first order: at (2, 2, 1) SRIV's prefiltered instruments
     # are singular, and OE must still be fitted, from the IV estimate
-    csv = datasets_dir / "emps" / "DATA_EMPS.csv"
+    csv = EMPS
     out = tmp_path / "emps2.json"
     code = main(["fit", "--csv", str(csv), "--u", "vir", "--y", "qm", "--t", "t",
                  "--derivative", "--orders", "2", "2", "1", "--method", "arx", "sriv", "oe",

@@ -53,9 +53,11 @@ UNDETERMINED_RELATIVE_STD = 0.5
 """A positive parameter whose standard deviation exceeds this share of its value is reported
 as not determined by the data (its ± would span most of its range)."""
 
-NULL_TOLERANCE = 1e-7
-"""Singular values below this share of the largest (of the relatively scaled Jacobian) are
-directions the data cannot see at all (an exact symmetry of the model)."""
+NULL_TOLERANCE = 1e-10
+"""Singular values below this share of the largest (of the relatively scaled Jacobian, each
+channel's block normalised) are directions the data cannot see at all: an exact symmetry of
+the model sits at rounding (1e-16); a direction the data barely see, with its huge standard
+deviation, stays above and is judged by that."""
 
 UNCONVERGED_STEP = 1.0
 """A parameter that one more Gauss–Newton step from the final point would move by more than
@@ -119,6 +121,7 @@ class _Batch:
     """Experiments of one length: ``u``, ``y`` (and ``i``) as experiments × samples."""
 
     def __init__(self, items: list[Experiment]) -> None:
+        self.dt = items[0].dt
         self.u = np.concatenate([np.atleast_2d(e.u) for e in items])
         self.y = np.concatenate([np.atleast_2d(e.y) for e in items])
         self.i = (np.concatenate([np.atleast_2d(e.i) for e in items])
@@ -134,18 +137,28 @@ def _batches(items: list[Experiment]) -> list[_Batch]:
 
 # -- the start -------------------------------------------------------------------------------
 
-def _linear_start(items: list[Experiment], structure: Structure
+def _linear_start(items: list[Experiment], structure: Structure,
+                  offsets: tuple[float, float] | None = None
                   ) -> tuple[float, float, float | None]:
     """Static gain, slow (mechanical) pole and fast (electrical) pole of motorid's linear
     output-error model; the fast pole is ``None`` where the model does not resolve it (a
-    discrete pole at or left of zero: an electrical time constant below the sample period)."""
+    discrete pole at or left of zero: an electrical time constant below the sample period).
+
+    ``offsets = (u_F, u_dz)``: fit the input ``u − u_F sgn(y) − u_dz sgn(u)`` instead — the
+    Coulomb friction and dead zone taken out as the input offsets they roughly are, so that
+    they do not bias the gain and the poles."""
     from motorid import ident
 
     if structure.kind == "motor":
         orders = (2, 2, 1) if structure.measurement == "speed" else (2, 3, 1)
     else:
         orders = (1, 1, 1) if structure.measurement == "speed" else (1, 2, 1)
-    plain = [Experiment(e.u, e.y, e.dt) for e in items]
+    if offsets is None:
+        plain = [Experiment(e.u, e.y, e.dt) for e in items]
+    else:
+        u_f, u_dz = offsets
+        plain = [Experiment(e.u - u_f * np.sign(e.y) - u_dz * np.sign(e.u), e.y, e.dt)
+                 for e in items]
     last: Exception | None = None
     dt = items[0].dt
     for method in ("oe", "sriv", "arx"):
@@ -220,6 +233,28 @@ def _motor_combos(p: Mapping[str, float]) -> np.ndarray:
     return np.array([K / (J * L), R / L + b / J, (b * R + K * K) / (J * L)])
 
 
+SPLITS = (1e-3, 1e-2, 0.1, 0.3, 0.5, 0.7, 0.9)
+"""Shares ``β = bR / (bR + K²)`` of the damping that is viscous, tried as starts: the speed's
+linear part fixes three combinations of R, L, K, J and b and leaves a curve (with R known,
+one parameter) along which the friction of the data picks the point."""
+
+
+def _on_the_curve(c0: float, c1: float, c2: float, R: float, beta: float
+                  ) -> list[dict[str, float]]:
+    """The motors with combinations ``c0, c1, c2``, resistance ``R`` and damping share ``β``:
+    ``T = bR + K² = (1 − β) c2² / c0²``, ``K = √((1 − β) T)``, ``b = β T / R``,
+    ``J L = T / c2``, and ``L`` a root of ``β c2 L² / R − c1 L + R = 0`` — two motors, one
+    whose electrical pole is the fast one and one whose is the slow one."""
+    T = (1.0 - beta) * c2 * c2 / (c0 * c0)
+    disc = c1 * c1 - 4.0 * beta * c2
+    if T <= 0 or disc < 0:
+        return []
+    roots = ([R / c1] if beta == 0 else
+             [(c1 - sign * math.sqrt(disc)) * R / (2.0 * beta * c2) for sign in (1.0, -1.0)])
+    return [{"R": R, "L": L, "K": math.sqrt((1.0 - beta) * T), "J": T / (c2 * L),
+             "b": beta * T / R} for L in roots if L > 0]
+
+
 def _electrical_regression(batches: list[_Batch], dt: float) -> dict[str, float] | None:
     """``u ≈ R i + L di/dt + K ω`` by least squares (when the current is measured)."""
     X, t = [], []
@@ -249,6 +284,18 @@ def _start(items: list[Experiment], batches: list[_Batch], structure: Structure,
         fr = _mechanical_friction(batches, dt, structure, M, g)
         p.update(fr)
     else:
+        fr = _steady_friction(batches, dt, structure, gain)
+        split = 0.5 if structure.deadzone and structure.friction != "none" else 1.0
+        mean_offset = 0.5 * (fr["pos"] + fr["neg"])
+        if structure.friction != "none" or structure.deadzone:
+            # the linear fit again, with the friction and dead zone taken out of the input
+            offsets = ((split if structure.friction != "none" else 0.0) * mean_offset,
+                       (1.0 - split if structure.friction != "none" else 1.0) * mean_offset
+                       if structure.deadzone else 0.0)
+            try:
+                gain, slow, fast = _linear_start(items, structure, offsets)
+            except ValueError:
+                pass
         if fast is None:   # not resolved: an electrical time constant of a fifth of a period
             fast = -5.0 / dt
         c1 = -(fast + slow)
@@ -286,8 +333,6 @@ def _start(items: list[Experiment], batches: list[_Batch], structure: Structure,
             p["b_pos"] = p["b_neg"] = b
         else:
             p["b"] = b
-        fr = _steady_friction(batches, dt, structure, gain)
-        split = 0.5 if structure.deadzone and structure.friction != "none" else 1.0
         k_over_r = p["K"] / p["R"]
         if structure.friction == "coulomb":
             p["Fc"] = split * 0.5 * (fr["pos"] + fr["neg"]) * k_over_r
@@ -302,7 +347,39 @@ def _start(items: list[Experiment], batches: list[_Batch], structure: Structure,
     if structure.deadzone and "u_dz" not in p:
         p["u_dz"] = 0.02 * float(max(np.abs(b.u).max() for b in batches))
     p.update(known)
-    return {n: float(p[n]) for n in structure.parameters}
+    p = {n: float(p[n]) for n in structure.parameters}
+    if structure.kind == "motor" and not has_current and set(known) <= {"R", "u_dz"} and \
+            structure.friction != "asymmetric":
+        p = _best_on_the_curve(p, batches, structure, (c0, c1, c2), known)
+    return p
+
+
+def _best_on_the_curve(p: dict[str, float], batches: list[_Batch], structure: Structure,
+                       combos: tuple[float, float, float], known: dict[str, float]
+                       ) -> dict[str, float]:
+    """Of the motors on the linear part's curve (:data:`SPLITS`), the one whose simulation
+    fits the speed best — with the friction and dead zone of ``p`` rescaled to stay the same
+    in volts."""
+    best, best_cost = p, _start_cost(p, batches, structure)
+    for q in (q for beta in SPLITS for q in _on_the_curve(*combos, p["R"], beta)):
+        cand = dict(p)
+        cand.update(q)
+        ratio = q["K"] / p["K"]          # friction torques scale with K/R (volts fixed)
+        for n in ("Fc", "tau0"):
+            if n in cand:
+                cand[n] = p[n] * ratio
+        cost = _start_cost(cand, batches, structure)
+        if cost < best_cost:
+            best, best_cost = cand, cost
+    return best
+
+
+def _start_cost(p: Mapping[str, float], batches: list[_Batch], structure: Structure) -> float:
+    total = 0.0
+    for b in batches:
+        sim = simulate_structure(structure, p, b.u, b.dt)
+        total += float(np.sum((b.y - sim.speed())[:, 1:] ** 2))
+    return total if math.isfinite(total) else math.inf
 
 
 def _mechanical_friction(batches, dt, structure, M, g) -> dict[str, float]:
