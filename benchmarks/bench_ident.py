@@ -15,6 +15,10 @@ Compared on the same data in the same process (best of several interleaved repea
    reference OE fit), against batched ``fit_each(method="sriv"|"oe")``.
 3. One record of 1e6 samples: ``fit(method="arx")`` against ``fit(method="oe")``.
 4. Accuracy: MSE / trace(CRB) of every estimator on the paper's Monte Carlo study.
+5. The physical model (:func:`motorid.ident.physical.fit_physical`): the EMPS fit (24,841
+   samples, direction-dependent friction) and its validation against the linear OE model;
+   200 paper-sized experiments pooled; both against a plain ``scipy.optimize.least_squares``
+   with finite differences on the same problem; the coverage of ±2σ on the Uno rig.
 """
 
 from __future__ import annotations
@@ -194,6 +198,9 @@ def main() -> None:
     lines.append(str(table))
     lines.append(f"  ({t_study:.1f} s; default estimator {DEFAULT_METHOD!r}: MSE/CRB "
                  f"{table['OE pooled'].mse_over_crb:.2f}, target ≤ 1.1)")
+    # 5. the physical model ------------------------------------------------------------------
+    physical_section(args.quick, lines, rows)
+
     print("\n".join(lines))
     if args.quick:
         return
@@ -215,6 +222,157 @@ def main() -> None:
                 "cores with one; the one-thread row compares one core with one.")
     update_section("ident", "Identification (`motorid.ident`)", "\n".join(body))
     print("\nwrote the ident section of docs/performance.md")
+
+
+# -- 5. the physical model ----------------------------------------------------------------------
+
+EMPS_ERROR = "relative error ‖v − v̂‖ / ‖v‖ of the velocity simulated from vir alone, from rest"
+
+
+def _timed(fn, repeats: int) -> tuple[float, float, object]:
+    """Best wall and CPU seconds of ``repeats`` calls, and the last result."""
+    wall = cpu = float("inf")
+    out = None
+    for _ in range(repeats):
+        w0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        wall = min(wall, time.perf_counter() - w0)
+        cpu = min(cpu, time.process_time() - c0)
+    return wall, cpu, out
+
+
+def _finite_difference_fit(structure, experiments, start: dict, known: dict):
+    """The same output-error problem with a plain ``least_squares`` and finite differences:
+    the same simulation, start, bounds and statistical stopping, the Jacobian by
+    ``jac="2-point"``."""
+    from motorid.ident.physical.simulate import simulate_structure
+
+    free = [n for n in structure.parameters if n not in known]
+    scale = np.array([abs(start[n]) or 1.0 for n in free])
+    u = np.array([e.u for e in experiments])
+    y = np.array([e.y for e in experiments])
+    dt = experiments[0].dt
+    w = float(np.sqrt(np.mean(y ** 2)))
+
+    def residuals(x):
+        p = {**start, **known, **dict(zip(free, x * scale, strict=True))}
+        return ((y - simulate_structure(structure, p, u, dt).speed())[:, 1:] / w).ravel()
+
+    lower = np.array([0.0 if structure.info[n].sign != "any" else -np.inf for n in free])
+    x0 = np.array([start[n] for n in free]) / scale
+    res = least_squares(residuals, x0, jac="2-point", bounds=(lower, np.inf), method="dogbox",
+                        x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=200)
+    return dict(zip(free, res.x * scale, strict=True)), res.nfev
+
+
+def _physical_start(structure, experiments, known):
+    from motorid.ident.physical import estimate
+
+    items = list(experiments)
+    return estimate._start(items, estimate._batches(items), structure, known, False)
+
+
+def physical_section(quick: bool, lines: list[str], rows: list[tuple[str, str]]) -> None:
+    """The physical estimator: speed on the EMPS and the paper's setup, against finite
+    differences, and the ±2σ coverage on the Uno rig; appends to ``lines`` and ``rows``."""
+    import dataclasses
+
+    from motorid import ident
+    from motorid.config import load_config
+    from motorid.datasets import EMPS_GTAU, read_dataset
+    from motorid.ident.physical import Structure, fit_physical, simulate_physical
+    from motorid.rig import MotorRig
+
+    repeats = 2 if quick else 3
+    # the EMPS: fit on DATA_EMPS, validate on DATA_EMPS_PULSES -------------------------------
+    est, val = read_dataset("emps"), read_dataset("emps-pulses")
+    dt = float(np.median(np.diff(est["t"])))
+    v_est, v_val = np.gradient(est["qm"], est["t"]), np.gradient(val["qm"], val["t"])
+    e_est = Experiment(est["vir"], v_est, dt)
+    emps = Structure("mechanical", friction="asymmetric", input_gain=EMPS_GTAU, motion="linear")
+    wall, cpu, model = _timed(lambda: fit_physical(e_est, emps), repeats)
+    lin = ident.fit(e_est, method="oe", na=1, nb=1, nk=1)
+    err_phys = np.linalg.norm(v_val - model.simulate(val["vir"])) / np.linalg.norm(v_val)
+    err_lin = np.linalg.norm(v_val - lin.simulate(val["vir"])) / np.linalg.norm(v_val)
+    start = _physical_start(emps, [e_est], {})
+    fd_wall, fd_cpu, (fd_point, fd_nfev) = _timed(
+        lambda: _finite_difference_fit(emps, [e_est], start, {}), 1)
+    fd_err = np.linalg.norm(v_val - simulate_physical(emps, fd_point, val["vir"], dt)) / \
+        np.linalg.norm(v_val)
+    evals = model.fit["evaluations"]
+    lines.append(f"Physical model, EMPS ({e_est.n_samples:,} samples, direction-dependent "
+                 "friction):")
+    lines.append(f"  fit_physical (sensitivities)   {wall:7.3f} s wall, {cpu:.3f} s CPU, "
+                 f"{evals} simulations (target ≤ 2 s)")
+    lines.append(f"  least_squares, 2-point FD      {fd_wall:7.3f} s wall, {fd_cpu:.3f} s CPU, "
+                 f"{fd_nfev} simulations ({fd_wall / wall:.1f}× fit_physical)")
+    lines.append(f"  validation on DATA_EMPS_PULSES ({EMPS_ERROR}):")
+    lines.append(f"    linear OE (1, 1, 1)          {100 * err_lin:6.2f} %  (about 18 %)")
+    lines.append(f"    physical, fit_physical       {100 * err_phys:6.2f} %  (target ≤ 6 %)")
+    lines.append(f"    physical, FD least_squares   {100 * fd_err:6.2f} %")
+    rows += [("Physical, EMPS fit (24,841 samples, asymmetric friction)",
+              f"{wall:.2f} s, {evals} simulations (**{fd_wall / wall:.1f}× faster** than "
+              f"`least_squares` with finite differences: {fd_wall:.2f} s)"),
+             ("Physical, EMPS validation error (velocity from vir, DATA_EMPS_PULSES)",
+              f"**{100 * err_phys:.2f} %** against {100 * err_lin:.2f} % for linear OE")]
+
+    # 200 paper-sized experiments (32 samples, h = 0.1 s, a unit step), pooled ---------------
+    truth = {"R": 1.348, "L": 0.5, "K": 0.1, "J": 0.01, "b": 0.178, "Fc": 0.004}
+    rng = np.random.default_rng(0)
+    u = np.tile(np.r_[0.0, np.ones(31)], (200, 1))
+    for name, st, known in (
+            ("linear motor, R and L known", Structure(), {"R": 1.348, "L": 0.5}),
+            ("Coulomb friction, R known", Structure(friction="coulomb"), {"R": 1.348})):
+        clean = simulate_physical(st, {n: truth[n] for n in st.parameters}, u, 0.1)
+        y = clean + 0.03 * 0.4 * rng.standard_normal(u.shape)
+        exps = [Experiment(a, b, 0.1) for a, b in zip(u, y, strict=True)]
+        w, c, m = _timed(lambda st=st, exps=exps, known=known: fit_physical(exps, st, known),
+                         repeats)
+        start = _physical_start(st, exps, known)
+        fw, fc, (_fp, fn) = _timed(
+            lambda st=st, exps=exps, start=start, known=known:
+            _finite_difference_fit(st, exps, start, known), 1)
+        lines.append(f"Physical model, 200 paper-sized experiments pooled ({name}):")
+        lines.append(f"  fit_physical                   {w:7.3f} s wall, {c:.3f} s CPU, "
+                     f"{m.fit['evaluations']} simulations (target ≤ 1 s)")
+        lines.append(f"  least_squares, 2-point FD      {fw:7.3f} s wall, {fc:.3f} s CPU, "
+                     f"{fn} simulations ({fw / w:.1f}× fit_physical)")
+        rows.append((f"Physical, 200 paper-sized experiments pooled ({name})",
+                     f"{w:.3f} s (**{fw / w:.1f}× faster** than finite differences: "
+                     f"{fw:.3f} s)"))
+
+    # coverage on the Uno rig: speed (encoder) and a known R --------------------------------
+    cfg = load_config("uno-physical")
+    seeds = 20 if quick else 100
+    st = Structure(friction="coulomb", deadzone=True, measurement="mean_speed")
+    true = {"R": 3.0, "L": 1.5e-3, "K": 0.1, "J": 2e-4, "b": 1e-5, "Fc": 0.02, "u_dz": 0.3}
+    z: dict[str, list[float]] = {}
+    t0 = time.perf_counter()
+    for seed in range(seeds):
+        rig = MotorRig(cfg.sim.motor, 1e-3, cfg.sim.rig, seed=seed)
+        exc = dataclasses.replace(cfg.excitation, seed=1 + seed % 50)
+        exps = []
+        for e in range(3):
+            uu = rig.applied_voltage(exc.generate(1000, 1e-3))
+            if e:
+                rig.rest(0.5)
+            rig.start_experiment()
+            exps.append(Experiment(uu, rig.measure(uu), 1e-3))
+        m = fit_physical(exps, st, known={"R": 3.0}, true=true)
+        for q in m.quantities():
+            if q.status == "estimated" and q.z is not None:
+                z.setdefault(q.name, []).append(q.z)
+    seconds = time.perf_counter() - t0
+    lines.append(f"Physical model, Uno rig (friction 0.02 N·m, dead zone 0.3 V), speed from the "
+                 f"encoder and a known R, {seeds} seeds ({seconds:.0f} s): share within 2σ of "
+                 "the truth (target ≥ 90 %)")
+    cover = []
+    for name, values in z.items():
+        share = 100 * np.mean(np.abs(values) < 2)
+        lines.append(f"  {name:16s} {share:5.1f} %  (determined in {len(values)} of {seeds})")
+        cover.append(f"{name} {share:.0f} %")
+    rows.append((f"Physical, Uno rig, speed and known R: share within 2σ ({seeds} seeds)",
+                 ", ".join(cover)))
 
 
 if __name__ == "__main__":

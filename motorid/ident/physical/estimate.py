@@ -137,16 +137,25 @@ def _batches(items: list[Experiment]) -> list[_Batch]:
 
 # -- the start -------------------------------------------------------------------------------
 
-def _linear_start(items: list[Experiment], structure: Structure,
-                  offsets: tuple[float, float] | None = None
-                  ) -> tuple[float, float, float | None]:
+def _linear_starts(items: list[Experiment], structure: Structure,
+                   offsets: tuple[float, float] | None = None
+                   ) -> list[tuple[float, float, float | None]]:
     """Static gain, slow (mechanical) pole and fast (electrical) pole of motorid's linear
-    output-error model; the fast pole is ``None`` where the model does not resolve it (a
-    discrete pole at or left of zero: an electrical time constant below the sample period).
+    models of the data — output error, SRIV and least squares, each where it gives a stable
+    model — as candidate starts; the fast pole is ``None`` where a model does not resolve it
+    (a discrete pole at or left of zero: an electrical time constant below the sample period),
+    and every candidate with a fast pole also comes without (a linear fit of friction data can
+    put a spurious pole there).
 
     ``offsets = (u_F, u_dz)``: fit the input ``u − u_F sgn(y) − u_dz sgn(u)`` instead — the
     Coulomb friction and dead zone taken out as the input offsets they roughly are, so that
-    they do not bias the gain and the poles."""
+    they do not bias the gain and the poles.
+
+    Raises
+    ------
+    ValueError
+        No linear model of the data is stable.
+    """
     from motorid import ident
 
     if structure.kind == "motor":
@@ -161,6 +170,7 @@ def _linear_start(items: list[Experiment], structure: Structure,
                  for e in items]
     last: Exception | None = None
     dt = items[0].dt
+    out: list[tuple[float, float, float | None]] = []
     for method in ("oe", "sriv", "arx"):
         try:
             with warnings.catch_warnings():
@@ -176,13 +186,17 @@ def _linear_start(items: list[Experiment], structure: Structure,
             continue
         s = np.log(z[good].real) / dt
         slow = float(s.max())
-        fast = float(s.min()) if good.sum() > 1 else None
-        if len(z) == 2 and not good.all():
-            fast = None
-        return gain, slow, fast
-    raise ValueError("no stable linear model of these data to start the physical fit from "
-                     f"({last or 'the linear fits were unstable'}); check that u drives y and "
-                     "that the records start at rest")
+        fast = float(s.min()) if good.sum() > 1 and good.all() else None
+        for cand in ((gain, slow, fast), (gain, slow, None)):
+            if cand not in out:
+                out.append(cand)
+        if structure.kind != "motor":
+            break
+    if not out:
+        raise ValueError("no stable linear model of these data to start the physical fit "
+                         f"from ({last or 'the linear fits were unstable'}); check that u "
+                         "drives y and that the records start at rest")
+    return out
 
 
 def _speed_derivative(y: np.ndarray, dt: float) -> np.ndarray:
@@ -271,85 +285,97 @@ def _electrical_regression(batches: list[_Batch], dt: float) -> dict[str, float]
 
 def _start(items: list[Experiment], batches: list[_Batch], structure: Structure,
            known: dict[str, float], has_current: bool) -> dict[str, float]:
+    """Start values: from motorid's linear models of the data (the best of several, by how
+    well the physical model they give simulates the data), honouring every known value."""
     dt = items[0].dt
-    gain, slow, fast = _linear_start(items, structure)
-    p: dict[str, float] = {}
+    candidates = _linear_starts(items, structure)
     if structure.kind == "mechanical":
+        gain, slow, _fast = candidates[0]
         g = float(structure.input_gain)
-        s = slow
-        fv = known.get("Fv", known.get("Fv_pos", g / gain)) if gain > 0 else abs(g / gain)
-        fv = abs(fv)
-        M = known.get("M", fv / -s)
-        p["M"] = M
-        fr = _mechanical_friction(batches, dt, structure, M, g)
-        p.update(fr)
-    else:
-        fr = _steady_friction(batches, dt, structure, gain)
-        split = 0.5 if structure.deadzone and structure.friction != "none" else 1.0
-        mean_offset = 0.5 * (fr["pos"] + fr["neg"])
-        if structure.friction != "none" or structure.deadzone:
-            # the linear fit again, with the friction and dead zone taken out of the input
-            offsets = ((split if structure.friction != "none" else 0.0) * mean_offset,
-                       (1.0 - split if structure.friction != "none" else 1.0) * mean_offset
-                       if structure.deadzone else 0.0)
-            try:
-                gain, slow, fast = _linear_start(items, structure, offsets)
-            except ValueError:
-                pass
-        if fast is None:   # not resolved: an electrical time constant of a fifth of a period
-            fast = -5.0 / dt
-        c1 = -(fast + slow)
-        c2 = fast * slow
-        c0 = gain * c2
-        prior = {"R": known.get("R", 1.0)}
-        if has_current:
-            reg = _electrical_regression(batches, dt)
-            if reg:
-                prior["R"] = known.get("R", reg["R"])
-                prior["K"] = known.get("K", reg["K"])
-                if reg["L"]:
-                    prior["L"] = known.get("L", reg["L"])
-        tau_e = 1.0 / abs(fast)
-        prior.setdefault("L", known.get("L", prior["R"] * tau_e))
-        prior.setdefault("K", known.get("K", 1.0 / abs(gain)))
-        prior.setdefault("J", known.get("J", prior["K"] ** 2 / (prior["R"] * abs(slow))))
-        prior.setdefault("b", known.get("b", 0.01 * prior["K"] ** 2 / prior["R"]))
-        free = [n for n in ("R", "L", "K", "J", "b") if n not in known and
-                not (n == "b" and "b_pos" in known)]
-        target = np.log([c0, c1, c2])
-
-        def resid(z):
-            q = dict(prior)
-            q.update({n: math.exp(v) for n, v in zip(free, z, strict=True)})
-            return np.concatenate([np.log(_motor_combos(q)) - target,
-                                   1e-2 * (z - np.log([prior[n] for n in free]))])
-
-        if free:
-            res = least_squares(resid, np.log([prior[n] for n in free]), method="lm")
-            prior.update({n: math.exp(v) for n, v in zip(free, res.x, strict=True)})
-        p.update({n: prior[n] for n in ("R", "L", "K", "J")})
-        b = prior["b"]
-        if structure.friction == "asymmetric":
-            p["b_pos"] = p["b_neg"] = b
-        else:
-            p["b"] = b
-        k_over_r = p["K"] / p["R"]
-        if structure.friction == "coulomb":
-            p["Fc"] = split * 0.5 * (fr["pos"] + fr["neg"]) * k_over_r
-        elif structure.friction == "asymmetric":
-            p["Fc_pos"] = split * fr["pos"] * k_over_r
-            p["Fc_neg"] = split * fr["neg"] * k_over_r
-        if structure.offset:
-            p["tau0"] = fr["offset"] * k_over_r
+        fv = known.get("Fv", known.get("Fv_pos", abs(g / gain)))
+        p: dict[str, float] = {"M": known.get("M", fv / -slow)}
+        p.update(_mechanical_friction(batches, dt, structure, p["M"], g))
         if structure.deadzone:
-            share = 1.0 - split if structure.friction != "none" else 1.0
-            p["u_dz"] = share * 0.5 * (fr["pos"] + fr["neg"])
-    if structure.deadzone and "u_dz" not in p:
-        p["u_dz"] = 0.02 * float(max(np.abs(b.u).max() for b in batches))
+            p["u_dz"] = 0.02 * float(max(np.abs(bt.u).max() for bt in batches))
+        p.update(known)
+        return {n: float(p[n]) for n in structure.parameters}
+    fr = _steady_friction(batches, dt, structure, candidates[0][0])
+    split = 0.5 if structure.deadzone and structure.friction != "none" else 1.0
+    mean_offset = 0.5 * (fr["pos"] + fr["neg"])
+    if structure.friction != "none" or structure.deadzone:
+        # the linear fits again, with the friction and dead zone taken out of the input
+        offsets = ((split if structure.friction != "none" else 0.0) * mean_offset,
+                   ((1.0 - split) if structure.friction != "none" else 1.0) * mean_offset
+                   if structure.deadzone else 0.0)
+        try:
+            candidates = _linear_starts(items, structure, offsets) + candidates
+        except ValueError:
+            pass
+    best, best_cost = None, math.inf
+    for cand in candidates:
+        p = _motor_start(cand, batches, structure, known, has_current, fr, split, dt)
+        cost = _start_cost(p, batches, structure)
+        if cost < best_cost:
+            best, best_cost = p, cost
+    return best if best is not None else p
+
+
+def _motor_start(candidate, batches, structure, known, has_current, fr, split, dt
+                 ) -> dict[str, float]:
+    """The physical start from one linear candidate (gain, slow pole, fast pole)."""
+    gain, slow, fast = candidate
+    if fast is None:   # not resolved: an electrical time constant of a fifth of a period
+        fast = -5.0 / dt
+    c1 = -(fast + slow)
+    c2 = fast * slow
+    c0 = gain * c2
+    prior = {"R": known.get("R", 1.0)}
+    if has_current:
+        reg = _electrical_regression(batches, dt)
+        if reg:
+            prior["R"] = known.get("R", reg["R"])
+            prior["K"] = known.get("K", reg["K"])
+            if reg["L"]:
+                prior["L"] = known.get("L", reg["L"])
+    tau_e = 1.0 / abs(fast)
+    prior.setdefault("L", known.get("L", prior["R"] * tau_e))
+    prior.setdefault("K", known.get("K", 1.0 / abs(gain)))
+    prior.setdefault("J", known.get("J", prior["K"] ** 2 / (prior["R"] * abs(slow))))
+    prior.setdefault("b", known.get("b", known.get("b_pos", 0.01 * prior["K"] ** 2 /
+                                                   prior["R"])))
+    free = [n for n in ("R", "L", "K", "J", "b") if n not in known and
+            not (n == "b" and "b_pos" in known)]
+    target = np.log([c0, c1, c2])
+
+    def resid(z):
+        q = dict(prior)
+        q.update({n: math.exp(v) for n, v in zip(free, z, strict=True)})
+        return np.concatenate([np.log(_motor_combos(q)) - target,
+                               1e-2 * (z - np.log([prior[n] for n in free]))])
+
+    if free:
+        res = least_squares(resid, np.log([prior[n] for n in free]), method="lm")
+        prior.update({n: math.exp(v) for n, v in zip(free, res.x, strict=True)})
+    p: dict[str, float] = {n: prior[n] for n in ("R", "L", "K", "J")}
+    if structure.friction == "asymmetric":
+        p["b_pos"] = p["b_neg"] = prior["b"]
+    else:
+        p["b"] = prior["b"]
+    k_over_r = p["K"] / p["R"]
+    if structure.friction == "coulomb":
+        p["Fc"] = split * 0.5 * (fr["pos"] + fr["neg"]) * k_over_r
+    elif structure.friction == "asymmetric":
+        p["Fc_pos"] = split * fr["pos"] * k_over_r
+        p["Fc_neg"] = split * fr["neg"] * k_over_r
+    if structure.offset:
+        p["tau0"] = fr["offset"] * k_over_r
+    if structure.deadzone:
+        share = 1.0 - split if structure.friction != "none" else 1.0
+        p["u_dz"] = share * 0.5 * (fr["pos"] + fr["neg"])
     p.update(known)
     p = {n: float(p[n]) for n in structure.parameters}
-    if structure.kind == "motor" and not has_current and set(known) <= {"R", "u_dz"} and \
-            structure.friction != "asymmetric":
+    # along the curve only friction tells the motors apart (without it they fit alike)
+    if not has_current and set(known) <= {"R", "u_dz"} and structure.friction == "coulomb":
         p = _best_on_the_curve(p, batches, structure, (c0, c1, c2), known)
     return p
 
@@ -552,16 +578,34 @@ def _noise_terms(problem: _Problem, r: np.ndarray, J: np.ndarray
     return np.concatenate(middle), np.concatenate(whitened), noise
 
 
-def _gram_inverse(M: np.ndarray, keep: np.ndarray) -> np.ndarray:
-    """``(Kᵀ MᵀM K)⁻¹`` mapped back, ``K`` = ``keep``'s orthonormal columns: from the SVD of
-    ``M K`` (never forming ``MᵀM``, whose condition is the square)."""
+def _gram_factor(M: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """``W`` with ``W Wᵀ = (Kᵀ MᵀM K)⁻¹`` mapped back (``K`` = ``keep``'s orthonormal
+    columns), from the SVD of ``M K``: never forming ``MᵀM`` (whose condition is the square)
+    nor subtracting in a variance (a variance ``‖g W‖²`` is a sum of squares)."""
     P = M.shape[1]
     if keep.shape[1] == 0 or M.shape[0] == 0:
-        return np.zeros((P, P))
+        return np.zeros((P, 0))
     _, sv, Vt = np.linalg.svd(M @ keep, full_matrices=False)
     good = sv > 1e-14 * sv[0]
-    W = keep @ Vt[good].T / sv[good]
-    return W @ W.T
+    return keep @ Vt[good].T / sv[good]
+
+
+def _gradient(f: Callable[[Mapping[str, float]], float], point: Mapping[str, float],
+              free: tuple[str, ...], rel: np.ndarray) -> np.ndarray:
+    """``∂f/∂p`` by the five-point stencil (steps of 1e-3 of each parameter's scale; error
+    about 1e-12 of the gradient): accurate enough to tell a quantity that does not move along
+    a practically undetermined direction — whose variance may be a million times the
+    others' — from one that does."""
+    g = np.zeros(len(free))
+    for q, n in enumerate(free):
+        h = 1e-3 * rel[q]
+        vals = []
+        for k in (-2, -1, 1, 2):
+            x = dict(point)
+            x[n] = x[n] + k * h
+            vals.append(float(f(x)))
+        g[q] = (vals[0] - 8 * vals[1] + 8 * vals[2] - vals[3]) / (12 * h)
+    return g
 
 
 # -- the fit ---------------------------------------------------------------------------------
@@ -664,14 +708,23 @@ def fit_physical(experiments: Experiment | Sequence[Experiment],
     wi = (float(np.sqrt(np.mean(np.concatenate([b.i.ravel() for b in batches]) ** 2))) or 1.0
           ) if has_current else 1.0
     fixed = {n: known[n] for n in known}
-    problem = _Problem(structure, batches, dt, free, fixed, scale, (wy, wi))
-    x = x0
+    everything = _Problem(structure, batches, dt, free, fixed, scale, (wy, wi))
+    # an exact symmetry of the model (a direction the data cannot see at all) is fixed by
+    # holding one parameter of it at its start: the search then stays where the start put the
+    # parameters the data cannot determine, and they are reported as such
+    gauge = _gauge(everything, x0) if free else ()
+    searched = tuple(n for n in free if n not in gauge)
+    keep = np.array([n in searched for n in free], dtype=bool)
+    problem = everything if not gauge else _Problem(
+        structure, batches, dt, searched, {**fixed, **{n: p0[n] for n in gauge}},
+        scale[keep], (wy, wi))
+    x = x0[keep]
     nfev = 0
     status = "no free parameters"
-    if free:
+    if searched:
         passes = 2 if has_current else 1
         for _ in range(passes):
-            x, n_used, status = _optimise(problem, x, lower, max_evaluations)
+            x, n_used, status = _optimise(problem, x, lower[keep], max_evaluations)
             nfev += n_used
             if has_current:   # weight each channel by its residual spread, fit again
                 r, _ = problem.evaluate(x)
@@ -684,8 +737,33 @@ def fit_physical(experiments: Experiment | Sequence[Experiment],
                 problem.weights = (wy_new, wi_new)
                 problem._cache = None
     point = problem.point(x)
-    return _assemble(structure, problem, point, known, free, dt, items, true, nfev, status,
+    everything.weights = problem.weights
+    everything.evaluations += problem.evaluations if problem is not everything else 0
+    everything.switches += problem.switches if problem is not everything else 0
+    return _assemble(structure, everything, point, known, free, dt, items, true, nfev, status,
                      time.perf_counter() - t_start)
+
+
+def _gauge(problem: _Problem, x0: np.ndarray) -> tuple[str, ...]:
+    """Parameters to hold so that no exact symmetry is left: for each direction the data
+    cannot see at the start (channel blocks normalised, :data:`NULL_TOLERANCE`), the
+    parameter with the largest share of it not yet held."""
+    r, J = problem.evaluate(x0)
+    blocks = []
+    for pieces in problem.channels(r, J).values():
+        Jc = np.concatenate([j for _, j in pieces])
+        norm = np.linalg.norm(Jc, 2)
+        if norm > 0:
+            blocks.append(Jc / norm)
+    if not blocks:
+        return ()
+    _, sv, Vt = np.linalg.svd(np.concatenate(blocks), full_matrices=False)
+    null = Vt[sv < NULL_TOLERANCE * sv[0]]
+    held: list[int] = []
+    for v in null:
+        order = np.argsort(-np.abs(v))
+        held.append(next(int(q) for q in order if q not in held))
+    return tuple(problem.free[q] for q in sorted(held))
 
 
 STATISTICAL_TOLERANCE = 0.05
@@ -711,7 +789,8 @@ class _StatisticalStop:
                 (2 if b.i is not None else 1) for b in self.problem.batches)
         sigma2 = 2.0 * cost / max(n - len(intermediate_result.x), 1)
         if self.cost is not None:
-            small = self.cost - cost < 0.5 * STATISTICAL_TOLERANCE**2 * sigma2
+            reduction = self.cost - cost
+            small = reduction < 0.5 * STATISTICAL_TOLERANCE**2 * sigma2
             self.small = self.small + 1 if small else 0
             if self.small >= 2:
                 self.stopped = True
@@ -719,50 +798,34 @@ class _StatisticalStop:
         self.cost = cost
 
 
-FIRST_STAGE_EVALUATIONS = 40
-"""Evaluations of the first, unrestricted search; if it has not converged by then it is
-following a direction the data hardly determine, and the search goes on in the subspace
-they do determine."""
-
-
 def _optimise(problem: _Problem, x0: np.ndarray, lower: np.ndarray, max_evaluations: int
               ) -> tuple[np.ndarray, int, str]:
     """Minimise the criterion from ``x0`` (scaled coordinates); returns ``x``, evaluations
-    and the optimiser's message.
+    and how the search ended.
 
-    First :func:`scipy.optimize.least_squares` on every free parameter (dogbox, bounds). If
-    that has not converged within :data:`FIRST_STAGE_EVALUATIONS`, the singular value
-    decomposition of the Jacobian there gives the directions the data determine (standard
-    deviation below :data:`UNDETERMINED_RELATIVE_STD` of the scaled parameters); the search
-    continues in that subspace (Levenberg–Marquardt), where the problem is well conditioned,
-    and the other directions keep their values. Parameters on those directions are reported
-    as not determined.
+    The search runs in the subspace of the directions the data determine: the singular value
+    decomposition of the Jacobian gives, for each direction, its standard deviation
+    ``σ / s`` (``σ`` the residual spread, at least the noise floor); those below
+    :data:`UNDETERMINED_RELATIVE_STD` of the scaled parameters are searched, by
+    :func:`scipy.optimize.least_squares` (dogbox trust regions, the Jacobian from the
+    sensitivities, the statistical stop), the others keep their values — a search along them
+    would follow noise down a valley. As the residual falls, more directions are determined
+    and the search continues in the larger subspace, until it no longer grows (with
+    noise-free data: every direction).
     """
     opts = dict(ftol=1e-12, xtol=1e-12, gtol=1e-12)
-    stop = _StatisticalStop(problem)
-    res = least_squares(lambda z: problem.evaluate(z)[0], x0,
-                        jac=lambda z: problem.evaluate(z)[1], bounds=(lower, np.inf),
-                        method="dogbox", x_scale="jac", callback=stop,
-                        max_nfev=min(FIRST_STAGE_EVALUATIONS, max_evaluations), **opts)
-    x, nfev = res.x, res.nfev
-    if stop.stopped:
-        return x, nfev, (f"converged: the fit improved by less than {STATISTICAL_TOLERANCE:g} "
-                         "standard errors in two iterations")
-    if res.status > 0:
-        return x, nfev, f"converged: {_plain(res.message)}"
-    if nfev >= max_evaluations:
-        return x, nfev, f"stopped after {nfev} evaluations"
-    message = f"stopped after {nfev} evaluations"
-    kept = -1
-    for _ in range(4):   # the subspace grows as the residual falls (noise-free data: to all)
+    x = np.asarray(x0, dtype=float)
+    nfev = 0
+    kept = 0
+    message = "no direction is determined by the data"
+    for _ in range(6):
         r, J = problem.evaluate(x)
         _, sv, Vt = np.linalg.svd(J, full_matrices=False)
-        dof = max(len(r) - len(x), 1)
-        sigma = max(math.sqrt(float(r @ r) / dof), problem.floor)
+        sigma = max(math.sqrt(float(r @ r) / max(len(r) - len(x), 1)), problem.floor)
         with np.errstate(divide="ignore"):
-            spread = np.where(sv > 0, sigma / sv, np.inf)  # std along each direction (scaled)
+            spread = np.where(sv > 0, sigma / np.where(sv > 0, sv, 1.0), np.inf)
         keep = (spread < UNDETERMINED_RELATIVE_STD) & (sv > NULL_TOLERANCE * sv[0])
-        if not keep.any() or int(keep.sum()) <= kept or nfev >= max_evaluations:
+        if int(keep.sum()) <= kept or nfev >= max_evaluations:
             break
         kept = int(keep.sum())
         V = Vt[keep].T
@@ -771,14 +834,21 @@ def _optimise(problem: _Problem, x0: np.ndarray, lower: np.ndarray, max_evaluati
         def at(z, base=base, V=V):
             return np.maximum(base + V @ z, lower)
 
-        res2 = least_squares(lambda z, at=at: problem.evaluate(at(z))[0], np.zeros(V.shape[1]),
-                             jac=lambda z, at=at, V=V: problem.evaluate(at(z))[1] @ V,
-                             method="lm", x_scale="jac",
-                             max_nfev=max(max_evaluations - nfev, 1), **opts)
-        x, nfev = at(res2.x), nfev + res2.nfev
-        done = "converged" if res2.status > 0 else f"stopped after {nfev} evaluations"
-        message = (f"{done} in the {kept} of {len(x)} directions the data determine"
-                   + (f": {_plain(res2.message)}" if res2.status > 0 else ""))
+        stop = _StatisticalStop(problem)
+        res = least_squares(lambda z, at=at: problem.evaluate(at(z))[0], np.zeros(kept),
+                            jac=lambda z, at=at, V=V: problem.evaluate(at(z))[1] @ V,
+                            method="dogbox", x_scale="jac", callback=stop,
+                            max_nfev=max(max_evaluations - nfev, 1), **opts)
+        x, nfev = at(res.x), nfev + res.nfev
+        if stop.stopped:
+            how = (f"converged: the fit improved by less than {STATISTICAL_TOLERANCE:g} "
+                   "standard errors in two iterations")
+        elif res.status > 0:
+            how = f"converged: {_plain(res.message)}"
+        else:
+            how = f"stopped after {nfev} evaluations"
+        message = how + (f" (in the {kept} of {len(x)} directions the data determine)"
+                         if kept < len(x) else "")
     return x, nfev, message
 
 
@@ -816,24 +886,29 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
         keep = Vt[~null].T
         V_null = Vt[null]
         middle, whitened, noise = _noise_terms(problem, r, Js)
-        Hinv = _gram_inverse(Js, keep)
-        cov_rel = Hinv @ (middle.T @ middle) @ Hinv
-        cov = cov_rel * np.outer(rel, rel)
+        W = _gram_factor(Js, keep)                      # H⁻¹ = W Wᵀ (scaled)
+        Q = middle @ W
+        Rq = np.linalg.qr(Q, mode="r") if Q.size else np.zeros((0, W.shape[1]))
+        factor = rel[:, None] * (W @ Rq.T)              # cov = factor factorᵀ (physical)
+        cov = factor @ factor.T
         # what a residual at the noise floor would leave (judging determinedness only)
-        floor_cov = problem.floor ** 2 * Hinv * np.outer(rel, rel)
-        floor_var = np.diag(floor_cov)
+        floor_factor = problem.floor * rel[:, None] * W
+        floor_var = (floor_factor ** 2).sum(axis=1)
         # the Gauss–Newton step still left at this point, in physical units: a parameter it
-        # would move by more than its standard error has not converged
-        gn_step = -(Hinv @ (Js.T @ r)) * rel
+        # would move by more than its standard error has not converged (one held at a bound
+        # it pushes against stays there)
+        sigma_eff = max(math.sqrt(float(r @ r) / max(len(r) - P, 1)), problem.floor)
+        gn_step = _gauss_newton_step(Js, r, rel, point, free, info, sigma_eff) * rel
         if true is not None and all(n in true for n in structure.parameters):
             crb_point = {n: float(true[n]) for n in structure.parameters}
             _, Jt = problem.residuals(crb_point, True)
             _m, whitened, _n = _noise_terms(problem, r, Jt * rel[None, :])
-        crb = _gram_inverse(whitened, keep) * np.outer(rel, rel)
+        crb_factor = rel[:, None] * _gram_factor(whitened, keep)
+        crb = crb_factor @ crb_factor.T
         on_null = (V_null ** 2).sum(axis=0) if V_null.size else np.zeros(P)
     else:
         cov = crb = None
-        gn_step = floor_cov = None
+        gn_step = factor = floor_factor = crb_factor = None
         on_null = np.zeros(0)
         _m, _w, noise = _noise_terms(problem, r, np.zeros((len(r), 0)))
         V_null = np.zeros((0, 0))
@@ -849,8 +924,8 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
                                  note="given")
             continue
         q = free.index(n)
-        std = math.sqrt(max(cov[q, q], 0.0))
-        crb_std = math.sqrt(max(crb[q, q], 0.0))
+        std = float(np.linalg.norm(factor[q]))
+        crb_std = float(np.linalg.norm(crb_factor[q]))
         judged = max(std, math.sqrt(max(floor_var[q], 0.0)))
         value = point[n]
         if abs(gn_step[q]) > max(UNCONVERGED_STEP * judged, NOISE_FLOOR * abs(value)) \
@@ -880,15 +955,14 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
                              crb_std)
 
     model = PhysicalModel(structure, dt, dict(point), params, {}, free, cov, crb, {}, {},
-                          dict(known))
+                          dict(known), covariance_factor=factor)
     derived = {}
     for name, (symbol, unit, desc, f, how) in derived_quantities(structure).items():
-        value, std, ok, why = _derived(model, f, V_null, problem.scale, rel,
-                                       gn=gn_step if P else None,
-                                       floor_cov=floor_cov if P else None)
+        value, std, ok, why = _derived(model, f, V_null, rel, factor, point, gn_step,
+                                       floor_factor)
         crb_std = None
-        if ok and crb is not None:
-            _, crb_std, _, _ = _derived(model, f, V_null, problem.scale, rel, crb, crb_point)
+        if ok and crb_factor is not None:
+            _, crb_std, _, _ = _derived(model, f, V_null, rel, crb_factor, crb_point)
         if ok and std is not None and value and std > UNDETERMINED_RELATIVE_STD * abs(value) \
                 and not name.startswith("u_breakaway") and "offset" not in name:
             ok, why = False, f"the data determine it only to ±{100 * std / abs(value):.0f} %"
@@ -930,17 +1004,40 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
             "relative_error": float(np.linalg.norm(e) / (np.linalg.norm(meas) or 1.0)),
             "rows": int(e.size)}
     model = PhysicalModel(structure, dt, dict(point), params, derived, free, cov, crb,
-                          ident_info, fit_info, dict(known))
+                          ident_info, fit_info, dict(known), covariance_factor=factor)
     if true is not None:
         model = model.compare(true)
     return model
 
 
-def delta_method(model: PhysicalModel, f: Callable[[Mapping[str, float]], float],
-                 cov: np.ndarray | None = None) -> tuple[float | None, float | None, bool]:
-    """``f(point)`` with its standard deviation by the delta method (numerical gradient);
-    ``ok`` is False when ``f`` depends on an undetermined parameter."""
-    undetermined = set(model.undetermined)
+def _gauss_newton_step(Js: np.ndarray, r: np.ndarray, rel: np.ndarray,
+                       point: Mapping[str, float], free: tuple[str, ...], info,
+                       sigma: float) -> np.ndarray:
+    """The Gauss–Newton step from ``point`` in the scaled coordinates of ``Js``, in the
+    directions the data determine (a standard deviation ``sigma / s`` below
+    :data:`UNDETERMINED_RELATIVE_STD`: along the others a step is noise, not progress); a
+    parameter on its bound (0) that the step would push below it is held there."""
+    on_bound = np.array([info[n].sign != "any" and point[n] <= 1e-8 * rel[q]
+                         for q, n in enumerate(free)])
+    held = np.zeros(len(free), dtype=bool)
+    while True:
+        cols = ~held
+        step = np.zeros(len(free))
+        if cols.any():
+            U, sv, Vt = np.linalg.svd(Js[:, cols], full_matrices=False)
+            with np.errstate(divide="ignore"):
+                det = (sv > 0) & (sigma / np.where(sv > 0, sv, 1.0) < UNDETERMINED_RELATIVE_STD)
+            step[cols] = -(Vt[det].T @ ((U[:, det].T @ r) / sv[det]))
+        pushing = on_bound & ~held & (step < 0)
+        if not pushing.any():
+            return step
+        held |= pushing
+
+
+def delta_method(model: PhysicalModel, f: Callable[[Mapping[str, float]], float]
+                 ) -> tuple[float | None, float | None, bool]:
+    """``f(point)`` with its standard deviation by the delta method; ``ok`` is False when
+    ``f`` depends on an undetermined parameter."""
     p = model.point
     try:
         value = float(f(p))
@@ -948,28 +1045,27 @@ def delta_method(model: PhysicalModel, f: Callable[[Mapping[str, float]], float]
         return None, None, False
     if not math.isfinite(value):
         return None, None, False
-    cov = model.covariance if cov is None else cov
-    if not model.free or cov is None:
-        return value, None, not undetermined
-    g = np.zeros(len(model.free))
+    if not model.free or model.covariance is None:
+        return value, None, not model.undetermined
+    rel = np.array([abs(p[n]) or 1e-9 for n in model.free])
+    g = _gradient(f, p, model.free, rel)
+    undetermined = set(model.undetermined)
     for q, n in enumerate(model.free):
-        h = 1e-6 * (abs(p[n]) or 1e-9)
-        up, dn = dict(p), dict(p)
-        up[n] += h
-        dn[n] -= h
-        g[q] = (float(f(up)) - float(f(dn))) / (2 * h)
-    for q, n in enumerate(model.free):
-        if n in undetermined and abs(g[q]) * (abs(p[n]) or 1.0) > 1e-9 * (abs(value) or 1.0):
+        if n in undetermined and abs(g[q]) * rel[q] > 1e-9 * (abs(value) or 1.0):
             return value, None, False
-    return value, math.sqrt(max(float(g @ cov @ g), 0.0)), True
+    factor = model.covariance_factor
+    if factor is None:
+        w, V = np.linalg.eigh(np.asarray(model.covariance, dtype=float))
+        factor = V * np.sqrt(np.clip(w, 0.0, None))
+    return value, float(np.linalg.norm(g @ factor)), True
 
 
-def _derived(model, f, V_null, scale, rel, cov=None, at=None, gn=None, floor_cov=None):
-    """A derived quantity: value, std, determined?, why not (the gradient ``at`` the point
-    where ``cov`` was evaluated, default the estimate). With ``gn`` (the Gauss–Newton step
-    left) and ``floor_cov`` (the covariance a residual at the noise floor would give), a
-    quantity that step would still move by more than its standard error is not converged."""
-    p = model.point if at is None else at
+def _derived(model, f, V_null, rel, factor, at, gn=None, floor_factor=None):
+    """A derived quantity ``f`` of the parameters: value, std (``‖∇f · factor‖``, the
+    gradient at ``at``, the point the factor belongs to), determined?, and why not. With
+    ``gn`` (the Gauss–Newton step left) and ``floor_factor`` (a residual at the noise floor),
+    a quantity the step would still move by more than its standard error is not converged."""
+    p = model.point
     try:
         value = float(f(p))
     except (ZeroDivisionError, ValueError, KeyError, np.linalg.LinAlgError):
@@ -977,29 +1073,22 @@ def _derived(model, f, V_null, scale, rel, cov=None, at=None, gn=None, floor_cov
     if not math.isfinite(value):
         return None, None, False, "not finite at this point"
     free = model.free
-    if not free:
+    if not free or factor is None:
         return value, None, True, None
-    g = np.zeros(len(free))
-    for q, n in enumerate(free):
-        h = 1e-6 * rel[q]
-        up, dn = dict(p), dict(p)
-        up[n] += h
-        dn[n] -= h
-        try:
-            g[q] = (float(f(up)) - float(f(dn))) / (2 * h)
-        except (ZeroDivisionError, ValueError, np.linalg.LinAlgError):
-            return value, None, False, "not differentiable at this point"
+    try:
+        g = _gradient(f, at, free, rel)
+    except (ZeroDivisionError, ValueError, np.linalg.LinAlgError):
+        return value, None, False, "not differentiable at this point"
     g_rel = g * rel
     if V_null.size:
         along = np.abs(V_null @ g_rel)
         if np.any(along > 1e-5 * (np.linalg.norm(g_rel) + 1e-300)):
             return None, None, False, "depends on what the data cannot determine"
-    c = model.covariance if cov is None else cov
     if not np.any(g):
         return value, None, True, None
-    std = math.sqrt(max(float(g @ c @ g), 0.0))
+    std = float(np.linalg.norm(g @ factor))
     if gn is not None:
-        judged = max(std, math.sqrt(max(float(g @ floor_cov @ g), 0.0)))
+        judged = max(std, float(np.linalg.norm(g @ floor_factor)))
         if abs(float(g @ gn)) > max(UNCONVERGED_STEP * judged, NOISE_FLOOR * abs(value)):
             return None, None, False, "the search did not converge along it"
     return value, std, True, None

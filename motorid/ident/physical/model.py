@@ -222,6 +222,8 @@ class PhysicalModel:
     identifiability: dict[str, Any] = field(default_factory=dict)
     fit: dict[str, Any] = field(default_factory=dict)
     known: dict[str, float] = field(default_factory=dict)
+    covariance_factor: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """``C`` with ``covariance = C Cᵀ`` (variances as sums of squares); not serialised."""
 
     kind = "physical"
 
