@@ -311,18 +311,23 @@ def _start(items: list[Experiment], batches: list[_Batch], structure: Structure,
             candidates = _linear_starts(items, structure, offsets) + candidates
         except ValueError:
             pass
-    best, best_cost = None, math.inf
+    best, best_cost, best_combos = None, math.inf, None
     for cand in candidates:
-        p = _motor_start(cand, batches, structure, known, has_current, fr, split, dt)
+        p, combos = _motor_start(cand, batches, structure, known, has_current, fr, split, dt)
         cost = _start_cost(p, batches, structure)
         if cost < best_cost:
-            best, best_cost = p, cost
-    return best if best is not None else p
+            best, best_cost, best_combos = p, cost, combos
+    # along the curve the linear part leaves, only friction tells the motors apart (without
+    # it they fit alike)
+    if not has_current and set(known) <= {"R", "u_dz"} and structure.friction == "coulomb":
+        best = _best_on_the_curve(best, batches, structure, best_combos, known)
+    return best
 
 
 def _motor_start(candidate, batches, structure, known, has_current, fr, split, dt
-                 ) -> dict[str, float]:
-    """The physical start from one linear candidate (gain, slow pole, fast pole)."""
+                 ) -> tuple[dict[str, float], tuple[float, float, float]]:
+    """The physical start from one linear candidate (gain, slow pole, fast pole), and the
+    candidate's combinations ``c0, c1, c2``."""
     gain, slow, fast = candidate
     if fast is None:   # not resolved: an electrical time constant of a fifth of a period
         fast = -5.0 / dt
@@ -373,11 +378,7 @@ def _motor_start(candidate, batches, structure, known, has_current, fr, split, d
         share = 1.0 - split if structure.friction != "none" else 1.0
         p["u_dz"] = share * 0.5 * (fr["pos"] + fr["neg"])
     p.update(known)
-    p = {n: float(p[n]) for n in structure.parameters}
-    # along the curve only friction tells the motors apart (without it they fit alike)
-    if not has_current and set(known) <= {"R", "u_dz"} and structure.friction == "coulomb":
-        p = _best_on_the_curve(p, batches, structure, (c0, c1, c2), known)
-    return p
+    return {n: float(p[n]) for n in structure.parameters}, (c0, c1, c2)
 
 
 def _best_on_the_curve(p: dict[str, float], batches: list[_Batch], structure: Structure,

@@ -27,6 +27,7 @@ the parameters and these are its derivatives.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -66,7 +67,8 @@ class _Mode:
 
 
 def _block(structure: Structure, A: np.ndarray, B: np.ndarray, dAB: dict,
-           free: tuple[str, ...], T: float, sens: bool) -> np.ndarray:
+           free: tuple[str, ...], T: float, sens: bool, exponential: bool = True
+           ) -> tuple[np.ndarray, list[int]]:
     """``e^{ZT}`` of ``Z = [[A, B, 0], [0, 0, 0], [e_ωᵀ, 0, 0]]`` (state, the two inputs and
     the displacement) and, in its first block row, the derivatives along each free
     parameter's ``dZ``: one exponential of ``[[Z, dZ_1, …], [0, Z, 0 …], …]``."""
@@ -85,7 +87,7 @@ def _block(structure: Structure, A: np.ndarray, B: np.ndarray, dAB: dict,
         dA, dB = dAB[free[q]]
         big[:ns, j * n:j * n + ns] = dA * T
         big[:ns, j * n + ns:j * n + ns + 2] = dB * T
-    return expm_small(big), entering
+    return (expm_small(big) if exponential else big), entering
 
 
 def _unpack(structure: Structure, Ebig: np.ndarray, entering: list[int], P: int) -> _Maps:
@@ -463,15 +465,16 @@ class _Context:
                     sd[a, self.q_dz] += dbar[mi, q][:, 0] * du[a]
                 s[a] = ns_
             j[a] += q
-            for g in a[event]:
-                xg, sg, dd, dsd = self._exact(x[g], None if s is None else s[g], ue[g],
-                                              None if du is None else du[g])
-                x[g] = xg
-                disp[g] += dd
+            ev = a[event]
+            if ev.size:
+                xg, sg, dd, dsd = self._exact_rows(x[ev], None if s is None else s[ev], ue[ev],
+                                                   None if du is None else du[ev])
+                x[ev] = xg
+                disp[ev] += dd
                 if sens:
-                    s[g] = sg
-                    sd[g] += dsd
-                j[g] += 1
+                    s[ev] = sg
+                    sd[ev] += dsd
+                j[ev] += 1
         sim.x[rows, k + 1] = x
         sim.disp[rows, k] = disp
         if sens:
@@ -585,4 +588,221 @@ class _Context:
                 if self.sens and f_minus != 0.0:
                     s[:, om] *= f_plus / f_minus  # reversal: s⁺ = s⁻ f⁺ / f⁻
                 forced = d_new
+        return x, s, disp, dsd
+
+    # -- substeps with events, vectorised over the rows ------------------------------------------
+    def _powers(self, m: int) -> tuple[np.ndarray, float]:
+        """Powers ``Z^k`` (k = 0..14) of mode ``m``'s block matrix (derivatives included) for
+        the batched exponentials of :meth:`_maps_rows`, and the matrix's 1-norm."""
+        cache = self.__dict__.setdefault("_zpowers", {})
+        if m not in cache:
+            A, B, dAB, _tau, _dtau = self.continuous[m]
+            Z, entering = _block(self.st, A, B, dAB, self.free, 1.0, self.sens, exponential=False)
+            pw = np.empty((15, *Z.shape))
+            pw[0] = np.eye(Z.shape[0])
+            for k in range(1, 15):
+                pw[k] = pw[k - 1] @ Z / k            # Z^k / k!
+            cache[m] = (pw, float(np.abs(Z).sum(axis=0).max()), entering)
+        return cache[m]
+
+    def _maps_rows(self, m: int, T: np.ndarray) -> _Maps:
+        """The maps of mode ``m`` over a piece of length ``T[r]`` for each row (batched
+        scaling and squaring: ``e^{ZT} = (Σ_k (T/2^s)^k Z^k/k!)^(2^s)``)."""
+        pw, norm, entering = self._powers(m)
+        tmax = float(np.max(T)) if T.size else 0.0
+        sq = max(0, int(math.ceil(math.log2(norm * tmax / 0.125)))) if norm * tmax > 0.125 else 0
+        scaled = np.asarray(T, dtype=float) / 2.0**sq
+        coef = scaled[:, None] ** np.arange(15)[None, :]           # (G, 15)
+        E = np.tensordot(coef, pw, axes=(1, 0))                     # (G, S, S)
+        for _ in range(sq):
+            E = E @ E
+        return _unpack(self.st, E, entering, len(self.free))
+
+    def _advance_rows(self, m, T, x, s, ue, du):
+        """:meth:`_advance` for many rows at once (row ``r`` over ``T[r]``)."""
+        f = self._maps_rows(m, T)
+        tau, dtau = self.continuous[m][3], self.continuous[m][4]
+        W = np.stack([ue, np.full(len(ue), tau)], axis=-1)
+        nx = (f.Phi @ x[:, :, None])[..., 0] + (f.Gam @ W[:, :, None])[..., 0]
+        dd = np.einsum("gj,gj->g", f.cbar, x) + np.einsum("gj,gj->g", f.dbar, W)
+        if not self.sens:
+            return nx, None, dd, None
+        Gt = f.Gam[:, :, 1]                                          # (G, ns)
+        ns_ = (np.einsum("gij,gpj->gpi", f.Phi, s) + (f.dPhi @ x[:, None, :, None])[..., 0]
+               + (f.dGam @ W[:, None, :, None])[..., 0] + Gt[:, None, :] * dtau[None, :, None])
+        dsd = ((f.dcbar @ x[:, :, None])[..., 0] + (f.ddbar @ W[:, :, None])[..., 0]
+               + f.dbar[:, 1, None] * dtau[None, :] + (s @ f.cbar[:, :, None])[..., 0])
+        if du is not None:
+            ns_[:, self.q_dz] += du[:, None] * f.Gam[:, :, 0]
+            dsd[:, self.q_dz] += f.dbar[:, 0] * du
+        return nx, ns_, dd, dsd
+
+    def _accelerations(self, m: int, x: np.ndarray, ue: np.ndarray) -> np.ndarray:
+        A, B, _dAB, tau, _dtau = self.continuous[m]
+        om = self.st.speed_index
+        return x @ A[om] + B[om, 0] * ue + B[om, 1] * tau
+
+    def _crossings(self, m: int, x0: np.ndarray, ue: np.ndarray, T: np.ndarray) -> np.ndarray:
+        """First instant in ``(0, T[r]]`` at which the speed of row ``r`` reaches zero in mode
+        ``m`` (the rows were seen to cross by the end of ``T``): closed form for one state,
+        vectorised Newton on the modal solution for two (scalar :func:`crossing_time` where
+        the modes are (nearly) defective)."""
+        A, B, _dAB, tau, _dtau = self.continuous[m]
+        om = self.st.speed_index
+        g = np.stack([ue, np.full(len(ue), tau)], axis=-1) @ B.T      # (G, ns)
+        f0 = x0[:, om]
+        if A.shape[0] == 1:
+            a = float(A[0, 0])
+            b = g[:, 0]
+            if a == 0.0:
+                t = np.where(b != 0, -f0 / np.where(b != 0, b, 1.0), T)
+            else:
+                ratio = b / (b + a * f0)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    t = np.where(ratio > 0, np.log(np.where(ratio > 0, ratio, 1.0)) / a, T)
+            return np.clip(t, 0.0, T)
+        modal = self.__dict__.setdefault("_modal", {})
+        if m not in modal:
+            lam, V = np.linalg.eig(A)
+            ok = abs(lam[0] - lam[1]) > 1e-6 * (abs(lam[0]) + abs(lam[1])) and \
+                np.linalg.cond(V) < 1e8 and np.all(lam != 0)
+            modal[m] = (lam, V, np.linalg.inv(V) if ok else None, np.linalg.inv(A) if ok else None)
+        lam, V, Vinv, Ainv = modal[m]
+        if Vinv is None:
+            return np.array([crossing_time(A, g[r], x0[r], om, float(T[r]))
+                             for r in range(len(T))])
+        x_ss = -g @ Ainv.T                                            # (G, ns)
+        c = ((x0 - x_ss) @ Vinv.T) * V[om][None, :]                   # (G, 2)
+        w_ss = x_ss[:, om]
+
+        def value(t):
+            e = np.exp(lam[None, :] * t[:, None])
+            return (w_ss + (c * e).sum(axis=1)).real, ((c * lam[None, :]) * e).sum(axis=1).real
+
+        lo, hi = np.zeros_like(T), np.asarray(T, dtype=float).copy()
+        f_hi, _ = value(hi)
+        t = np.where(f0 - f_hi != 0, hi * f0 / np.where(f0 - f_hi != 0, f0 - f_hi, 1.0), hi)
+        f_lo = f0.copy()
+        for _ in range(60):
+            f, df = value(t)
+            same = f * f_lo > 0
+            lo = np.where(same, t, lo)
+            f_lo = np.where(same, f, f_lo)
+            hi = np.where(same, hi, t)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                step = np.where(df != 0, t - f / np.where(df != 0, df, 1.0), -1.0)
+            t_new = np.where((lo < step) & (step < hi), step, 0.5 * (lo + hi))
+            t_new = np.where(f == 0, t, t_new)
+            if np.all(np.abs(t_new - t) <= 4e-16 * np.maximum(T, 1e-300)):
+                return t_new
+            t = t_new
+        return t
+
+    def _exact_rows(self, x, s, ue, du):
+        """One substep of each row with events at their own instants, rows in lockstep piece
+        by piece (the vectorised :meth:`_exact`)."""
+        st = self.st
+        om = st.speed_index
+        G = len(ue)
+        x = x.copy()
+        s = s.copy() if s is not None else None
+        disp = np.zeros(G)
+        dsd = np.zeros((G, len(self.free)))
+        remaining = np.full(G, self.h)
+        forced = np.zeros(G, dtype=int)
+        done = np.zeros(G, dtype=bool)
+
+        def apply(rows, m, T, accept=True):
+            nx, ns_, dd, ds = self._advance_rows(m, T, x[rows], None if s is None else s[rows],
+                                                 ue[rows], None if du is None else du[rows])
+            if accept:
+                x[rows] = nx
+                disp[rows] += dd
+                if s is not None:
+                    s[rows] = ns_
+                    dsd[rows] += ds
+            return nx, ns_, dd, ds
+
+        for _ in range(8):
+            a = np.flatnonzero(~done & (remaining > 0.0))
+            if a.size == 0:
+                break
+            w = x[a, om]
+            drive = x[a] @ self.cx + self.cu * ue[a] + self.c0
+            stuck = (w == 0.0) & (forced[a] == 0) & self._in_band(drive)
+            d = np.where(forced[a] != 0, forced[a], np.where(w > 0, 1, np.where(w < 0, -1,
+                         np.where(drive > 0, 1, -1))))
+            forced[a] = 0
+            # stuck rows: through the rest of the substep, or until the drive leaves the band
+            rows = a[stuck]
+            if rows.size:
+                if st.kind != "motor":
+                    apply(rows, 0, remaining[rows])
+                    done[rows] = True
+                else:
+                    nx, ns_, dd, ds = apply(rows, 0, remaining[rows], accept=False)
+                    d_end = nx @ self.cx + self.c0
+                    through = self._in_band(d_end)
+                    keep = rows[through]
+                    x[keep] = nx[through]
+                    disp[keep] += dd[through]
+                    if s is not None:
+                        s[keep] = ns_[through]
+                        dsd[keep] += ds[through]
+                    done[keep] = True
+                    brk = rows[~through]
+                    if brk.size:
+                        de = d_end[~through]
+                        edge = np.where(de > self.fp, self.fp, -self.fn)
+                        A0, B0 = self.continuous[0][0], self.continuous[0][1]
+                        tau_e = -1.0 / A0[0, 0]
+                        i_ss = ue[brk] * B0[0, 0] * tau_e
+                        i_edge = (edge - self.c0) / self.cx[0]
+                        with np.errstate(divide="ignore", invalid="ignore"):
+                            t_b = tau_e * np.log((x[brk, 0] - i_ss) / (i_edge - i_ss))
+                        t_b = np.clip(np.nan_to_num(t_b, nan=0.0), 0.0, remaining[brk])
+                        apply(brk, 0, t_b)
+                        remaining[brk] -= t_b
+                        forced[brk] = np.where(de > self.fp, 1, -1)
+            # moving rows: to the end of the substep, or to the zero crossing
+            for m in (1, -1):
+                rows = a[~stuck & (d == m)]
+                if not rows.size:
+                    continue
+                nx, ns_, dd, ds = apply(rows, m, remaining[rows], accept=False)
+                ok = nx[:, om] * m > 0.0
+                keep = rows[ok]
+                x[keep] = nx[ok]
+                disp[keep] += dd[ok]
+                if s is not None:
+                    s[keep] = ns_[ok]
+                    dsd[keep] += ds[ok]
+                done[keep] = True
+                cross = rows[~ok]
+                if not cross.size:
+                    continue
+                t = self._crossings(m, x[cross], ue[cross], remaining[cross])
+                apply(cross, m, t)
+                remaining[cross] -= t
+                xz = x[cross].copy()
+                xz[:, om] = 0.0
+                f_minus = self._accelerations(m, xz, ue[cross])
+                x[cross, om] = 0.0
+                drv = x[cross] @ self.cx + self.cu * ue[cross] + self.c0
+                sticks = self._in_band(drv)
+                if s is not None:
+                    s[cross[sticks], :, om] = 0.0                 # sticks: f⁺ = 0
+                rev = cross[~sticks]
+                if rev.size:
+                    d_new = np.where(drv[~sticks] > 0, 1, -1)
+                    f_plus = np.empty(rev.size)
+                    for mm in (1, -1):
+                        sel = d_new == mm
+                        if sel.any():
+                            f_plus[sel] = self._accelerations(mm, x[rev[sel]], ue[rev[sel]])
+                    fm = f_minus[~sticks]
+                    if s is not None:
+                        ratio = np.where(fm != 0, f_plus / np.where(fm != 0, fm, 1.0), 1.0)
+                        s[rev, :, om] *= ratio[:, None]            # reversal: s⁺ = s⁻ f⁺/f⁻
+                    forced[rev] = d_new
         return x, s, disp, dsd
