@@ -241,12 +241,13 @@ def _timed(fn, repeats: int) -> tuple[float, float, object]:
     return wall, cpu, out
 
 
-def _finite_difference_fit(structure, experiments, start: dict, known: dict):
+def _finite_difference_fit(structure, experiments, known: dict):
     """The same output-error problem with a plain ``least_squares`` and finite differences:
-    the same simulation, start, bounds and statistical stopping, the Jacobian by
-    ``jac="2-point"``."""
+    the same start (computed inside, as fit_physical does), simulation, bounds and weights,
+    the Jacobian by ``jac="2-point"``; returns the point and the simulations it ran."""
     from motorid.ident.physical.simulate import simulate_structure
 
+    start = _physical_start(structure, experiments, known)
     free = [n for n in structure.parameters if n not in known]
     scale = np.array([abs(start[n]) or 1.0 for n in free])
     u = np.array([e.u for e in experiments])
@@ -262,7 +263,9 @@ def _finite_difference_fit(structure, experiments, start: dict, known: dict):
     x0 = np.array([start[n] for n in free]) / scale
     res = least_squares(residuals, x0, jac="2-point", bounds=(lower, np.inf), method="dogbox",
                         x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=200)
-    return dict(zip(free, res.x * scale, strict=True)), res.nfev
+    # a 2-point Jacobian costs one simulation per parameter (not counted in res.nfev)
+    return {**known, **dict(zip(free, res.x * scale, strict=True))}, \
+        int(res.nfev + res.njev * len(free))
 
 
 def _physical_start(structure, experiments, known):
@@ -294,9 +297,8 @@ def physical_section(quick: bool, lines: list[str], rows: list[tuple[str, str]])
     lin = ident.fit(e_est, method="oe", na=1, nb=1, nk=1)
     err_phys = np.linalg.norm(v_val - model.simulate(val["vir"])) / np.linalg.norm(v_val)
     err_lin = np.linalg.norm(v_val - lin.simulate(val["vir"])) / np.linalg.norm(v_val)
-    start = _physical_start(emps, [e_est], {})
     fd_wall, fd_cpu, (fd_point, fd_nfev) = _timed(
-        lambda: _finite_difference_fit(emps, [e_est], start, {}), 1)
+        lambda: _finite_difference_fit(emps, [e_est], {}), 1)
     fd_err = np.linalg.norm(v_val - simulate_physical(emps, fd_point, val["vir"], dt)) / \
         np.linalg.norm(v_val)
     evals = model.fit["evaluations"]
@@ -305,14 +307,15 @@ def physical_section(quick: bool, lines: list[str], rows: list[tuple[str, str]])
     lines.append(f"  fit_physical (sensitivities)   {wall:7.3f} s wall, {cpu:.3f} s CPU, "
                  f"{evals} simulations (target ≤ 2 s)")
     lines.append(f"  least_squares, 2-point FD      {fd_wall:7.3f} s wall, {fd_cpu:.3f} s CPU, "
-                 f"{fd_nfev} simulations ({fd_wall / wall:.1f}× fit_physical)")
+                 f"{fd_nfev} simulations ({fd_cpu / cpu:.1f}× fit_physical's CPU)")
     lines.append(f"  validation on DATA_EMPS_PULSES ({EMPS_ERROR}):")
     lines.append(f"    linear OE (1, 1, 1)          {100 * err_lin:6.2f} %  (about 18 %)")
     lines.append(f"    physical, fit_physical       {100 * err_phys:6.2f} %  (target ≤ 6 %)")
     lines.append(f"    physical, FD least_squares   {100 * fd_err:6.2f} %")
     rows += [("Physical, EMPS fit (24,841 samples, asymmetric friction)",
-              f"{wall:.2f} s, {evals} simulations (**{fd_wall / wall:.1f}× faster** than "
-              f"`least_squares` with finite differences: {fd_wall:.2f} s)"),
+              f"{wall:.2f} s, {evals} simulations (**{fd_cpu / cpu:.1f}× less CPU** than "
+              f"`least_squares` with finite differences: {fd_wall:.2f} s, {fd_nfev} "
+              "simulations)"),
              ("Physical, EMPS validation error (velocity from vir, DATA_EMPS_PULSES)",
               f"**{100 * err_phys:.2f} %** against {100 * err_lin:.2f} % for linear OE")]
 
@@ -328,18 +331,16 @@ def physical_section(quick: bool, lines: list[str], rows: list[tuple[str, str]])
         exps = [Experiment(a, b, 0.1) for a, b in zip(u, y, strict=True)]
         w, c, m = _timed(lambda st=st, exps=exps, known=known: fit_physical(exps, st, known),
                          repeats)
-        start = _physical_start(st, exps, known)
         fw, fc, (_fp, fn) = _timed(
-            lambda st=st, exps=exps, start=start, known=known:
-            _finite_difference_fit(st, exps, start, known), 1)
+            lambda st=st, exps=exps, known=known: _finite_difference_fit(st, exps, known), 1)
         lines.append(f"Physical model, 200 paper-sized experiments pooled ({name}):")
         lines.append(f"  fit_physical                   {w:7.3f} s wall, {c:.3f} s CPU, "
                      f"{m.fit['evaluations']} simulations (target ≤ 1 s)")
         lines.append(f"  least_squares, 2-point FD      {fw:7.3f} s wall, {fc:.3f} s CPU, "
-                     f"{fn} simulations ({fw / w:.1f}× fit_physical)")
+                     f"{fn} simulations ({fc / c:.1f}× fit_physical's CPU)")
         rows.append((f"Physical, 200 paper-sized experiments pooled ({name})",
-                     f"{w:.3f} s (**{fw / w:.1f}× faster** than finite differences: "
-                     f"{fw:.3f} s)"))
+                     f"{w:.3f} s (**{fc / c:.1f}× less CPU** than finite differences: "
+                     f"{fw:.3f} s, {fn} simulations)"))
 
     # coverage on the Uno rig: speed (encoder) and a known R --------------------------------
     cfg = load_config("uno-physical")

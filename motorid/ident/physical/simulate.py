@@ -42,6 +42,10 @@ __all__ = ["Simulation", "simulate_structure", "CHUNK"]
 CHUNK = 128
 """Sample periods computed in one linear step of a round (the work past a switch is redone)."""
 
+SCALAR_EVENTS = 3
+"""Substeps with events in one round up to which they are integrated row by row (above, all
+rows at once: less Python per row, more numpy per call)."""
+
 
 @dataclass
 class _Maps:
@@ -110,6 +114,10 @@ def _maps(structure: Structure, A: np.ndarray, B: np.ndarray, dAB: dict, free: t
     """The maps of one mode over ``q`` substeps for ``q = 0..N`` (stacked) and over the
     period (``q = N``, the composition of its substeps, as the rig integrates)."""
     N = structure.substeps
+    if not structure.directional:   # no events: only the period's map is used
+        Efull, entering = _block(structure, A, B, dAB, free, dt, sens)
+        full = _unpack(structure, Efull, entering, len(free))
+        return full, full
     Esub, entering = _block(structure, A, B, dAB, free, dt / N, sens)
     seq = np.empty((N + 1, *Esub.shape))
     seq[0] = np.eye(Esub.shape[0])
@@ -254,7 +262,9 @@ def simulate_structure(structure: Structure, params: Mapping[str, float], u: np.
         tau, grad = structure.torque(params, m)
         dtau = np.array([grad.get(name, 0.0) for name in free])
         step = np.concatenate([powers.Phi, powers.Gam], axis=-1)     # (N + 1, ns, ns + 2)
-        if m == 0:   # stuck: the drive at the substep boundaries 0..N
+        if not structure.directional:
+            check = np.zeros((0, ns + 2))
+        elif m == 0:   # stuck: the drive at the substep boundaries 0..N
             cx, cu, _c0 = structure.drive_coefficients(params)
             check = cx @ step
             check[:, ns] += cu
@@ -466,7 +476,7 @@ class _Context:
                 s[a] = ns_
             j[a] += q
             ev = a[event]
-            if ev.size:
+            if ev.size > SCALAR_EVENTS:
                 xg, sg, dd, dsd = self._exact_rows(x[ev], None if s is None else s[ev], ue[ev],
                                                    None if du is None else du[ev])
                 x[ev] = xg
@@ -474,7 +484,16 @@ class _Context:
                 if sens:
                     s[ev] = sg
                     sd[ev] += dsd
-                j[ev] += 1
+            else:   # a few rows: the scalar code has less overhead
+                for g in ev:
+                    xg, sg, dd, dsd = self._exact(x[g], None if s is None else s[g], ue[g],
+                                                  None if du is None else du[g])
+                    x[g] = xg
+                    disp[g] += dd
+                    if sens:
+                        s[g] = sg
+                        sd[g] += dsd
+            j[ev] += 1
         sim.x[rows, k + 1] = x
         sim.disp[rows, k] = disp
         if sens:
