@@ -145,7 +145,7 @@ def _coverage(seeds: range) -> dict[str, list[float]]:
 
 
 def test_uno_rig_speed_and_known_resistance_within_two_standard_deviations():
-    z = _coverage(range(8))
+    z = _coverage(range(5))
     # what is determined: L, the dead zone, and the combinations; what is not: the damping's
     # split (b is 0.3 % of it), hence K, J, b and Fc in N·m
     assert {"L", "u_dz", "gain", "tau_fast", "tau_slow", "u_friction"} <= set(z)

@@ -913,7 +913,9 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
         on_null = np.zeros(0)
         _m, _w, noise = _noise_terms(problem, r, np.zeros((len(r), 0)))
         V_null = np.zeros((0, 0))
-    structural = {n for q, n in enumerate(free) if on_null[q] > 1e-6}
+    # any share of an exact symmetry means the data cannot pin the parameter (an exact null
+    # vector puts only rounding, about 1e-14, on the parameters it does not involve)
+    structural = {n for q, n in enumerate(free) if on_null[q] > 1e-12}
 
     params: dict[str, Quantity] = {}
     practical: set[str] = set()
@@ -1083,7 +1085,7 @@ def _derived(model, f, V_null, rel, factor, at, gn=None, floor_factor=None):
     g_rel = g * rel
     if V_null.size:
         along = np.abs(V_null @ g_rel)
-        if np.any(along > 1e-5 * (np.linalg.norm(g_rel) + 1e-300)):
+        if np.any(along > 1e-6 * (np.linalg.norm(g_rel) + 1e-300)):
             return None, None, False, "depends on what the data cannot determine"
     if not np.any(g):
         return value, None, True, None
