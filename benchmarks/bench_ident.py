@@ -275,6 +275,38 @@ def _physical_start(structure, experiments, known):
     return estimate._start(items, estimate._batches(items), structure, known, False)
 
 
+def emps_figure(t, v, v_linear, v_physical, err_linear: float, err_physical: float,
+                path: Path | None = None) -> Path:
+    """The EMPS validation set: measured velocity, the linear OE model and the friction
+    model, simulated from vir alone (the whole record, and a reversal up close)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    path = path or Path(__file__).resolve().parent.parent / "docs" / "images" / \
+        "emps_physical.png"
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6))
+    zoom = (t > 9.0) & (t < 13.0)
+    for ax, sel in ((a1, slice(None)), (a2, zoom)):
+        ax.plot(t[sel], v[sel], color="k", lw=1.2, label="measured (dqm/dt)")
+        ax.plot(t[sel], v_linear[sel], color="tab:purple", lw=1, ls="--",
+                label=f"linear OE (1, 1, 1): {100 * err_linear:.1f} %")
+        ax.plot(t[sel], v_physical[sel], color="tab:orange", lw=1,
+                label=f"physical, direction-dependent friction: {100 * err_physical:.1f} %")
+        ax.set_ylabel("velocity (m/s)")
+        ax.grid(alpha=0.3)
+    a1.set_title("EMPS validation set (DATA_EMPS_PULSES), velocity simulated from vir alone")
+    a1.legend(fontsize=8, loc="lower left")
+    a2.set_xlabel("time (s)")
+    a2.set_title("9–13 s up close: after each zero crossing the linear model misses the level, "
+                 "the friction model holds it", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def physical_section(quick: bool, lines: list[str], rows: list[tuple[str, str]]) -> None:
     """The physical estimator: speed on the EMPS and the paper's setup, against finite
     differences, and the ±2σ coverage on the Uno rig; appends to ``lines`` and ``rows``."""
@@ -312,6 +344,10 @@ def physical_section(quick: bool, lines: list[str], rows: list[tuple[str, str]])
     lines.append(f"    linear OE (1, 1, 1)          {100 * err_lin:6.2f} %  (about 18 %)")
     lines.append(f"    physical, fit_physical       {100 * err_phys:6.2f} %  (target ≤ 6 %)")
     lines.append(f"    physical, FD least_squares   {100 * fd_err:6.2f} %")
+    if not quick:
+        emps_figure(val["t"], v_val, lin.simulate(val["vir"]), model.simulate(val["vir"]),
+                    err_lin, err_phys)
+        lines.append("  (figure: docs/images/emps_physical.png)")
     rows += [("Physical, EMPS fit (24,841 samples, asymmetric friction)",
               f"{wall:.2f} s, {evals} simulations (**{fd_cpu / cpu:.1f}× less CPU** than "
               f"`least_squares` with finite differences: {fd_wall:.2f} s, {fd_nfev} "

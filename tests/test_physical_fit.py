@@ -176,6 +176,26 @@ def test_the_current_channel_determines_all_five_and_the_friction():
     assert m["K"].relative_std < 0.01 and m["R"].relative_std < 0.01
 
 
+def test_the_standard_deviation_matches_the_spread_of_repeated_fits_under_coloured_noise():
+    # an encoder's mean speed carries the difference of two quantisation errors: strongly
+    # coloured noise; the output-error sandwich with the residuals' AR model gives the spread
+    # (white-noise formulas would not), and the CRB for that noise lies below it
+    truth = {"R": 1.348, "L": 0.5, "K": 0.1, "J": 0.01, "b": 0.178}
+    u = np.repeat(np.random.default_rng(0).choice([-1.0, 1.0], 40), 8)
+    clean = simulate_physical(Structure(), truth, u, 0.1)
+    est, std, crb = [], [], []
+    for seed in range(60):
+        q = 0.02 * np.random.default_rng(seed + 1).random(len(u) + 1)
+        m = fit_physical(Experiment(u, clean + np.diff(q), 0.1), known={"R": 1.348, "L": 0.5},
+                         true=truth)
+        est.append([m[n].value for n in ("K", "J", "b")])
+        std.append([m[n].std for n in ("K", "J", "b")])
+        crb.append([m[n].crb_std for n in ("K", "J", "b")])
+    spread, mean_std = np.std(est, axis=0), np.mean(std, axis=0)
+    np.testing.assert_allclose(mean_std, spread, rtol=0.25)
+    assert np.all(np.mean(crb, axis=0) < 0.8 * mean_std)
+
+
 # -- the model ------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
