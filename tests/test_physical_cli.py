@@ -55,7 +55,7 @@ def test_run_prints_the_card_and_keeps_the_model_in_every_output(physical_sessio
 
     paths = {str(e) for e in rr.chunk.RrdReader(folder / "recording.rrd").store().schema()
              .entity_paths()}
-    assert {"/physical/card", "/physical/speed"} <= paths
+    assert {"/physical/card", "/y_physical/exp0000"} <= paths
 
 
 def test_fit_session_again_with_more_knowledge(physical_session, tmp_path):

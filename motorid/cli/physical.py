@@ -170,17 +170,22 @@ def fit_command(args: argparse.Namespace) -> int:
 
 
 def _fit_session(args: argparse.Namespace) -> int:
+    """As ``motorid fit SESSION`` (the linear re-fit, keeping earlier estimates, the views and
+    the recording), with the physical model fitted and written with it."""
     from motorid.analysis import (
+        fit_records,
         physical_fit,
         physical_measurement,
         physical_truth,
         refit_session,
         session_config,
         session_records,
+        study_views,
         with_orders,
     )
-    from motorid.report import print_results, write_results
+    from motorid.report import keep_earlier_estimates, print_results, write_results
     from motorid.session import load_session, update_summary
+    from motorid.viz import update_model_views
 
     data = load_session(args.session)
     cfg = session_config(data.meta)
@@ -190,18 +195,30 @@ def _fit_session(args: argparse.Namespace) -> int:
     structure = structure_from_args(args, physical_measurement(device.get("encoder_cpr")),
                                     cfg.sim.rig.substeps if simulated else 20)
     known = _known(args, structure)
-    result = refit_session(data, with_orders(cfg.fit, args.orders, args.method), config=cfg)
+    fit = with_orders(cfg.fit, args.orders, args.method)
+    result = refit_session(data, fit, config=cfg)
+    records = session_records(data)
     truth = physical_truth(cfg, structure) if simulated else None
     print(f"fitting the physical model to {len(result.experiment_ids)} experiment(s) …",
           file=sys.stderr)
-    result.physical, notes = physical_fit(session_records(data), data.sample_period,
-                                          structure, known, truth)
-    write_results(data.path, result, data.meta, plots=not args.no_plots)
+    result.physical, notes = physical_fit(records, data.sample_period, structure, known,
+                                          truth)
+    kept = keep_earlier_estimates(data.path, result)
+    fit_records(records, fit, data.sample_period)
+    views = study_views(records, result)
+    write_results(data.path, result, data.meta, plots=not args.no_plots, records=records,
+                  views=views)
     update_summary(data.path, data.meta, result.summary())
+    rrd = data.path / "recording.rrd"
+    if rrd.is_file():
+        update_model_views(rrd, result, records, views)
     print_results(result)
     _print_card(result.physical, notes)
-    print(f"re-fitted {args.session}: models.json, models.mat and report.md rewritten (with "
-          "the physical model)")
+    if kept:
+        print(kept)
+    print(f"re-fitted {args.session}: models.json, models.mat, report.md"
+          f"{' and the recording' if rrd.is_file() else ''} rewritten (with the physical "
+          "model)")
     return EXIT_OK
 
 
