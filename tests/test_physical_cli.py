@@ -98,3 +98,13 @@ def test_help_explains_the_physical_options(tmp_path):
         assert text in fit_help
     run_help = motorid("run", "--help", cwd=tmp_path).stdout
     assert "--friction [{coulomb,asymmetric}]" in run_help and "--deadzone" in run_help
+
+
+def test_a_linear_refit_keeps_the_physical_model(physical_session, tmp_path):
+    folder, _ = physical_session
+    r = motorid("fit", str(folder), "--no-plots", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "PHYSICAL" in r.stdout   # said among what was kept
+    phys = json.loads((folder / "models.json").read_text())["physical"]
+    assert phys["parameters"]["R"]["status"] == "known"
+    assert "## Physical model" in (folder / "report.md").read_text()
