@@ -8,6 +8,7 @@ Public API::
     average(models) -> AveragedModel          # the paper's mean, with spread
     merge(models) -> MergedModel              # covariance-weighted, χ² consistency
     RecursiveLeastSquares(na, nb, nk, forgetting=1.0)
+    fit_physical(experiments, structure=Structure(...), known={...}) -> PhysicalModel
 
 ``theta = [a1 … a_na, b1 … b_nb]`` for
 ``y_k + a1 y_{k−1} + … = b1 u_{k−nk} + … + b_nb u_{k−nk−nb+1}``. See also
@@ -19,10 +20,12 @@ from motorid.ident.errors import DegenerateFit, PoorExcitation
 from motorid.ident.estimate import DEFAULT_METHOD, METHODS, fit, fit_each
 from motorid.ident.experiment import Experiment
 from motorid.ident.model import AveragedModel, MergedModel, Model, ModelBatch
+from motorid.ident.physical import PhysicalModel, Structure, fit_physical
 from motorid.ident.rls import RecursiveLeastSquares
 
 __all__ = [
     "Experiment", "Model", "ModelBatch", "AveragedModel", "MergedModel",
     "fit", "fit_each", "average", "merge", "RecursiveLeastSquares",
     "DEFAULT_METHOD", "METHODS", "PoorExcitation", "DegenerateFit",
+    "fit_physical", "PhysicalModel", "Structure",
 ]

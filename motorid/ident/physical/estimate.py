@@ -67,10 +67,10 @@ determined, never as a measurement."""
 
 NOISE_FLOOR = 1e-6
 """Noise level (a share of each channel's RMS) below which residuals count as exact: whether
-a parameter is determined is judged at the measured noise or at this floor, whichever is
-larger. A parameter that only residuals below a millionth of the signal could determine is
-not determined by any real measurement (and noise-free data fit to rounding would otherwise
-make every direction look determined)."""
+a parameter is determined is judged, and its ± given, at the measured noise or at this floor,
+whichever is larger. A parameter that only residuals below a millionth of the signal could
+determine is not determined by any real measurement (and noise-free data fit to rounding
+would otherwise make every direction look determined)."""
 
 MAX_NOISE_ORDER = 20
 """Highest order of the autoregressive model of the residuals."""
@@ -182,7 +182,9 @@ def _linear_starts(items: list[Experiment], structure: Structure,
         z = np.asarray(m.poles, dtype=complex)
         gain = float(m.static_gain)
         good = (np.abs(z) < 1) & (np.abs(z.imag) < 1e-9) & (z.real > 0)
-        if not good.any() or not (math.isfinite(gain) and gain != 0):
+        # speed follows the input: a positive gain (times the mechanical input gain's sign)
+        sign = 1.0 if structure.kind == "motor" else math.copysign(1.0, structure.input_gain)
+        if not good.any() or not (math.isfinite(gain) and gain * sign > 0):
             continue
         s = np.log(z[good].real) / dt
         slow = float(s.max())
@@ -193,9 +195,11 @@ def _linear_starts(items: list[Experiment], structure: Structure,
         if structure.kind != "motor":
             break
     if not out:
-        raise ValueError("no stable linear model of these data to start the physical fit "
-                         f"from ({last or 'the linear fits were unstable'}); check that u "
-                         "drives y and that the records start at rest")
+        raise ValueError("no stable linear model of these data, with speed following the "
+                         "input, to start the physical fit from ("
+                         f"{last or 'the linear fits were unstable or of the wrong sign'}); "
+                         "check that u drives y (and its sign) and that the records start at "
+                         "rest")
     return out
 
 
@@ -314,11 +318,16 @@ def _start(items: list[Experiment], batches: list[_Batch], structure: Structure,
     best, best_cost, best_combos = None, math.inf, None
     for cand in candidates:
         p, combos = _motor_start(cand, batches, structure, known, has_current, fr, split, dt)
+        if not all(math.isfinite(v) for v in p.values()):
+            continue
         cost = _start_cost(p, batches, structure)
         if cost < best_cost:
             best, best_cost, best_combos = p, cost, combos
     # along the curve the linear part leaves, only friction tells the motors apart (without
     # it they fit alike)
+    if best is None:
+        raise ValueError("no linear model of these data gives a physical start; check that u "
+                         "drives y and that the records start at rest")
     if not has_current and set(known) <= {"R", "u_dz"} and structure.friction == "coulomb":
         best = _best_on_the_curve(best, batches, structure, best_combos, known)
     return best
@@ -656,8 +665,8 @@ def fit_physical(experiments: Experiment | Sequence[Experiment],
     >>> u = np.repeat(np.random.default_rng(0).choice([3.0, 9.0], 100), 10)
     >>> y = simulate_physical(Structure(), truth, u, 1e-3)
     >>> m = fit_physical(Experiment(u, y, 1e-3), known={"R": 3.0, "L": 1.5e-3})
-    >>> round(m["K"].value, 6), round(m["J"].value, 9)
-    (0.1, 0.0002)
+    >>> print(f"K = {m['K'].value:.4f} ± {m['K'].std:.4f}, J = {m['J'].value:.3e}")
+    K = 0.1000 ± 0.0001, J = 2.000e-04
     >>> fit_physical(Experiment(u, y, 1e-3))["R"].status
     'not determined'
     """
@@ -954,8 +963,9 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
             params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, None, None,
                                  "not determined", note=why)
             continue
-        params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, value, std, "estimated",
-                             crb_std)
+        # never a ± below what a residual at the noise floor leaves (data fitted to rounding)
+        params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, value, judged,
+                             "estimated", crb_std)
 
     model = PhysicalModel(structure, dt, dict(point), params, {}, free, cov, crb, {}, {},
                           dict(known), covariance_factor=factor)
@@ -1091,8 +1101,8 @@ def _derived(model, f, V_null, rel, factor, at, gn=None, floor_factor=None):
         return value, None, True, None
     std = float(np.linalg.norm(g @ factor))
     if gn is not None:
-        judged = max(std, float(np.linalg.norm(g @ floor_factor)))
-        if abs(float(g @ gn)) > max(UNCONVERGED_STEP * judged, NOISE_FLOOR * abs(value)):
+        std = max(std, float(np.linalg.norm(g @ floor_factor)))   # not below the noise floor
+        if abs(float(g @ gn)) > max(UNCONVERGED_STEP * std, NOISE_FLOOR * abs(value)):
             return None, None, False, "the search did not converge along it"
     return value, std, True, None
 
