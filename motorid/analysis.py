@@ -433,6 +433,10 @@ def _column(header: list[str], spec: str, what: str, path: str) -> int:
     return i
 
 
+MAX_CSV_LINE = 1 << 20
+"""Longest line of a ``--csv`` file read, in bytes."""
+
+
 def read_csv_columns(path: str | Path, cols: list[tuple[str, str]]) -> tuple[list[str], np.ndarray]:
     """Read chosen columns of a numeric CSV (``#`` comment lines allowed).
 
@@ -451,19 +455,29 @@ def read_csv_columns(path: str | Path, cols: list[tuple[str, str]]) -> tuple[lis
     Raises
     ------
     DataError
-        Missing file, no data rows, an unknown column, non-numeric values.
+        Missing file, not a regular file, a line longer than :data:`MAX_CSV_LINE` bytes or
+        not UTF-8, no data rows, an unknown column, non-numeric values.
     """
-    from motorid.datasets import open_text
+    from motorid.safefile import read_text_lines
 
     path = str(path)
     try:
-        with open_text(path) as fh:   # .csv or .csv.gz
-            lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
+        if path.endswith(".gz"):   # compressed (the datasets shipped with motorid)
+            from motorid.datasets import read_gzip_lines
+
+            raw = read_gzip_lines(path, MAX_CSV_LINE)
+        else:
+            raw = read_text_lines(path, MAX_CSV_LINE)
+        lines = [ln for ln in raw if ln.strip() and not ln.lstrip().startswith("#")]
     except FileNotFoundError:
         raise DataError(f"CSV file {path!r} not found (a path, or a dataset shipped with "
                         "motorid: emps, emps-pulses)") from None
-    except (OSError, EOFError, UnicodeDecodeError) as e:
-        raise DataError(f"cannot read {path!r}: {getattr(e, 'strerror', None) or e}") from None
+    except OSError as e:
+        raise DataError(str(e) if e.strerror is None else f"cannot read {path!r}: "
+                        f"{e.strerror}") from None
+    except (EOFError, UnicodeDecodeError) as e:
+        raise DataError(f"cannot read {path!r}: not a complete gzip-compressed UTF-8 file "
+                        f"({e})") from None
     if len(lines) < 2:
         raise DataError(f"{path}: needs a header line and data rows")
     header = [h.strip() for h in next(csv.reader([lines[0]]))]

@@ -74,7 +74,12 @@ def add_fit_arguments(parser: argparse.ArgumentParser) -> None:
     _model_option(parser)
     for action in parser._actions:   # --csv also takes the data shipped with motorid
         if "--csv" in action.option_strings:
-            action.type = resolve_csv
+            check = action.type
+
+            def csv_path(value: str, check=check) -> str:
+                return resolve_csv(check(value) if check else value)
+
+            action.type = csv_path
             action.help = (f"{action.help} (.csv or .csv.gz), or a dataset shipped with motorid: "
                            "emps, emps-pulses (the EMPS benchmark; DATA_EMPS.csv and "
                            "DATA_EMPS_PULSES.csv name them too)")
@@ -355,9 +360,12 @@ def _check_physical_options_run(args: argparse.Namespace) -> None:
                          "--model physical")
 
 
-def print_run(result: Any, sinks: list[PhysicalSink], show: bool = True) -> None:
-    """The card after ``motorid run`` prints its table (or why there is none)."""
+def print_run(result: Any, sinks: list[Any], show: bool = True) -> None:
+    """The card after ``motorid run`` prints its table (or why there is none); ``sinks`` are
+    the run's sinks (the physical ones among them are used)."""
     for sink in sinks:
+        if not isinstance(sink, PhysicalSink):
+            continue
         if sink.error:
             err(f"physical model: {sink.error}")
         elif show and result.physical is not None:

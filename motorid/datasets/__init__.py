@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["Dataset", "DATASETS", "EMPS_GTAU", "shipped_datasets", "resolve_csv",
-           "read_dataset", "open_text", "header_comment", "input_gain_from_header"]
+           "read_dataset", "open_text", "header_comment", "input_gain_from_header",
+           "read_gzip_lines"]
 
 EMPS_GTAU = 35.15065188248547
 """EMPS: motor force per volt of ``vir`` (N/V), from the files' header comment."""
@@ -78,6 +79,28 @@ def open_text(path: str | Path):
     if path.endswith(".gz"):
         return gzip.open(path, "rt", encoding="utf-8", newline="")
     return open(path, encoding="utf-8", newline="")
+
+
+def read_gzip_lines(path: str | Path, max_line: int, limit: int = 1 << 30) -> list[str]:
+    """The lines of a gzip-compressed UTF-8 text file (line ends kept), read as
+    :func:`motorid.safefile.read_text_lines` reads a plain one: a regular file only, no line
+    longer than ``max_line`` bytes; at most ``limit`` bytes decompressed.
+
+    Raises
+    ------
+    FileNotFoundError, OSError
+        No such file, not a regular file, a line too long, too large decompressed, not gzip.
+    EOFError, UnicodeDecodeError
+        A truncated file, or one that is not UTF-8.
+    """
+    from motorid.safefile import check_line_lengths, open_regular
+
+    with open_regular(path) as raw, gzip.GzipFile(fileobj=raw) as gz:
+        data = gz.read(limit + 1)
+    if len(data) > limit:
+        raise OSError(f"{path}: decompresses to more than {limit} bytes; refusing to read it")
+    check_line_lengths(data, max_line, 1, path, 0)
+    return data.decode("utf-8").splitlines(keepends=True)
 
 
 def header_comment(path: str | Path) -> str:
