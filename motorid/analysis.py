@@ -72,6 +72,10 @@ __all__ = [
     "poles_zeros",
     "StudyViews",
     "study_views",
+    "physical_experiments",
+    "physical_fit",
+    "physical_truth",
+    "physical_measurement",
 ]
 
 PAPER_RESULTS: dict[str, dict[str, Any]] = {
@@ -205,6 +209,8 @@ class StudyResult:
     """Scores of every model on held-out data (:func:`validate_result`)."""
     detrended: dict[str, Any] | None = None
     """The offsets removed by ``--detrend``: ``{"u_mean", "y_mean"}`` per experiment."""
+    physical: Any = None
+    """The physical model (:class:`motorid.ident.physical.PhysicalModel`), when one was fitted."""
 
     @property
     def param_names(self) -> list[str]:
@@ -278,6 +284,8 @@ class StudyResult:
         }
         if self.true is not None:
             out["true"] = {k: v for k, v in self.true.items() if k != "model"}
+        if self.physical is not None:
+            out["physical"] = self.physical.to_dict()
         return out
 
 
@@ -632,13 +640,22 @@ def read_csv_columns(path: str | Path, cols: list[tuple[str, str]]) -> tuple[lis
 
     path = str(path)
     try:
-        lines = [ln for ln in read_text_lines(path, MAX_CSV_LINE)
-                 if ln.strip() and not ln.lstrip().startswith("#")]
+        if path.endswith(".gz"):   # compressed (the datasets shipped with motorid)
+            from motorid.datasets import read_gzip_lines
+
+            raw = read_gzip_lines(path, MAX_CSV_LINE)
+        else:
+            raw = read_text_lines(path, MAX_CSV_LINE)
+        lines = [ln for ln in raw if ln.strip() and not ln.lstrip().startswith("#")]
     except FileNotFoundError:
-        raise DataError(f"CSV file {path!r} not found") from None
+        raise DataError(f"CSV file {path!r} not found (a path, or a dataset shipped with "
+                        "motorid: emps, emps-pulses)") from None
     except OSError as e:
         raise DataError(str(e) if e.strerror is None else f"cannot read {path!r}: "
                         f"{e.strerror}") from None
+    except (EOFError, UnicodeDecodeError) as e:
+        raise DataError(f"cannot read {path!r}: not a complete gzip-compressed UTF-8 file "
+                        f"({e})") from None
     if len(lines) < 2:
         raise DataError(f"{path}: needs a header line and data rows")
     header = [h.strip() for h in next(csv.reader([lines[0]]))]
@@ -1212,3 +1229,72 @@ def study_views(records: Sequence[ExperimentRecord], result: StudyResult) -> Stu
         return StudyViews()
     running = running_estimates(records, result) if len(records) > 1 else None
     return StudyViews(running, holdout_validation(records, result))
+
+
+# -- the physical model ----------------------------------------------------------------------
+
+def physical_experiments(records: Sequence[ExperimentRecord], dt: float
+                         ) -> tuple[list[ident.Experiment], list[str]]:
+    """The records as experiments for :func:`motorid.ident.physical.fit_physical`, and notes.
+
+    The physical model is simulated from rest, so each record gives its first contiguous
+    piece only, and only when that piece starts at sample 0 (after a gap the motor's state is
+    unknown). A record that carries the current (``record.i``) passes it on.
+    """
+    out: list[ident.Experiment] = []
+    notes: list[str] = []
+    for rec in records:
+        pieces = rec.pieces_kt
+        if not pieces or len(pieces[0][0]) < 3 or int(pieces[0][0][0]) != 0:
+            notes.append(f"experiment {rec.experiment_id}: no samples from rest (its first "
+                         "samples were lost); left out of the physical fit")
+            continue
+        k, t, u, y = pieces[0]
+        i = getattr(rec, "i", None)
+        if i is not None:
+            i = np.asarray(i)[: len(k)]
+        out.append(ident.Experiment(u, y, dt, t=t, i=i))
+        if len(pieces) > 1:
+            notes.append(f"experiment {rec.experiment_id}: fitted up to its first gap "
+                         f"({len(k)} of {len(rec.k)} samples)")
+    return out, notes
+
+
+def physical_measurement(encoder_cpr: int | None) -> str:
+    """What a device's speed samples are: the encoder's mean speed, or ω at the instant."""
+    return "mean_speed" if encoder_cpr else "speed"
+
+
+def physical_truth(config: Config, structure: Any) -> dict[str, float] | None:
+    """The true parameters of a simulated rig in ``structure``'s names (``None`` when the
+    configured motor has K1 ≠ K2: no SI motor has, so nothing can be compared)."""
+    if structure.kind != "motor":
+        return None
+    m, rig = config.sim.motor, config.sim.rig
+    if not math.isclose(m.K1, m.K2, rel_tol=1e-12):
+        return None
+    load = rig.load.torque if rig.load.kind == "constant" else 0.0
+    fn = rig.friction if rig.friction_negative is None else rig.friction_negative
+    b_neg = m.b if rig.viscous_negative is None else rig.viscous_negative
+    truth = {"R": m.R, "L": m.L, "K": m.K1, "J": m.J, "b": m.b, "b_pos": m.b, "b_neg": b_neg,
+             "Fc": rig.friction, "Fc_pos": rig.friction, "Fc_neg": fn,
+             "tau0": rig.torque_offset + load, "u_dz": rig.deadzone}
+    return {n: float(truth[n]) for n in structure.parameters}
+
+
+def physical_fit(records: Sequence[ExperimentRecord], dt: float, structure: Any,
+                 known: dict[str, float] | None = None,
+                 true: dict[str, float] | None = None) -> tuple[Any, list[str]]:
+    """Fit the physical model to a run's records; returns the model and notes on the data.
+
+    Raises
+    ------
+    DataError
+        No record starts at rest.
+    """
+    from motorid.ident.physical import fit_physical
+
+    experiments, notes = physical_experiments(records, dt)
+    if not experiments:
+        raise DataError("no experiment has samples from rest to fit the physical model to")
+    return fit_physical(experiments, structure, known, true=true), notes

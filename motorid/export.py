@@ -98,7 +98,7 @@ def mat_data(records: Sequence[Any], dt: float) -> dict[str, Any]:
 
 
 def export_mat(models: dict[str, Any], path: str | Path, records: Sequence[Any] | None = None,
-               dt: float | None = None) -> Path:
+               dt: float | None = None, physical: Any = None) -> Path:
     """Write ``models`` (key → Model) to a MATLAB ``.mat`` file.
 
     Parameters
@@ -111,6 +111,8 @@ def export_mat(models: dict[str, Any], path: str | Path, records: Sequence[Any] 
         The samples, written as the struct ``data``.
     dt : float, optional
         Sample period of ``records`` (default: the first model's).
+    physical : PhysicalModel, optional
+        Also written, as the struct ``physical`` (:meth:`PhysicalModel.to_mat`).
     """
     from scipy.io import savemat
 
@@ -125,6 +127,8 @@ def export_mat(models: dict[str, Any], path: str | Path, records: Sequence[Any] 
         if dt is None:
             dt = float(next(iter(models.values())).dt) if models else 1.0
         out["data"] = mat_data(records, dt)
+    if physical is not None:
+        out["physical"] = physical.to_mat()
     from motorid.safefile import replacing
 
     path = Path(path)

@@ -647,7 +647,8 @@ def write_results(folder: Path, result: StudyResult, meta: dict[str, Any],
     models = dict(result.models)
     if result.true is not None:
         models["true"] = result.true["model"]
-    export_mat(models, Path(folder) / "models.mat", records=records, dt=result.dt)
+    export_mat(models, Path(folder) / "models.mat", records=records, dt=result.dt,
+               physical=result.physical)
     write_report(folder, result, meta, plots=plots, views=views)
     return views
 
@@ -686,6 +687,14 @@ def keep_earlier_estimates(folder: Path, result: StudyResult) -> str | None:
         return (f"the earlier estimates (orders {orders['na']} {orders['nb']} {orders['nk']}) "
                 f"are kept in {keep.name}")
     kept = []
+    if result.physical is None and earlier.get("physical"):   # fitted on the same samples
+        from motorid.ident.physical import PhysicalModel
+
+        try:
+            result.physical = PhysicalModel.from_dict(earlier["physical"])
+            kept.append("physical")
+        except (ValueError, TypeError, KeyError):
+            pass
     for name in list(earlier.get("methods") or []):
         if name in result.models or name not in models or name in result.failures:
             continue
@@ -738,6 +747,10 @@ def write_report(folder: Path, result: StudyResult, meta: dict[str, Any],
         markdown_table(result),
         "",
     ]
+    if result.physical is not None:   # the datasheet card of the physical model
+        from motorid.datasheet import card_markdown
+
+        lines += [card_markdown(result.physical), ""]
     if result.paper:
         lines += ["The paper's rows are its eq. (14)–(16), converted from its "
                   "P = [−a1, −a2, b1, b2].", ""]

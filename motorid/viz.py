@@ -339,7 +339,33 @@ def log_model_views(rec: Any, result: Any, records: list[Any], views: Any,
         tc, yc = result.continuous_step
         _lines(rec, "step/continuous", result.label("continuous"), rgb("continuous"), 1.0)
         _send(rec, "step/continuous", tc, yc)
+    log_physical(rec, result, records)
     return chosen
+
+
+def log_physical(rec: Any, result: Any, records: list[Any]) -> None:
+    """The physical model of a study, when there is one: its datasheet card (Markdown) at
+    ``physical/card``, and at ``y_physical/expNNNN`` the speed it simulates from the input
+    alone (friction and dead zone included) for the experiments the model views pair, to
+    set against ``y/expNNNN``."""
+    import rerun as rr
+
+    model = getattr(result, "physical", None)
+    if model is None:
+        return
+    from motorid.datasheet import card_markdown
+
+    rec.log("physical/card", rr.TextDocument(card_markdown(model), media_type="text/markdown"),
+            static=True)
+    for r in records[:MODEL_VIEW_EXPERIMENTS]:
+        pieces = r.pieces_kt
+        if not pieces or int(pieces[0][0][0]) != 0:   # simulated from rest: the first piece
+            continue
+        e = int(r.experiment_id)
+        _k, tt, u, _y = pieces[0]
+        _lines(rec, f"y_physical/exp{e:04d}", f"physical model, exp {e}", rgb("true"), 1.5)
+        _send(rec, f"y_physical/exp{e:04d}", tt - tt[0],
+              model.simulate(np.asarray(u, dtype=float)))
 
 
 def _model_blueprint(result: Any, records: list[Any], chosen: list[int]) -> Any:

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from motorid.argtypes import nonempty, positive_float
+from motorid.cli import physical
 from motorid.cli.common import EXIT_OK, EXIT_USAGE, UsageError, err, nothing_fitted, quiet_numerics
 
 __all__ = ["add_parser", "cmd", "JSON_FORMAT", "dump_json", "strict", "ExamplesFormatter"]
@@ -82,6 +83,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "table (the keys of models.json plus 'source'; see "
                         "docs/identification.md)")
     f.add_argument("--no-plots", action="store_true", help="report.md without PNG plots")
+    physical.add_fit_arguments(f)
     f.set_defaults(func=cmd)
 
 
@@ -295,6 +297,8 @@ def cmd(args: argparse.Namespace) -> int:
     from motorid.config import ConfigError
     from motorid.session import SessionError
 
+    if physical.handles(args):
+        return physical.fit_command(args)
     try:
         if args.csv:
             if args.session:

@@ -7,6 +7,7 @@ import sys
 from typing import Any
 
 from motorid.argtypes import can_node, count, nonempty, positive_int
+from motorid.cli import physical
 from motorid.cli.common import (
     EXIT_FAILED,
     EXIT_INTERRUPTED,
@@ -88,6 +89,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="print nothing but errors (no progress bar, no table, no paths)")
     r.add_argument("--yes", "-y", action="store_true",
                    help="start a real-time run longer than 5 minutes without asking")
+    physical.add_run_arguments(r)
     r.set_defaults(func=cmd)
 
 
@@ -164,7 +166,8 @@ def cmd(args: argparse.Namespace) -> int:
 
     try:
         cfg = load_study_config(args.config, args)
-    except ConfigError as e:
+        physical_sinks = physical.run_sinks(args, cfg)
+    except (ConfigError, physical.UsageError) as e:
         err(str(e))
         return EXIT_USAGE
     if args.realtime and (args.port is not None or args.can is not None):
@@ -214,7 +217,8 @@ def cmd(args: argparse.Namespace) -> int:
         rerun = RerunSink(session.path / "recording.rrd", viewer=args.viewer,
                           connect=args.connect)
         show = not args.quiet
-        sinks: list[Any] = [session, rerun] + ([ProgressBar()] if show else [])
+        sinks: list[Any] = [session, *physical_sinks, rerun] + (
+            [ProgressBar()] if show else [])
         runner = Runner(transport, cfg, sinks=sinks)
         if show:
             print(f"session {session.path}", file=sys.stderr)
@@ -268,6 +272,8 @@ def _write_results(args: argparse.Namespace, session: Any, result: Any, runner: 
         return EXIT_USAGE
     if show:
         print_results(result)
+    physical.print_run(result, runner.sinks, show)
+    if show:
         print(f"session complete: {session.path}")
     return EXIT_OK
 
