@@ -35,6 +35,7 @@ from motorid.transport import (
     create_transport,
 )
 from motorid.transport.serial import SerialTransport, open_error_line
+from motorid.transport.stream import stream_delay
 
 pytestmark = pytest.mark.serial
 
@@ -453,7 +454,9 @@ def test_a_busy_consumer_does_not_starve_a_streamed_experiment():
     # still finds every value applied
     device = EmulatedDevice(UNO_MOTOR, encoder_cpr=4000)
     values = np.tile(np.linspace(-3.0, 3.0, 50), 30)  # 1500 values
-    request = ExperimentRequest(1, 0.001, 1600, None, 10.0, source=iter(values.tolist()))
+    lead = stream_delay(0.001)
+    request = ExperimentRequest(1, 0.001, lead + 1500, None, 10.0,
+                                source=iter(values.tolist()))
     with served(device) as server, SerialTransport(server.path) as tr:
         blocks = []
         for block in tr.run(request):
@@ -465,4 +468,5 @@ def test_a_busy_consumer_does_not_starve_a_streamed_experiment():
         stats = tr.last_stats
     assert stats.underruns == 0 and stats.done_reason == "complete"
     u = np.concatenate([b.u for b in blocks])
-    np.testing.assert_allclose(u[100:1600], np.rint(values / 12.0 * 255) * 12.0 / 255)
+    np.testing.assert_allclose(u[lead:], np.rint(values / 12.0 * 255) * 12.0 / 255)
+    assert np.all(u[:lead] == 0)

@@ -425,20 +425,20 @@ def test_a_continuous_run_ends_when_its_consumer_stops(v2_backend, stop):
         if stop == "break":
             for block in tr.run(request):
                 got += len(block)
-                if got >= 3 * N:
+                if got > N:  # past the length of any experiment here
                     rig.assert_driving(tr, volts)
                     break
         else:
             run = tr.run(request)
             for block in run:
                 got += len(block)
-                if got >= 3 * N:
+                if got > N:
                     rig.assert_driving(tr, volts)
                     run.close()
         stats = tr.last_stats
         rig.assert_output_zero(tr)
     assert stats.n_expected is None and stats.done_reason == "stopped"
-    assert stats.n_received == got >= 3 * N and stats.gaps == 0
+    assert stats.n_received == got > N and stats.gaps == 0
     if v2_backend.protocol:
         assert stats.link["device_samples"] >= got  # the device counted what it sent
 

@@ -115,6 +115,9 @@ class _BusReader(threading.Thread):
         """CPU time this thread has used (updated as it runs)."""
         self.last_frame: float | None = None
         """``time.monotonic()`` when the last data frame of the node arrived."""
+        self.last_poll: float | None = None
+        """``time.monotonic()`` when a read of the bus last returned (a frame or a timeout):
+        silence counts only up to a moment this thread was looking."""
         self._stopping = threading.Event()
 
     def run(self) -> None:
@@ -123,6 +126,7 @@ class _BusReader(threading.Thread):
         try:
             while not self._stopping.is_set():
                 msg = bus.recv(timeout=0.05)
+                self.last_poll = time.monotonic()
                 n += 1
                 if n % 256 == 0 or msg is None:
                     self.cpu_seconds = time.thread_time()
@@ -220,6 +224,10 @@ class CanTransport(DeviceProtocolTransport):
             return (f"the bus reported {self._error_frames} error frames ({self._last_error}): "
                     "check that every node uses the same bitrate and that the bus is "
                     "terminated (120 Ω at both ends)")
+        if "bitrate" not in (self._bus_config or self._requested):
+            return (f"no bit rate was set: give --bitrate (or [can] bitrate in the config, or "
+                    f"CAN_BITRATE), since an slcan adapter does not open its channel without "
+                    f"one; also check that node {self.node} is powered and on this bus")
         return (f"check that node {self.node} is powered and on this bus, its node id, and "
                 "the bitrate (--bitrate)")
 
@@ -348,10 +356,17 @@ class CanTransport(DeviceProtocolTransport):
 
     # -- internals -----------------------------------------------------------------------
     def _check_silence(self, now: float) -> None:
-        last = self._reader.last_frame if self._reader is not None else None
-        if last is not None and now - last > self.silence_timeout:
+        """A node is silent when the receive thread has been reading the bus for longer than
+        :attr:`silence_timeout` without a frame of it. A thread that the operating system
+        did not run meanwhile saw nothing either way, so only its own reads count: a host
+        starved of CPU does not call a node that is there silent."""
+        reader = self._reader
+        if reader is None:
+            return
+        last, polled = reader.last_frame, reader.last_poll
+        if last is not None and polled is not None and polled - last > self.silence_timeout:
             raise LinkLost(
-                f"{self._link_name()} went silent: no frame for {now - last:.2f} s "
+                f"{self._link_name()} went silent: no frame for {polled - last:.2f} s "
                 "although a node heartbeats every 100 ms; check its power, wiring and node id"
             )
 

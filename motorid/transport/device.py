@@ -109,7 +109,7 @@ DONE_GRACE = 0.5
 STOP_GRACE = 1.0
 """Seconds to wait for the DONE that a STOP brings, when the consumer stopped iterating."""
 
-FAULT_DONE_GRACE = 0.5
+FAULT_DONE_GRACE = 1.0
 """Seconds to wait for the DONE(FAULT) that follows a FAULT, for its counts."""
 
 RUNAWAY_LINE = ("the measured speed ran away from the setpoint with full drive: the "
