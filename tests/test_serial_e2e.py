@@ -139,7 +139,7 @@ def test_paper_study_over_the_emulator_matches_a_sim_session(tmp_path, emulator,
     assert session["gaps"]["total"] == 0 and session["gaps"]["per_experiment"] == [0] * 4
     device = session["transport"]["device"]
     assert device["name"] == f"{emu.path} at 1000000 baud"
-    assert device["protocol_version"] == 1 and device["encoder_cpr"] == 16384
+    assert device["protocol_version"] == 2 and device["encoder_cpr"] == 16384
     assert session["calibration"]["volts_per_duty"] == pytest.approx(12.0 / 255)
     rows = csv_rows(path)
     assert len(rows) == 128
@@ -227,11 +227,11 @@ def test_stalled_device_times_out_naming_experiment_and_sample(tmp_path, emulato
 
 @pytest.mark.slow
 def test_wrong_protocol_version_is_refused_naming_both(tmp_path, emulator, uno_once):
-    emu = emulator("--protocol-version", "2")
+    emu = emulator("--protocol-version", "3")
     done = motorid_run("--port", emu.path, "--config", str(uno_once), out=tmp_path)
     assert done.returncode != 0
     line = done.stderr.strip().splitlines()[-1]
-    assert "speaks protocol version 2" in line and "speaks version 1" in line
+    assert "speaks protocol version 3" in line and "speaks versions 1 and 2" in line
 
 
 def test_ports_lists_without_error():

@@ -1,4 +1,4 @@
-"""CAN transport: protocol v1 on a CAN bus through python-can (``docs/protocol-can.md``).
+"""CAN transport: the motorid protocol (v2, or v1) on a CAN bus, through python-can.
 
 ``create_transport("can", channel="socketcan:can0", node=3, bitrate=1_000_000)``. The
 channel is ``INTERFACE:CHANNEL`` in python-can's terms (``socketcan:can0``,
@@ -20,15 +20,19 @@ stops (reported after :attr:`CanTransport.silence_timeout`, 0.5 s by default).
 from __future__ import annotations
 
 import queue
+import struct
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
 import can
 
 from motorid.protocol.can import (
+    LAYOUTS_V2,
+    CanCommand,
     CanFrame,
     DeviceMessageAssembler,
     arbitration_id,
@@ -96,18 +100,25 @@ class _BusReader(threading.Thread):
 
     Only standard data frames of ``node`` (when filtering in software) and error frames are
     queued; an exception that ends the thread is queued too, for the consumer to raise.
+    ``observe`` sees every data frame of the node as it arrives (the pacing of a streamed
+    experiment must not wait for the consumer).
     """
 
     def __init__(self, bus: can.BusABC, node: int, software_filter: bool,
-                 counters: dict[str, int]) -> None:
+                 counters: dict[str, int],
+                 observe: Callable[[can.Message], None] | None = None) -> None:
         super().__init__(name=f"motorid-can-rx-{node}", daemon=True)
         self.bus, self.node, self.software_filter = bus, node, software_filter
         self.counters = counters
+        self.observe = observe
         self.queue: queue.SimpleQueue[can.Message | BaseException] = queue.SimpleQueue()
         self.cpu_seconds = 0.0
         """CPU time this thread has used (updated as it runs)."""
         self.last_frame: float | None = None
         """``time.monotonic()`` when the last data frame of the node arrived."""
+        self.last_poll: float | None = None
+        """``time.monotonic()`` when a read of the bus last returned (a frame or a timeout):
+        silence counts only up to a moment this thread was looking."""
         self._stopping = threading.Event()
 
     def run(self) -> None:
@@ -116,6 +127,7 @@ class _BusReader(threading.Thread):
         try:
             while not self._stopping.is_set():
                 msg = bus.recv(timeout=0.05)
+                self.last_poll = time.monotonic()
                 n += 1
                 if n % 256 == 0 or msg is None:
                     self.cpu_seconds = time.thread_time()
@@ -128,6 +140,8 @@ class _BusReader(threading.Thread):
                     continue
                 if not msg.is_error_frame:
                     self.last_frame = time.monotonic()
+                    if self.observe is not None:
+                        self.observe(msg)
                 put(msg)
         except BaseException as exc:  # handed to the consumer, which raises LinkLost
             if not self._stopping.is_set():
@@ -139,6 +153,11 @@ class _BusReader(threading.Thread):
         self._stopping.set()
         if self.is_alive() and threading.current_thread() is not self:
             self.join(timeout=1.0)
+
+
+_HEADER = LAYOUTS_V2[CanCommand.SAMPLES].struct
+_STREAM = LAYOUTS_V2[CanCommand.HEARTBEAT_STREAM].struct
+_TIME = struct.Struct("<I")
 
 
 class CanTransport(DeviceProtocolTransport):
@@ -166,6 +185,7 @@ class CanTransport(DeviceProtocolTransport):
     """
 
     scheme = "can"
+    handshake_versions = (2,)  # no framing to tell versions apart: INFO names the node's
 
     def __init__(self, channel: str | None = None, node: int | None = 0,
                  bitrate: int | None = None, *, bus_options: dict[str, Any] | None = None,
@@ -192,6 +212,7 @@ class CanTransport(DeviceProtocolTransport):
         self._error_frames = 0
         self._error_run = 0
         self._last_error = ""
+        self._stream_level = 0
 
     # -- naming --------------------------------------------------------------------------
     def _link_name(self) -> str:
@@ -265,7 +286,7 @@ class CanTransport(DeviceProtocolTransport):
                         "bitrate 1000000")
             raise DeviceNotFound(f"cannot open CAN channel {where}: {text}; {hint}") from None
         self._reader = _BusReader(self._bus, self.node, self._software_filter,
-                                  self._assembler.counters)
+                                  self._assembler.counters, self._observe_frame)
         self._reader.start()
 
     def _disconnect(self) -> None:
@@ -279,13 +300,30 @@ class CanTransport(DeviceProtocolTransport):
             except Exception:  # shutting down a bus that already failed
                 pass
 
-    def _send_message(self, msg: Message) -> None:
+    def _set_version(self, version: int) -> None:
+        self._assembler.set_version(version)
+
+    def _observe_frame(self, msg: can.Message) -> None:
+        """Reader thread: what a frame says about a streamed experiment's progress."""
+        pacer = self._pacer
+        if pacer is None or self.protocol_version != 2:
+            return
+        command, data = msg.arbitration_id & 0x1F, msg.data
+        if command == CanCommand.SAMPLES and len(data) == 8:
+            k0, t0 = _HEADER.unpack(data)
+            pacer.note_block(k0, 0, t0)
+        elif command == CanCommand.HEARTBEAT_STREAM and len(data) == 4:
+            self._stream_level = _STREAM.unpack(data)[0]
+        elif command == CanCommand.HEARTBEAT and len(data) == 5:
+            pacer.note_heartbeat(_TIME.unpack_from(data)[0], self._stream_level)
+
+    def _send_message(self, msg: Message, version: int) -> None:
         bus = self._bus
         if isinstance(msg, Hello):
             self._assembler.reset()
         elif isinstance(msg, Run):
             self._assembler.expect(msg)
-        for frame in encode_host_message(msg, self.node):
+        for frame in encode_host_message(msg, self.node, version):
             message = can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
                                   is_extended_id=False)
             try:
@@ -321,10 +359,17 @@ class CanTransport(DeviceProtocolTransport):
 
     # -- internals -----------------------------------------------------------------------
     def _check_silence(self, now: float) -> None:
-        last = self._reader.last_frame if self._reader is not None else None
-        if last is not None and now - last > self.silence_timeout:
+        """A node is silent when the receive thread has been reading the bus for longer than
+        :attr:`silence_timeout` without a frame of it. A thread that the operating system
+        did not run meanwhile saw nothing either way, so only its own reads count: a host
+        starved of CPU does not call a node that is there silent."""
+        reader = self._reader
+        if reader is None:
+            return
+        last, polled = reader.last_frame, reader.last_poll
+        if last is not None and polled is not None and polled - last > self.silence_timeout:
             raise LinkLost(
-                f"{self._link_name()} went silent: no frame for {now - last:.2f} s "
+                f"{self._link_name()} went silent: no frame for {polled - last:.2f} s "
                 "although a node heartbeats every 100 ms; check its power, wiring and node id"
             )
 
