@@ -334,7 +334,8 @@ def test_the_dbc_decodes_every_frame_captured_on_the_bus_in_a_v2_session(channel
         notifier = can.Notifier(listener, [captured.append])
         try:
             list(tr.run(replace(_request(n=200), current=True)))
-            list(tr.run(ExperimentRequest(1, DT, 200, None, 20.0, 10,
+            # 125 samples of lead at 2 ms, 120 values, then underruns
+            list(tr.run(ExperimentRequest(1, DT, 300, None, 20.0, 10,
                                           source=iter(np.full(120, 9.0)))))
             gains = SpeedLoopGains(kp=40, ki=2, shift=6, runaway_samples=100,
                                    runaway_margin=10)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from motorid.argtypes import count, positive_int
+from motorid.argtypes import count, nonempty, positive_int, probability
 from motorid.emulator.device import (
     DEFAULT_CURRENT_SENSOR,
     DEFAULT_SETPOINT_BUFFER,
@@ -32,9 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="serve as a CAN node behind an slcan adapter on a pseudo-terminal")
     dev = parser.add_argument_group("device")
     dev.add_argument("--config", default=None, metavar="NAME",
+                     type=nonempty("give a shipped config (paper, uno, can) or a TOML file"),
                      help="take the motor and rig (encoder, supply, PWM, friction, load, "
-                          "noise, seed) from this config's [sim] table, as `motorid run "
-                          "--sim` does (default: the paper's motor, noise-free)")
+                          "noise, seed, and the current sensor of [sim.current]) from this "
+                          "config's [sim] table, as `motorid run --sim` does (default: the "
+                          "paper's motor, noise-free)")
     for name in _MOTOR_PARAMS:
         dev.add_argument(f"--{name}", type=float, default=None, metavar="VALUE",
                          help=f"motor parameter {name} (SI units), overriding the config")
@@ -82,6 +84,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     faults.add_argument("--protocol-version", type=count, default=None, metavar="V",
                         help="announce this protocol version in INFO (a mismatch for the "
                              "host; the device keeps speaking --protocol)")
+    faults.add_argument("--swap-encoder", action="store_true",
+                        help="wire the encoder's A and B the wrong way round (the device "
+                             "counts backwards: a closed loop trips RUNAWAY)")
+    faults.add_argument("--fault-rate", type=probability, default=0.0, metavar="R",
+                        help="--serial: drop, duplicate or corrupt each byte sent with "
+                             "probability R (a noisy link; each experiment's damage is "
+                             "reported on stderr)")
     faults.add_argument("--fault-seed", type=int, default=0,
                         help="seed of the byte-fault generator (default 0)")
 
@@ -123,6 +132,7 @@ def device_from_args(args: argparse.Namespace) -> EmulatedDevice:
         drop_blocks=frozenset(args.drop_block),
         stall_at=args.stall_at,
         disconnect_after=args.disconnect_after,
+        swap_encoder=getattr(args, "swap_encoder", False),
         **({} if args.protocol_version is None
            else {"protocol_version": args.protocol_version}),
     )

@@ -54,6 +54,8 @@ from motorid.protocol.messages import (
     Channel,
     Control,
     CurrentSense,
+    DeviceHeartbeat,
+    DeviceState,
     Done,
     DoneReason,
     ErrorCode,
@@ -109,7 +111,7 @@ DONE_GRACE = 0.5
 STOP_GRACE = 1.0
 """Seconds to wait for the DONE that a STOP brings, when the consumer stopped iterating."""
 
-FAULT_DONE_GRACE = 0.5
+FAULT_DONE_GRACE = 1.0
 """Seconds to wait for the DONE(FAULT) that follows a FAULT, for its counts."""
 
 RUNAWAY_LINE = ("the measured speed ran away from the setpoint with full drive: the "
@@ -615,6 +617,16 @@ class DeviceProtocolTransport(Transport):
                         f"experiment {request.experiment_id} before sample {next_k}; it zeroed "
                         "its output"
                     )
+                elif isinstance(msg, DeviceHeartbeat) and msg.state != DeviceState.RUNNING:
+                    # sent after the experiment ended: its DONE (or FAULT) was lost on the way
+                    if msg.state == DeviceState.FAULT:
+                        raise DeviceFault(
+                            f"{self._link_name()} stopped experiment {request.experiment_id} "
+                            f"on a fault before sample {next_k} (its FAULT message was lost); "
+                            "it zeroed its output"
+                        )
+                    stats.link["done_lost"] = 1
+                    return
                 elif isinstance(msg, Nack) and msg.rejected_type == MessageType.SETPOINTS:
                     key = f"setpoints_{_error_name(msg.error).lower()}"
                     stats.link[key] = stats.link.get(key, 0) + 1

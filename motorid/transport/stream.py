@@ -25,10 +25,10 @@ from motorid.protocol.messages import DeviceHeartbeat, Samples, Setpoints
 __all__ = ["STREAM_LEAD", "SETPOINTS_CHUNK", "stream_delay", "SetpointSource", "StreamPacer",
            "SetpointSender"]
 
-STREAM_LEAD = 0.1
-"""Seconds at zero that start a streamed experiment, so that its first values arrive in time
-(the first SETPOINTS follows RUN on the wire; the lead covers a device, a link or a host that
-is slow to get to it)."""
+STREAM_LEAD = 0.25
+"""Seconds at zero that start a streamed experiment, so that its first values arrive in time:
+the first SETPOINTS follows RUN on the wire, and the lead covers a host that the operating
+system does not schedule for a while (a busy laptop), a slow link or a slow device."""
 
 SETPOINTS_CHUNK = 32
 """Most values the host puts in one SETPOINTS message."""
