@@ -22,6 +22,7 @@ from motorid.signals import PRBS, Square, Step, volts_to_duty
 from motorid.speed_loop import SpeedLoopGains, run_loop
 from motorid.transport.base import DeviceFault, ExperimentRequest
 from motorid.transport.serial import SerialTransport
+from motorid.transport.stream import stream_delay
 
 pytestmark = [pytest.mark.serial, pytest.mark.firmware]
 
@@ -173,8 +174,8 @@ def test_streamed_values_are_applied_in_place_and_an_underrun_applies_the_underr
         stats = tr.last_stats
     u = duties(cat(blocks, "u"))
     assert stats.n_received == 1500 and stats.gaps == 0 and stats.done_reason == "complete"
-    delay = int(np.flatnonzero(u)[0])  # the host starts a stream with at least 50 ms at 0
-    assert 50 <= delay <= 100
+    delay = int(np.flatnonzero(u)[0])  # the host starts a stream with its lead at 0
+    assert delay == stream_delay(DT)
     assert np.array_equal(u[:delay], np.zeros(delay))
     expected = volts_to_duty(values, harness.SUPPLY_VOLTAGE, harness.PWM_MAX)
     assert np.array_equal(u[delay:delay + 800], expected), "a streamed value out of place"
@@ -195,13 +196,15 @@ def test_a_continuous_experiment_streams_until_the_host_stops_it(fw_build, tmp_p
             if sum(len(b) for b in got) >= 2000:
                 break
         stats = tr.last_stats
+        # STOP zeroed the output: the harness logs it at the end of its window, so wait for
+        # that line while the rig still runs (a loaded machine runs the simulation slowly)
+        rig.wait_duty(lambda c: c.duty == 0 and c.sim_us > 1_000_000, timeout=10.0)
     k = np.concatenate([np.arange(b.k0, b.k0 + len(b)) for b in got])
     assert np.array_equal(k, np.arange(len(k))) and len(k) >= 2000
     u = duties(cat(got, "u"))
     j = np.arange(len(u))
     assert np.array_equal(u, np.where((j // 50) % 2 == 0, 64, -64))
     assert stats.done_reason == "stopped" and stats.gaps == 0
-    rig.wait_duty(lambda c: c.duty == 0 and c.sim_us > 1_000_000)
 
 
 def test_a_drifting_plant_is_the_drifted_motor_after_the_drift(fw_build, tmp_path):
