@@ -46,10 +46,10 @@ class WatchedDevice(EmulatedDevice):
                 self.stops.append(time.monotonic())
         return super().receive(msg, now)
 
-    def _finish(self, reason, t_us):
+    def _finish(self, exp, reason):
         with self.lock:
             self.endings.append(DoneReason(reason).name.lower())
-        return super()._finish(reason, t_us)
+        return super()._finish(exp, reason)
 
 
 @pytest.fixture

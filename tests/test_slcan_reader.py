@@ -408,7 +408,9 @@ def test_python_can_knows_the_reader_as_motorid_slcan():
     with _emulated() as adapter, can.Bus(interface="motorid_slcan", channel=adapter.path,
                                          bitrate=1_000_000, sleep_after_open=0) as bus:
         assert type(bus) is SlcanBus
-        # the node heartbeats every 100 ms from power-on
-        msg = bus.recv(timeout=1.0)
-        assert msg is not None and msg.arbitration_id == (1 << 5 | 0x05)
+        # the node heartbeats every 100 ms from power-on: HEARTBEAT_STREAM, then the
+        # HEARTBEAT that completes it (protocol v2)
+        first, second = bus.recv(timeout=1.0), bus.recv(timeout=1.0)
+        assert first is not None and second is not None
+        assert (first.arbitration_id, second.arbitration_id) == (1 << 5 | 0x19, 1 << 5 | 0x05)
 
