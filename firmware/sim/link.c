@@ -192,6 +192,10 @@ static void frame_done(void)
         /* a stalled stream never ends: its DONE stays away too */
         fprintf(L.log, "stalled %llu done\n", now_us());
         return;
+    } else if (got >= 1 && p[0] == 0x05 && L.stalling) {
+        /* and the device falls silent: an idle HEARTBEAT would tell the host that the
+         * experiment ended and only its tail was lost on the link (a counted gap) */
+        return;
     } else if (got >= 2 && p[0] == 0x06 && p[1] == 0x03) {
         L.stalling = 0; /* ACK(RUN): a new experiment streams until its own stall */
     }

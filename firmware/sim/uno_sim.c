@@ -26,7 +26,8 @@
  * characters (a fourth unread one is lost and sets DOR0), and faults on demand:
  * --fault-rate P of each byte dropped, duplicated or corrupted (--fault-kinds,
  * --fault-direction rx|tx|both, --fault-seed), --drop-block SEQ (that SAMPLES message of
- * every experiment lost), --stall-at K (SAMPLES from sample K on and that DONE lost).
+ * every experiment lost), --stall-at K (SAMPLES from sample K on, that DONE and the
+ * HEARTBEATs up to the next RUN lost: the device falls silent).
  *
  * The log (--log) gets one line per change of the applied duty, measured over windows of
  * 16384 cycles (1.024 ms):

@@ -617,11 +617,8 @@ class DeviceProtocolTransport(Transport):
                         f"experiment {request.experiment_id} before sample {next_k}; it zeroed "
                         "its output"
                     )
-                elif (isinstance(msg, DeviceHeartbeat) and msg.state != DeviceState.RUNNING
-                      and (msg.state == DeviceState.FAULT or (n is not None and next_k >= n))):
-                    # sent after the experiment ended: its DONE (or FAULT) was lost on the way.
-                    # With samples still missing the device is idle but its stream's tail is
-                    # lost with the DONE: that waits for the stall timeout, which names it.
+                elif isinstance(msg, DeviceHeartbeat) and msg.state != DeviceState.RUNNING:
+                    # sent after the experiment ended: its DONE (or FAULT) was lost on the way
                     if msg.state == DeviceState.FAULT:
                         raise DeviceFault(
                             f"{self._link_name()} stopped experiment {request.experiment_id} "
