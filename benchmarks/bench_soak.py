@@ -20,6 +20,9 @@ faults did (one ``link report`` line per experiment on its stderr):
 An experiment whose ACK of RUN was damaged ends with an error at the host (the transport
 cannot know the device started); it is counted as such, with the samples it cost. The
 exit status is 1 if any check fails. A short run for CI: ``--minutes 0.5 --no-write``.
+
+``--firmware [--rate HZ]`` runs the same soak through the real firmware ELF in simavr, its
+link faulted by the harness (default 5 minutes; see ``_soak_firmware.py`` for its checks).
 """
 
 from __future__ import annotations
@@ -175,13 +178,31 @@ def run_experiment(tr: SerialTransport, exp_id: int, n: int, totals: Totals,
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, default=30.0,
-                        help="length of the run in minutes (default 30)")
+    parser.add_argument("--minutes", type=float, default=None,
+                        help="length of the run in minutes (default 30; 5 with --firmware)")
+    parser.add_argument("--firmware", action="store_true",
+                        help="through the real firmware ELF in simavr (uno-sim), its link "
+                             "faulted by the harness, instead of the emulator")
+    parser.add_argument("--rate", type=float, default=RATE,
+                        help="sample rate in Hz with --firmware (default 5000; lower it if "
+                             "simavr cannot keep up on a loaded machine)")
     parser.add_argument("--fault-rate", type=float, default=1e-4,
                         help="probability of a fault per byte the emulator sends (default 1e-4)")
+    parser.add_argument("--samples", type=int, default=PER_EXPERIMENT,
+                        help="samples per experiment (default 50,000)")
     parser.add_argument("--fault-seed", type=int, default=1, help="seed of the faults")
+    parser.add_argument("--build-dir", type=Path, default=None,
+                        help="with --firmware: build the ELF and uno-sim here (make keeps it "
+                             "up to date; default a temporary folder)")
     parser.add_argument("--no-write", action="store_true", help="do not update the docs")
     args = parser.parse_args(argv)
+    if args.firmware:
+        from _soak_firmware import soak
+        return soak(5.0 if args.minutes is None else args.minutes, args.rate, args.fault_rate,
+                    args.fault_seed, BLOCK, args.samples, EXCITATION, cpu_seconds, rss_mib,
+                    not args.no_write, args.build_dir)
+    if args.minutes is None:
+        args.minutes = 30.0
 
     # SIGTERM ends the run through the finally below, so the emulator is stopped too
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
@@ -203,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
             mark = (cpu_seconds(me), cpu_seconds(emulator.pid))
             left, exp_id = total, 0
             while left > 0:
-                n = min(PER_EXPERIMENT, left)
+                n = min(args.samples, left)
                 run_experiment(tr, exp_id, n, totals, reports)
                 left -= n
                 exp_id += 1
