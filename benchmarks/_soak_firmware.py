@@ -308,9 +308,17 @@ def soak(minutes: float, rate: float, fault_rate: float, fault_seed: int, block:
           and t.unaccounted == 0 and t.unexplained_errors == 0
           and t.received + t.missing + t.aborted_samples == t.planned
           and stats.get("pty_dropped", 0) == 0)
+    failed = [name for name, bad in (
+        ("samples wrong", t.u_wrong or t.y_wrong or t.t_wrong or t.unaligned),
+        ("gaps the faults do not explain", t.unaccounted),
+        ("transport errors the faults do not explain (a stall: simavr starved of CPU?)",
+         t.unexplained_errors),
+        ("samples neither received nor counted missing",
+         t.received + t.missing + t.aborted_samples != t.planned),
+        ("device bytes the host never read", stats.get("pty_dropped", 0))) if bad]
     verdict = ("every sample received was the one the firmware sent, and every lost block a "
                "counted gap with a fault behind it" if ok else
-               "CHECK FAILED: samples wrong or gaps not accounted for")
+               "CHECK FAILED: " + "; ".join(failed))
     pace = (f"simavr ran at {100 * sim_s / wall_s:.0f} % of real time "
             f"({stats.get('lag_dropped_s', 0):.1f} s of lag skipped)")
     print("\n".join(counts))
