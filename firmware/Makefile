@@ -5,7 +5,8 @@
 #   make flash PORT=/dev/ttyACM0   upload with avrdude through the Uno bootloader
 #   make test                 host unit tests of core/ (ASan + UBSan), protocol vectors
 #   make test-avr             the speed loop's vectors on a simulated ATmega328P (simavr), as
-#                             the Uno runs it (avr/speed_loop.S) and as core/speed_loop.c
+#                             the Uno runs it (avr/speed_loop.S) and as core/speed_loop.c, and
+#                             the framing's assembly (avr/frame_put.S) against core/frame.c
 #   make sim                  build/uno-sim, the simavr harness (firmware in the loop)
 #
 # Hardware settings (reported to the host in INFO):
@@ -56,6 +57,12 @@ PORTABLE_TICK ?=
 ifneq ($(PORTABLE_TICK),)
 CONFIG += -DPORTABLE_TICK
 endif
+# the link's per-byte paths are avr/frame_put.S; C_FRAMING=1 builds core/frame.c's and
+# avr/hal_avr.c's C instead (the firmware benchmark measures both)
+C_FRAMING ?=
+ifneq ($(C_FRAMING),)
+CONFIG += -DPORTABLE_FRAMING
+endif
 # -Os and three optimisations off that make this code larger on the AVR (about 250 bytes of
 # the 8 KB flash budget: `make size`); the timed paths are in assembly (avr/tick.S)
 OPT := -Os -fno-gcse -fno-move-loop-invariants -fshort-enums
@@ -65,7 +72,8 @@ LDFLAGS := -mmcu=$(MCU) -g $(OPT) -Wall -Wextra -Werror -flto -mrelax $(TUNE) -W
 
 CORE_SRC := core/crc16.c core/frame.c core/excitation.c core/speed_loop.c core/setpoints.c \
             core/tick.c core/device.c
-FW_SRC := $(CORE_SRC) avr/hal_avr.c avr/main.c $(if $(PORTABLE_TICK),,avr/tick.S avr/speed_loop.S)
+FW_SRC := $(CORE_SRC) avr/hal_avr.c avr/main.c \
+          $(if $(PORTABLE_TICK),,avr/tick.S avr/speed_loop.S $(if $(C_FRAMING),,avr/frame_put.S))
 FW_OBJ := $(patsubst %.S,$(BUILD)/avr-obj/%.o,$(patsubst %.c,$(BUILD)/avr-obj/%.o,$(FW_SRC)))
 HEADERS := $(wildcard core/*.h avr/*.h)
 ELF := $(BUILD)/motorid-uno.elf
@@ -160,7 +168,26 @@ $(AVR_TEST)/speed-loop-c.elf: test/avr_speed_loop.c core/speed_loop.c $(HEADERS)
 	$(CC) -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DPORTABLE_TICK -Iavr -I$(AVR_TEST) -std=gnu99 -Os -Wall \
 	  -Wextra -Werror test/avr_speed_loop.c core/speed_loop.c -o $@
 
-test-avr: $(AVR_TEST)/speed-loop-asm.elf $(AVR_TEST)/speed-loop-c.elf
+# the framing's assembly (avr/frame_put.S) against core/frame.c's C, renamed frame_*_c (its
+# other symbols weak: the assembly build's own core/frame.c provides them)
+FRAME_C_SYMS := frame_begin frame_put frame_put_bytes frame_end
+$(AVR_TEST)/frame_c.o: core/frame.c $(HEADERS)
+	@mkdir -p $(dir $@)
+	$(CC) -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DPORTABLE_TICK -Iavr -std=gnu99 -Os -Wall -Wextra -Werror \
+	  -c $< -o $@.tmp
+	$(OBJCOPY) $(foreach s,$(FRAME_C_SYMS),--redefine-sym $(s)=$(s)_c) --weaken $@.tmp $@
+	rm -f $@.tmp
+
+$(AVR_TEST)/frame-put.elf: test/avr_frame_put.c core/frame.c avr/frame_put.S $(HEADERS) $(AVR_TEST)/frame_c.o
+	$(CC) -mmcu=$(MCU) -DF_CPU=$(F_CPU) -Iavr -std=gnu99 -Os -Wall -Wextra -Werror \
+	  test/avr_frame_put.c core/frame.c avr/frame_put.S $(AVR_TEST)/frame_c.o -o $@
+
+test-avr: $(AVR_TEST)/speed-loop-asm.elf $(AVR_TEST)/speed-loop-c.elf $(AVR_TEST)/frame-put.elf
+	@out=$$(timeout 120 simavr -m $(MCU) -f 16000000 $(AVR_TEST)/frame-put.elf 2>&1 \
+	       | sed 's/\x1b\[[0-9;]*m//g' | tr '.' '\n'); \
+	  echo "$$out" | grep -a "on the AVR"; \
+	  echo "$$out" | grep -aq "frame_put assembly against C on the AVR: .* 0 failed" \
+	    || { echo "$$out" | grep -a "trial "; exit 1; }
 	@for v in asm c; do \
 	  out=$$(timeout 120 simavr -m $(MCU) -f 16000000 $(AVR_TEST)/speed-loop-$$v.elf 2>&1 \
 	         | sed 's/\x1b\[[0-9;]*m//g' | tr '.' '\n'); \

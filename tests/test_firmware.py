@@ -134,7 +134,8 @@ def test_core_host_tests_pass_under_sanitizers(tmp_path):
 
 
 def test_the_unos_speed_loop_follows_the_vectors_on_a_simulated_atmega(tmp_path):
-    # avr/speed_loop.S (the Uno's) and core/speed_loop.c built for the AVR, in simavr
+    # avr/speed_loop.S (the Uno's) and core/speed_loop.c built for the AVR, in simavr; and the
+    # Uno's framing assembly against the C
     require_firmware_toolchain()
     done = subprocess.run(["make", "-s", "-C", str(harness.FIRMWARE), f"BUILD={tmp_path}",
                            "test-avr"], capture_output=True, text=True)
@@ -142,8 +143,11 @@ def test_the_unos_speed_loop_follows_the_vectors_on_a_simulated_atmega(tmp_path)
     out = done.stdout
     assert "asm: speed loop vectors on the AVR: 10 cases, 836 samples, 1 trips, 0 failed" in out
     assert "c: speed loop vectors on the AVR: 10 cases, 836 samples, 1 trips, 0 failed" in out
-    assert "asm: assembly against C on the AVR: 300 sequences" in out and \
-        out.count(" 0 failed") == 3
+    assert "asm: assembly against C on the AVR: 300 sequences" in out
+    # avr/frame_put.S (the Uno's framing) against core/frame.c's C, frame by frame
+    assert "frame_put assembly against C on the AVR: 2000 frames, 253882 payload bytes, " \
+        "0 failed" in out
+    assert out.count(" 0 failed") == 4
 
 
 def test_make_flash_without_avrdude_names_the_package_in_one_line(tmp_path):

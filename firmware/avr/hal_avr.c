@@ -279,6 +279,7 @@ ISR(USART_RX_vect)
     rx_head = next;
 }
 
+#ifndef HAL_TX_INTERRUPT /* the Uno's is avr/frame_put.S: the same, in assembly */
 ISR(USART_UDRE_vect)
 {
     int16_t byte = dev_tx_pop();
@@ -288,3 +289,4 @@ ISR(USART_UDRE_vect)
         UCSR0B &= (uint8_t)~_BV(UDRIE0);
     }
 }
+#endif

@@ -31,6 +31,13 @@
  * 1 Mbaud (measured in simavr, firmware/README.md section 5). */
 #define HAL_SAMPLE_PERIOD_MIN_US 200u
 
+/* A character on the link (8N1: 10 bits) in whole microseconds, rounded up: 10 at 1 Mbaud,
+ * 87 at 115,200 baud. */
+#ifndef BAUD
+#define BAUD 1000000UL
+#endif
+#define HAL_UART_CHARACTER_US ((10000000UL + BAUD - 1UL) / BAUD)
+
 /* The current channel: the 10-bit ADC on A0, its clock F_CPU / 128 (125 kHz at 16 MHz, within
  * the 50..200 kHz of full resolution). A conversion takes 13 ADC clocks (104 us), shorter than
  * the shortest sample period, so the conversion a tick starts has ended by the next tick. */
@@ -41,10 +48,16 @@
 #endif
 
 /* The sample tick and its speed loop are this port's own, in assembly (the closed-loop tick's
- * budget at 5 kHz): dev_tick() is avr/tick.S, speed_loop_step() avr/speed_loop.S. */
-#ifndef PORTABLE_TICK /* make PORTABLE_TICK=1: core/tick.c's C instead, for comparison */
+ * budget at 5 kHz): dev_tick() is avr/tick.S, speed_loop_step() avr/speed_loop.S; so are the
+ * per-byte paths of the link (the main loop's CPU at 5 kHz): frame_put_bytes() and the
+ * transmit interrupt, avr/frame_put.S. */
+#ifndef PORTABLE_TICK /* make PORTABLE_TICK=1: core's C instead, for comparison */
 #define HAL_TICK 1
 #define HAL_SPEED_LOOP_STEP 1
+#ifndef PORTABLE_FRAMING /* make C_FRAMING=1: core/frame.c's and avr/hal_avr.c's C instead */
+#define HAL_FRAME_PUT_BYTES 1
+#define HAL_TX_INTERRUPT 1
+#endif
 #endif
 
 #endif

@@ -1,23 +1,19 @@
-/* The sample tick of core/tick.h for the ATmega328P, in assembly: the Timer1 interrupt, and
- * dev_tick() of core/hal.h, step for step as the C of core/tick.c (the specification) in
+/* The sample tick of core/tick.h for the ATmega328P, in assembly: the Timer1 interrupt, step
+ * for step as the C of core/tick.c (the specification, which core/'s host tests run) in
  * fewer cycles, so that the closed-loop tick fits its budget at 5 kHz (firmware/README.md,
- * Timing). `make test-avr` runs the host's device experiments through dev_tick() here in
- * simavr and compares every byte the device sends with what core/tick.c makes of them.
+ * Timing). The firmware tests run it in simavr (tests/test_firmware*.py: every row against
+ * the excitation's definition, the speed loop's arithmetic and the plant's current).
  *
- * __vector_11 (TIMER1_COMPA): saves what tick_body and speed_loop_core use, reads the current
+ * __vector_11 (TIMER1_COMPA): saves what it and speed_loop_core use, reads the current
  * channel's last conversion and starts the next one at once (its sample-and-hold closes 1.5
  * ADC clocks, 12 us, after), reads the encoder count, lets other interrupts in again (at 1
  * Mbaud a character arrives every 10 us and the UART holds three: the receive interrupt
- * cannot wait for the whole tick; nothing else touches the tick's state), runs tick_body
- * with the count, and sets the pins for the duty it returns, as avr/hal_avr.c's
- * hal_pwm_set() does.
+ * cannot wait for the whole tick; nothing else touches the tick's state), runs the tick, and
+ * sets the pins for its duty, as avr/hal_avr.c's hal_pwm_set() does (not when it is not
+ * sampling).
  *
- * dev_tick(encoder_count, current): the C function of core/hal.h (avr-gcc's convention:
- * r25:r24, r23:r22, the duty in r25:r24; r16, r17, r28 and r29 saved here), for tests.
- *
- * tick_body: r25:r24 = encoder count, r23:r22 = current; the duty in r25:r24
- * (DEV_DUTY_UNCHANGED, 0x8000, when not sampling). It uses r0, r1 (zero on return) and
- * r16..r31: Y = dev_tick_state, Z = the row at s_head, X = the setpoint ring; r21:r20 =
+ * The tick: r25:r24 = encoder count, r23:r22 = current, then the duty. It uses r0, r1 (zero)
+ * and r16..r31: Y = dev_tick_state, Z = the row at s_head, X = the setpoint ring; r21:r20 =
  * dcount, r23:r22 = the sample's value, r18 its slot, r19 its lap byte, r17 1 when found,
  * r16 the fault. The state is read at the offsets of tick_t and setpoint_ring_t (checked in
  * core/tick.c).
@@ -108,84 +104,9 @@ __vector_11:
     lds r24, port_encoder_count
     lds r25, port_encoder_count+1
     sei                             /* the UART and the encoder may interrupt from here on */
-    rcall tick_body
 
-    /* the pins for the duty in r25:r24, unless DEV_DUTY_UNCHANGED */
-    cpi r24, 0x00
-    ldi r16, 0x80
-    cpc r25, r16
-    breq 5f
-    tst r25
-    brmi 2f
-    mov r16, r24
-    or r16, r25
-    breq 3f
-    cbi PORTB_IO, DIR2_BIT          /* duty > 0 */
-    sbi PORTD_IO, DIR1_BIT
-    rjmp 4f
-2:  cbi PORTD_IO, DIR1_BIT          /* duty < 0: |duty| */
-    sbi PORTB_IO, DIR2_BIT
-    com r25
-    neg r24
-    sbci r25, 0xFF
-    rjmp 4f
-3:  cbi PORTD_IO, DIR1_BIT          /* duty 0 */
-    cbi PORTB_IO, DIR2_BIT
-    ldi r16, TCCR0A_OFF
-    out TCCR0A_IO, r16
-    cbi PORTD_IO, PWM_BIT
-    rjmp 5f
-4:  tst r25                         /* |duty| >= 256: the pin held high */
-    breq 6f
-    ldi r16, TCCR0A_OFF
-    out TCCR0A_IO, r16
-    sbi PORTD_IO, PWM_BIT
-    rjmp 5f
-6:  dec r24                         /* high for OCR0A + 1 of 256 counts */
-    out OCR0A_IO, r24
-    ldi r16, TCCR0A_ON
-    out TCCR0A_IO, r16
 
-5:  pop r31
-    pop r30
-    pop r29
-    pop r28
-    pop r27
-    pop r26
-    pop r25
-    pop r24
-    pop r21
-    pop r20
-    pop r19
-    pop r18
-    pop r17
-    pop r1
-    pop r23
-    pop r22
-    pop r16
-    pop r0
-    out SREG_IO, r0
-    pop r0
-    reti
-    .size __vector_11, .-__vector_11
-
-    .global dev_tick
-    .type dev_tick, @function
-dev_tick:
-    push r16
-    push r17
-    push r28
-    push r29
-    rcall tick_body
-    pop r29
-    pop r28
-    pop r17
-    pop r16
-    ret
-    .size dev_tick, .-dev_tick
-
-    .type tick_body, @function
-tick_body:
+    /* the tick */
     ldi r28, lo8(dev_tick_state)
     ldi r29, hi8(dev_tick_state)
 
@@ -199,9 +120,7 @@ tick_body:
     ldd r20, Y+T_PHASE
     cpi r20, PHASE_SAMPLING
     breq 2f
-    ldi r24, 0x00                   /* not sampling: DEV_DUTY_UNCHANGED */
-    ldi r25, 0x80
-    ret
+    rjmp done                       /* not sampling: the pins as they are */
 
     /* Z = the row at s_head; row k - 1 there gets the current of the conversion its tick
      * started, and goes to the main loop */
@@ -307,7 +226,7 @@ tick_body:
     std Y+T_PHASE, r24
     clr r24                         /* output 0 */
     clr r25
-    ret
+    rjmp apply
 8:  ldd r24, Y+T_FLAGS
     sbrc r24, FLAG_STREAM
     rjmp 7f
@@ -414,7 +333,7 @@ tick_body:
     std Y+T_ROW_PENDING, r21
     tst r16
     brne 22f
-    ret
+    rjmp apply
 19: ldd r20, Y+T_S_HEAD
     ldd r21, Y+T_ROW_BYTES
     add r20, r21
@@ -425,7 +344,7 @@ tick_body:
 20: std Y+T_S_HEAD, r20
     tst r16
     brne 22f
-    ret
+    rjmp apply
 
     /* a runaway's row is in: sampling stops, output zero */
 22: std Y+T_END_FAULT, r16
@@ -433,7 +352,7 @@ tick_body:
     std Y+T_PHASE, r24
     clr r24
     clr r25
-    ret
+    rjmp apply
 
     /* an overrun stops sampling, with output zero and no row for sample k */
 18: ldd r24, Y+T_OVERRUNS
@@ -448,5 +367,61 @@ tick_body:
     std Y+T_PHASE, r24
     clr r24
     clr r25
-    ret
-    .size tick_body, .-tick_body
+    rjmp apply
+
+    /* the pins for the duty in r25:r24 */
+apply:
+    tst r25
+    brmi 2f
+    mov r16, r24
+    or r16, r25
+    breq 3f
+    cbi PORTB_IO, DIR2_BIT          /* duty > 0 */
+    sbi PORTD_IO, DIR1_BIT
+    rjmp 4f
+2:  cbi PORTD_IO, DIR1_BIT          /* duty < 0: |duty| */
+    sbi PORTB_IO, DIR2_BIT
+    com r25
+    neg r24
+    sbci r25, 0xFF
+    rjmp 4f
+3:  cbi PORTD_IO, DIR1_BIT          /* duty 0 */
+    cbi PORTB_IO, DIR2_BIT
+    ldi r16, TCCR0A_OFF
+    out TCCR0A_IO, r16
+    cbi PORTD_IO, PWM_BIT
+    rjmp 5f
+4:  tst r25                         /* |duty| >= 256: the pin held high */
+    breq 6f
+    ldi r16, TCCR0A_OFF
+    out TCCR0A_IO, r16
+    sbi PORTD_IO, PWM_BIT
+    rjmp 5f
+6:  dec r24                         /* high for OCR0A + 1 of 256 counts */
+    out OCR0A_IO, r24
+    ldi r16, TCCR0A_ON
+    out TCCR0A_IO, r16
+
+done:
+5:  pop r31
+    pop r30
+    pop r29
+    pop r28
+    pop r27
+    pop r26
+    pop r25
+    pop r24
+    pop r21
+    pop r20
+    pop r19
+    pop r18
+    pop r17
+    pop r1
+    pop r23
+    pop r22
+    pop r16
+    pop r0
+    out SREG_IO, r0
+    pop r0
+    reti
+    .size __vector_11, .-__vector_11

@@ -1,6 +1,9 @@
 #include "frame.h"
 
+#include <stddef.h>
+
 #include "crc16.h"
+#include "hal.h"
 
 /* The per-byte path (frame_put -> stuff -> emit) runs for every byte on the wire: keep it
  * free of calls on an 8-bit CPU. */
@@ -50,24 +53,21 @@ void frame_begin(frame_writer_t *w, tx_ring_t *ring, uint16_t crc_init)
     open_block(w);
 }
 
+#ifdef HAL_FRAME_PUT_BYTES
+/* the port's frame_put_bytes() does every byte */
+void frame_put(frame_writer_t *w, uint8_t byte)
+{
+    frame_put_bytes(w, &byte, 1);
+}
+#else
 void frame_put(frame_writer_t *w, uint8_t byte)
 {
     w->crc = crc16_update(w->crc, byte);
     stuff(w, byte);
 }
+#endif
 
-void frame_put_u16(frame_writer_t *w, uint16_t value)
-{
-    frame_put(w, (uint8_t)value);
-    frame_put(w, (uint8_t)(value >> 8));
-}
-
-void frame_put_u32(frame_writer_t *w, uint32_t value)
-{
-    frame_put_u16(w, (uint16_t)value);
-    frame_put_u16(w, (uint16_t)(value >> 16));
-}
-
+#ifndef HAL_FRAME_PUT_BYTES
 void frame_put_bytes(frame_writer_t *w, const void *data, uint8_t n)
 {
     const uint8_t *p = data;
@@ -75,6 +75,20 @@ void frame_put_bytes(frame_writer_t *w, const void *data, uint8_t n)
         frame_put(w, *p++);
     }
 }
+#endif
+
+#if defined(__AVR__)
+/* avr/frame_put.S reads the writer and the ring at these offsets */
+#define AT(type, field, offset) \
+    typedef char at_##type##_##field[offsetof(type, field) == (offset) ? 1 : -1]
+AT(frame_writer_t, ring, 0);
+AT(frame_writer_t, crc, 2);
+AT(frame_writer_t, pos, 4);
+AT(frame_writer_t, code_pos, 5);
+AT(frame_writer_t, code, 6);
+AT(tx_ring_t, head, 256);
+AT(tx_ring_t, tail, 257);
+#endif
 
 void frame_end(frame_writer_t *w)
 {

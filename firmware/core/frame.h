@@ -20,7 +20,7 @@
 
 /* Bytes waiting for the UART: the main loop writes at head, the UART interrupt reads at tail.
  * The bytes are volatile too, so they are stored before head moves past them. */
-typedef struct {
+typedef struct tx_ring {
     volatile uint8_t data[TX_RING_SIZE];
     volatile uint8_t head;
     volatile uint8_t tail;
@@ -51,9 +51,9 @@ typedef struct {
 
 void frame_begin(frame_writer_t *w, tx_ring_t *ring, uint16_t crc_init);
 void frame_put(frame_writer_t *w, uint8_t byte);
-void frame_put_u16(frame_writer_t *w, uint16_t value);
-void frame_put_u32(frame_writer_t *w, uint32_t value);
-/* n bytes from data (a body kept in its wire layout, core/protocol.h) */
+/* n bytes from data (a body kept in its wire layout, core/protocol.h). A port may have its own
+ * (its hal_port.h defines HAL_FRAME_PUT_BYTES): the Uno's is avr/frame_put.S, which reads the
+ * writer at the offsets checked in core/frame.c. */
 void frame_put_bytes(frame_writer_t *w, const void *data, uint8_t n);
 /* Append CRC and delimiter and commit the frame. */
 void frame_end(frame_writer_t *w);

@@ -19,14 +19,15 @@
  *   HAL_SAMPLE_PERIOD_MIN_US  shortest sample period the port sustains (interrupt and link)
  *   HAL_SAMPLE_PERIOD_MAX_US  longest period the sample timer can count (<= 65535)
  *   HAL_ADC_BITS              resolution of the current channel's ADC, reported in INFO
+ *   HAL_UART_CHARACTER_US     one character on the link, microseconds (rounded up)
  *   HAL_ROM, hal_rom_byte(p)  where constant tables live (flash on the Uno) and how to read
  *                             one byte of them
  * and nothing core must not see: hal_port.h includes no chip header. */
 #include "hal_port.h"
 
 #if !defined(HAL_CLOCK_HZ) || !defined(HAL_PWM_MAX) || !defined(HAL_SAMPLE_PERIOD_MIN_US) \
-    || !defined(HAL_SAMPLE_PERIOD_MAX_US) || !defined(HAL_ADC_BITS)
-#error "hal_port.h must define HAL_CLOCK_HZ, HAL_PWM_MAX, HAL_SAMPLE_PERIOD_MIN_US/MAX_US and HAL_ADC_BITS"
+    || !defined(HAL_SAMPLE_PERIOD_MAX_US) || !defined(HAL_ADC_BITS) || !defined(HAL_UART_CHARACTER_US)
+#error "hal_port.h must define HAL_CLOCK_HZ, HAL_PWM_MAX, HAL_SAMPLE_PERIOD_MIN_US/MAX_US, HAL_ADC_BITS and HAL_UART_CHARACTER_US"
 #endif
 #if !defined(HAL_ROM) || !defined(hal_rom_byte)
 #error "hal_port.h must define HAL_ROM and hal_rom_byte(p)"
@@ -92,5 +93,12 @@ int16_t dev_tick(int16_t encoder_count, uint16_t current);
 /* Transmit interrupt: the next byte for the UART, or -1 when the transmit ring is empty
  * (the port then stops the interrupt until the next hal_tx_kick()). */
 int16_t dev_tx_pop(void);
+
+/* The transmit ring dev_tx_pop() takes from (core/frame.h's tx_ring_t: the main loop writes
+ * data and then head; the taker reads data[tail] while tail != head and moves tail). A port
+ * whose transmit interrupt is in assembly may take from it directly, as the Uno's does
+ * (avr/frame_put.S). */
+struct tx_ring;
+extern struct tx_ring dev_tx_ring;
 
 #endif
