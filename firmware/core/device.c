@@ -46,7 +46,8 @@ typedef struct {
 } device_t;
 
 static device_t dev;
-static tx_ring_t tx_ring; /* bytes for the UART: the transmit interrupt takes them (dev_tx_pop) */
+tx_ring_t dev_tx_ring; /* bytes for the UART: the transmit interrupt takes them (dev_tx_pop) */
+#define tx_ring dev_tx_ring
 
 #define T dev_tick_state
 
@@ -271,8 +272,11 @@ static void send_block(uint8_t n)
 }
 
 /* Pack whole blocks (and the last, shorter one). While sampling, a block that does not fit
- * the transmit ring waits as long as the sample ring has room for another block; then it is
- * dropped and counted. With drain set (sampling over) every block waits for room. */
+ * the transmit ring waits as long as the sample ring has room for another block; then the main
+ * loop waits here for a reply ahead of it to go out, if it does before the tick takes the
+ * sample ring's last free row (a block of 29 rows of 8 bytes fits only an empty ring and
+ * leaves one row to spare); otherwise the block is dropped and counted. With drain set
+ * (sampling over) every block waits for room. */
 static void pack_blocks(bool drain)
 {
     dev.block_deferred = false;
@@ -296,9 +300,28 @@ static void pack_blocks(bool drain)
                 hal_tx_wait();
                 continue;
             }
-            if (T.free_rows > dev.run.block_size) {
+            uint8_t free_rows = T.free_rows; /* one byte: read at once */
+            if (free_rows > dev.run.block_size) {
                 dev.block_deferred = true; /* the UART is busy with earlier blocks: later */
                 return;
+            }
+            /* no room for another block: wait for the UART if all it must send first (until
+             * the block fits beside a reply, or the ring is empty) is a reply's worth, and it
+             * goes out before the tick takes the sample ring's last free row; once the tick has
+             * taken it, the block is dropped (that gives rows back within a period) */
+            uint8_t room = tx_ring_free(&tx_ring);
+            uint16_t short_by = (uint16_t)(FRAME_ENCODED_MAX(SAMPLES_HEADER + n * T.row_bytes)
+                                           + REPLY_ROOM - room);
+            uint8_t used = (uint8_t)(TX_RING_SIZE - 1u - room);
+            if (used < short_by) {
+                short_by = used;
+            }
+            if (free_rows != 0 && short_by <= REPLY_ROOM
+                && (uint32_t)short_by * HAL_UART_CHARACTER_US + hal_sample_timer_elapsed_us()
+                       < (uint32_t)free_rows * T.period_us) {
+                hal_tx_kick();
+                hal_tx_wait();
+                continue;
             }
         }
         send_block(n);

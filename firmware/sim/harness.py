@@ -100,11 +100,13 @@ def _settings(baud: int, sensor: Sensor, announce_version: int | None) -> list[s
 
 
 def build(build_dir: Path, baud: int = 1_000_000, sensor: Sensor = SENSOR,
-          announce_version: int | None = None) -> tuple[Path, Path]:
+          announce_version: int | None = None, c_framing: bool = False) -> tuple[Path, Path]:
     """Build the firmware for ``baud`` and the harness into ``build_dir`` with ``make``.
 
     ``announce_version`` builds a firmware whose INFO announces that protocol version (it
-    still speaks version 2): for the host's version check.
+    still speaks version 2): for the host's version check. ``c_framing`` builds the link's
+    per-byte paths from core's C instead of the Uno's assembly (``make C_FRAMING=1``): for the
+    firmware benchmark's comparison.
 
     Returns
     -------
@@ -118,7 +120,8 @@ def build(build_dir: Path, baud: int = 1_000_000, sensor: Sensor = SENSOR,
     """
     build_dir = Path(build_dir)
     cmd = ["make", "-s", "-C", str(FIRMWARE), f"BUILD={build_dir}",
-           *_settings(baud, sensor, announce_version), "all", "sim"]
+           *_settings(baud, sensor, announce_version), *(["C_FRAMING=1"] if c_framing else []),
+           "all", "sim"]
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stdout}{done.stderr}")
@@ -188,6 +191,9 @@ class LinkFaults:
     kinds: tuple[str, ...] = ("drop", "duplicate", "corrupt")
     direction: str = "both"
     seed: int = 1
+    from_s: float = 0.0
+    until_s: float = 0.0
+    """Byte faults only from ``from_s`` to ``until_s`` of simulated time (0: no end)."""
     drop_block: int | None = None
     stall_at: int | None = None
 
@@ -196,7 +202,8 @@ class LinkFaults:
         out = []
         if self.rate:
             out += ["--fault-rate", repr(self.rate), "--fault-kinds", ",".join(self.kinds),
-                    "--fault-direction", self.direction, "--fault-seed", str(self.seed)]
+                    "--fault-direction", self.direction, "--fault-seed", str(self.seed),
+                    "--fault-from", repr(self.from_s), "--fault-until", repr(self.until_s)]
         if self.drop_block is not None:
             out += ["--drop-block", str(self.drop_block)]
         if self.stall_at is not None:

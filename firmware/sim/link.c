@@ -96,7 +96,10 @@ static double uniform(void) { return (double)(next_random() >> 11) * (1.0 / 9007
 static unsigned byte_fault(unsigned dir)
 {
     const link_faults_t *f = &L.faults;
-    if (f->rate <= 0 || !(f->directions & dir) || uniform() >= f->rate) {
+    if (f->rate <= 0 || !(f->directions & dir)
+        || (double)L.avr->cycle < f->from_s * (double)L.avr->frequency
+        || (f->until_s > 0 && (double)L.avr->cycle >= f->until_s * (double)L.avr->frequency)
+        || uniform() >= f->rate) {
         return 0;
     }
     unsigned kinds[3], n = 0;

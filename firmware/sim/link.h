@@ -35,6 +35,7 @@ typedef struct {
     unsigned kinds;       /* LINK_DROP | LINK_DUPLICATE | LINK_CORRUPT */
     unsigned directions;  /* LINK_RX | LINK_TX */
     uint64_t seed;
+    double from_s, until_s; /* byte faults from from_s to until_s of simulated time (0: on) */
     long drop_seq;        /* -1: none */
     long long stall_at;   /* -1: none */
 } link_faults_t;

@@ -25,7 +25,9 @@
  * The serial link (sim/link.h): the line's timing both ways, the ATmega's receiver of three
  * characters (a fourth unread one is lost and sets DOR0), and faults on demand:
  * --fault-rate P of each byte dropped, duplicated or corrupted (--fault-kinds,
- * --fault-direction rx|tx|both, --fault-seed), --drop-block SEQ (that SAMPLES message of
+ * --fault-direction rx|tx|both, --fault-seed, --fault-from and --fault-until: only between
+ * those simulated times),
+ * --drop-block SEQ (that SAMPLES message of
  * every experiment lost), --stall-at K (SAMPLES from sample K on and that DONE lost).
  *
  * The log (--log) gets one line per change of the applied duty, measured over windows of
@@ -649,7 +651,8 @@ static void usage(const char *prog)
             "           [--log-current]\n"
             "  encoder: [--encoder-jump s] [--swap-encoder]\n"
             "  link:    [--fault-rate P] [--fault-kinds drop,duplicate,corrupt]\n"
-            "           [--fault-direction rx|tx|both] [--fault-seed N]\n"
+            "           [--fault-direction rx|tx|both] [--fault-seed N] [--fault-from s]\n"
+            "           [--fault-until s]\n"
             "           [--drop-block SEQ] [--stall-at SAMPLE]\n"
             "  run:     [--duration s] [--status-every s] [--ram-end ADDR] [--trace]\n"
             "           [--profile FILE]\n"
@@ -732,6 +735,8 @@ int main(int argc, char **argv)
         {"fault-kinds", required_argument, 0, 1011},
         {"fault-direction", required_argument, 0, 1012},
         {"fault-seed", required_argument, 0, 1013},
+        {"fault-from", required_argument, 0, 1016},
+        {"fault-until", required_argument, 0, 1017},
         {"drop-block", required_argument, 0, 1014},
         {"stall-at", required_argument, 0, 1015},
         {"status-every", required_argument, 0, 1020},
@@ -787,6 +792,8 @@ int main(int argc, char **argv)
                               : strcmp(optarg, "both") == 0 ? LINK_RX | LINK_TX : 0;
             break;
         case 1013: faults.seed = strtoull(optarg, NULL, 0); break;
+        case 1016: faults.from_s = atof(optarg); break;
+        case 1017: faults.until_s = atof(optarg); break;
         case 1014: faults.drop_seq = atol(optarg); break;
         case 1015: faults.stall_at = atoll(optarg); break;
         case 1020: sim.status_every_s = atof(optarg); break;

@@ -12,6 +12,8 @@ uint16_t fake_elapsed_us;
 uint8_t fake_wire[FAKE_WIRE_MAX];
 size_t fake_wire_len;
 unsigned fake_tx_waits;
+bool fake_uart_stalled;
+static uint32_t stalled_us; /* time waited on the stalled UART since its last tick */
 uint16_t fake_rx_overflows;
 uint16_t fake_quadrature_errors;
 uint16_t fake_current;
@@ -31,7 +33,16 @@ void hal_tx_kick(void) {}
 void hal_tx_wait(void)
 {
     fake_tx_waits++;
-    fake_uart_drain();
+    if (!fake_uart_stalled) {
+        fake_uart_drain();
+        return;
+    }
+    /* nothing goes out, and a character's time passes: the sample timer fires meanwhile */
+    stalled_us += HAL_UART_CHARACTER_US;
+    if (fake_timer_period_us != 0 && stalled_us >= fake_timer_period_us) {
+        stalled_us = 0;
+        fake_tick();
+    }
 }
 uint8_t hal_irq_save(void) { return 0; }
 void hal_irq_restore(uint8_t state) { (void)state; }
@@ -71,6 +82,8 @@ void fake_reset(void)
 {
     fake_wire_len = 0;
     fake_tx_waits = 0;
+    fake_uart_stalled = false;
+    stalled_us = 0;
     fake_encoder = 0;
     fake_rx_overflows = 0;
     fake_quadrature_errors = 0;

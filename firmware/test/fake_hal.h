@@ -2,6 +2,7 @@
 #ifndef MOTORID_FAKE_HAL_H
 #define MOTORID_FAKE_HAL_H
 
+#include <stdbool.h>
 #include <stddef.h>
 #include <stdint.h>
 
@@ -14,6 +15,9 @@ extern uint16_t fake_elapsed_us;       /* what hal_sample_timer_elapsed_us() ret
 extern uint8_t fake_wire[FAKE_WIRE_MAX]; /* bytes the UART sent */
 extern size_t fake_wire_len;
 extern unsigned fake_tx_waits;         /* times core waited for transmit room */
+/* The UART sends nothing, even when core waits for it (hal_tx_wait: a character's time passes
+ * and the sample timer fires on time); else it sends everything at once when core waits. */
+extern bool fake_uart_stalled;
 extern uint16_t fake_rx_overflows;     /* what hal_rx_overflows() returns */
 extern uint16_t fake_quadrature_errors; /* what hal_quadrature_errors() returns */
 extern uint16_t fake_current;          /* ADC counts at the current sensor's pin now */

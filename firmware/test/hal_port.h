@@ -8,6 +8,7 @@
 #define HAL_SAMPLE_PERIOD_MIN_US 100u
 #define HAL_SAMPLE_PERIOD_MAX_US 65535u
 #define HAL_ADC_BITS 12
+#define HAL_UART_CHARACTER_US 10u
 #define HAL_ROM
 #define hal_rom_byte(p) (*(p))
 
