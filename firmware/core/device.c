@@ -273,10 +273,10 @@ static void send_block(uint8_t n)
 
 /* Pack whole blocks (and the last, shorter one). While sampling, a block that does not fit
  * the transmit ring waits as long as the sample ring has room for another block; then the main
- * loop waits here for a reply ahead of it to go out, if it does before the tick takes the
- * sample ring's last free row (a block of 29 rows of 8 bytes fits only an empty ring and
- * leaves one row to spare); otherwise the block is dropped and counted. With drain set
- * (sampling over) every block waits for room. */
+ * loop waits here for a reply ahead of it to go out, if it does a period before the tick
+ * takes the sample ring's last free row (a block of 28 rows of 8 bytes fits only an empty
+ * ring and leaves two rows to spare; one of 29 leaves one, too few to wait); otherwise the
+ * block is dropped and counted. With drain set (sampling over) every block waits for room. */
 static void pack_blocks(bool drain)
 {
     dev.block_deferred = false;
@@ -307,8 +307,9 @@ static void pack_blocks(bool drain)
             }
             /* no room for another block: wait for the UART if all it must send first (until
              * the block fits beside a reply, or the ring is empty) is a reply's worth, and it
-             * goes out before the tick takes the sample ring's last free row; once the tick has
-             * taken it, the block is dropped (that gives rows back within a period) */
+             * goes out a period before the tick takes the sample ring's last free row, so
+             * that the packing has as long to give the first row back as a block sent at once
+             * has (without that period, core/frame.c's C packing at 5 kHz overran) */
             uint8_t room = tx_ring_free(&tx_ring);
             uint16_t short_by = (uint16_t)(FRAME_ENCODED_MAX(SAMPLES_HEADER + n * T.row_bytes)
                                            + REPLY_ROOM - room);
@@ -316,9 +317,9 @@ static void pack_blocks(bool drain)
             if (used < short_by) {
                 short_by = used;
             }
-            if (free_rows != 0 && short_by <= REPLY_ROOM
+            if (free_rows > 1u && short_by <= REPLY_ROOM
                 && (uint32_t)short_by * HAL_UART_CHARACTER_US + hal_sample_timer_elapsed_us()
-                       < (uint32_t)free_rows * T.period_us) {
+                       < (uint32_t)(free_rows - 1u) * T.period_us) {
                 hal_tx_kick();
                 hal_tx_wait();
                 continue;

@@ -1112,20 +1112,20 @@ static void test_tx_overflow_and_overrun(void)
           done_n_blocks(&ex), received, done_tx_dropped(&ex));
     CHECK(samples == 32 * received && done_n_samples(&ex) == 640, "samples %d", samples);
 
-    /* 8-byte rows in blocks of 29 leave the ring of 31 rows one to spare: a block that
+    /* 8-byte rows in blocks of 28 leave the ring of 31 rows two to spare: a block that
      * finds a reply still on its way out waits for it (a tick or two) rather than being
      * dropped */
     start_device(FAULT_NONE);
     send_control(64, 8, 6, 0, 0, 0);
     collect();
-    run_t big = {12, 200, 290, 29, 200, 0, MODE_CLOSED_LOOP, CHANNEL_CURRENT | CHANNEL_SETPOINT,
+    run_t big = {12, 200, 280, 28, 200, 0, MODE_CLOSED_LOOP, CHANNEL_CURRENT | CHANNEL_SETPOINT,
                  EXCITATION_STEP, 0, 0, 0, 100, 0, 0, 0, 0, 0};
     memset(&ex, 0, sizeof ex);
     send_run(&big);
     collect();
     for (int tick = 0; tick < 300; tick++) {
         fake_tick();
-        if (tick % 29 == 28) {
+        if (tick % 28 == 27) {
             send1(MSG_HEARTBEAT); /* its reply is in the transmit ring as the block completes */
             dev_poll();
             continue;             /* and the UART sends it only by the next tick */
@@ -1134,8 +1134,8 @@ static void test_tx_overflow_and_overrun(void)
         collect();
         take_messages(&ex, &big);
     }
-    CHECK(ex.got_done && done_tx_dropped(&ex) == 0 && ex.rows == 290 && done_overruns(&ex) == 0,
-          "29 rows of 8 bytes behind a reply: %u dropped, %d rows, %u overruns",
+    CHECK(ex.got_done && done_tx_dropped(&ex) == 0 && ex.rows == 280 && done_overruns(&ex) == 0,
+          "28 rows of 8 bytes behind a reply: %u dropped, %d rows, %u overruns",
           done_tx_dropped(&ex), ex.rows, done_overruns(&ex));
 
     /* the main loop stalls for a full sample ring: stop, FAULT(OVERRUN), DONE(FAULT) */
