@@ -40,6 +40,7 @@ from motorid.protocol.messages import (
     Nack,
     Run,
     Samples,
+    Setpoints,
     Stop,
 )
 
@@ -250,6 +251,38 @@ def test_host_silence_zeroes_the_output_in_closed_loop_too(rig):
               limit_duty=200, host_timeout_ms=0, kind=ExcitationKind.STEP, high=16 * 20,
               mode=Mode.CLOSED_LOOP, channels=Channel.SETPOINT)
     _silence_then_reconnect(rig, run, Control(kp=64, ki=8, shift=6))
+
+
+def test_host_silence_zeroes_the_output_in_a_streamed_run_too(rig):
+    # no SETPOINTS come: every sample is an underrun, at an underrun duty that drives the
+    # motor, until the watchdog (the same as in any run) zeroes it
+    run = Run(experiment_id=11, sample_period_us=1000, n_samples=5000, block_size=32,
+              limit_duty=200, host_timeout_ms=0, kind=ExcitationKind.STREAM, underrun_duty=120)
+    _silence_then_reconnect(rig, run)
+
+
+def test_the_limit_applies_to_streamed_values_and_to_the_underrun_duty(rig):
+    with harness.DeviceLink(rig.port) as link:
+        link.send(Hello())
+        link.expect(Info)
+        run = Run(experiment_id=12, sample_period_us=1000, n_samples=200, block_size=25,
+                  limit_duty=100, host_timeout_ms=0, kind=ExcitationKind.STREAM, delay=20,
+                  underrun_duty=-250)
+        link.send(run)
+        link.expect(Ack)
+        # the values of samples 20..59 (the delay's 20 ms are zeros), before they are due and
+        # within the 64 samples ahead that the device's ring takes
+        link.send(Setpoints(experiment_id=12, k0=20,
+                            values=np.r_[np.full(20, 240), np.full(20, -30)].astype(np.int16)))
+        samples, done, _ = collect_experiment(link, timeout=3.0)
+    assert done.reason == DoneReason.COMPLETE and done.n_samples == 200
+    # 240 and the underrun duty -250 beyond the limit of 100: clamped; the last 140 underrun
+    assert np.array_equal(rows(samples), np.r_[np.zeros(20), np.full(20, 100), np.full(20, -30),
+                                               np.full(140, -100)])
+    assert done.underruns == 140 and samples[-1].underruns == 140
+    # on the pins (1.024 ms windows): never beyond the limit
+    off = rig.wait_duty(lambda c: c.sim_us > 100_000 and c.duty == 0)
+    assert all(-101 <= c.duty <= 101 for c in rig.duty_changes() if c.sim_us <= off.sim_us)
 
 
 def test_transmit_overflow_is_counted_in_done_never_silent(build_115k, tmp_path):
