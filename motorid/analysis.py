@@ -558,7 +558,7 @@ def session_records(data: SessionData) -> list[ExperimentRecord]:
     for i, ex in enumerate(data.experiments()):
         g = gaps_meta[i] if i < len(gaps_meta) else ex.gaps
         records.append(ExperimentRecord(ex.experiment_id, None, ex.k, ex.t, ex.u, ex.y,
-                                        gaps=int(g)))
+                                        gaps=int(g), i=ex.i, r=ex.r))
     return records
 
 

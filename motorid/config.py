@@ -2,7 +2,7 @@
 
 A config has four tables (``[report]`` is optional)::
 
-    [experiment]  sample_period samples experiments rest voltage_limit block_size
+    [experiment]  sample_period samples experiments rest voltage_limit block_size current
     [excitation]  kind + that kind's parameters; [excitation.<kind>] sub-tables give the
                   parameters used when another kind is chosen (``--excitation prbs``)
     [fit]         na nb nk methods
@@ -77,6 +77,9 @@ class ExperimentConfig:
         Largest |u| the runner allows, V; an excitation above it is refused.
     block_size : int
         Samples per block from the device; 0 lets the transport choose.
+    current : bool
+        Record the motor current when the device has a current channel (its INFO says
+        so); ``false`` never asks for it.
     """
 
     sample_period: float = 0.1
@@ -85,6 +88,7 @@ class ExperimentConfig:
     rest: float = 5.0
     voltage_limit: float = 5.0
     block_size: int = 0
+    current: bool = True
 
 
 @dataclass(frozen=True)
@@ -281,6 +285,7 @@ def config_from_dict(data: dict[str, Any], name: str = "config",
                                    low_open=True),
         block_size=_check_int(f"{where}: [experiment] block_size",
                               ex.get("block_size", d.block_size), 0, MAX_SAMPLES),
+        current=_check_bool(f"{where}: [experiment] current", ex.get("current", d.current)),
     )
 
     exc = dict(data.get("excitation", {"kind": "step", "amplitude": 1.0, "delay": 1}))
@@ -489,6 +494,12 @@ def _check_float(what: str, value: Any, low: float | None, high: float | None,
     if high is not None and value > high:
         allowed = f"≤ {high:g}" if low is None else f"{low:g} to {high:g}"
         raise ConfigError(f"{what} = {value:g} is out of range; allowed {allowed}")
+    return value
+
+
+def _check_bool(what: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{what} = {value!r} must be true or false")
     return value
 
 

@@ -11,6 +11,10 @@ the wall clock, the experiments that ended within the last 0.2 s are fitted toge
 batched call before the sinks hear of them. At the end :func:`motorid.analysis.analyse` fits
 the pooled estimators on the same records, reusing their per-experiment fits.
 
+The motor current is recorded whenever the device has a current channel (its INFO says
+so) and ``[experiment] current`` is not ``false``; ``RunContext.channels`` then holds
+``"i"`` and every record carries ``i``.
+
 Data flows one way: transport → runner → sinks; nothing a sink does reaches back.
 """
 
@@ -110,9 +114,10 @@ class Runner:
         info = self.transport.open()
         virtual = bool(info.extra.get("virtual_time"))
         true_model = self.transport.true_model(ex.sample_period)
+        current = ex.current and info.supports("current")
         ctx = RunContext(info, cfg, ex.sample_period, param_names(fit.na, fit.nb),
                          list(fit.methods), max(fit.na, fit.nb + fit.nk - 1), true_model,
-                         realtime=not virtual)
+                         realtime=not virtual, channels=("i",) if current else ())
         self._welford = _Welford(fit.na + fit.nb)
         rls = ident.RecursiveLeastSquares(fit.na, fit.nb, fit.nk, forgetting=self.rls_forgetting)
         running: int | None = None  # the experiment in progress, for an abort's counts
@@ -126,7 +131,7 @@ class Runner:
                     self.transport.zero_output()
                     time.sleep(ex.rest)
                 request = ExperimentRequest(e, ex.sample_period, ex.samples, cfg.excitation,
-                                            ex.voltage_limit, ex.block_size)
+                                            ex.voltage_limit, ex.block_size, current=current)
                 blocks: list[SampleBlock] = []
                 rls.new_experiment()
                 expected_k = 0

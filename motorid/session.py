@@ -8,7 +8,11 @@ Layout (one folder per run, ``<out>/<YYYYmmdd-HHMMSS>-<transport>/``)::
                     transport and device info, calibration, versions, start/end, sample and
                     gap counts, the writer (PID and host), the true model of a simulated
                     device (null for hardware)
-    samples.csv     experiment,k,t,u,y — appended and flushed after every block
+    samples.csv     experiment,k,t,u,y[,i][,r] — appended and flushed after every block;
+                    ``i`` (the motor current, A) when the run records it, ``r`` (the speed
+                    setpoint, rad/s) in closed loop; the units are in ``session.json``
+                    (``columns`` and ``calibration.<column>_unit``). A session written
+                    before these columns existed has the first five only, and loads.
     models.json     fitted models (written by :func:`write_models`)
     recording.rrd   the Rerun recording (motorid.viz)
     report.md       the report, with PNG plots beside it (motorid.report)
@@ -55,7 +59,15 @@ from typing import Any
 import numpy as np
 
 from motorid import interrupts, safefile
-from motorid.sink import ExperimentRecord, LiveEstimate, RunContext, SinkBase, contiguous_pieces
+from motorid.sink import (
+    CHANNEL_UNITS,
+    CHANNELS,
+    ExperimentRecord,
+    LiveEstimate,
+    RunContext,
+    SinkBase,
+    contiguous_pieces,
+)
 from motorid.transport.base import ExperimentStats, SampleBlock, TrueModel
 
 try:
@@ -73,6 +85,8 @@ __all__ = [
     "check_meta",
     "read_meta",
     "read_samples",
+    "read_samples_columns",
+    "samples_header",
     "read_json",
     "recount",
     "repair_session",
@@ -85,12 +99,17 @@ __all__ = [
     "update_summary",
     "versions",
     "SAMPLES_HEADER",
+    "SAMPLES_COLUMNS",
     "STATUSES",
     "COUNTS_INTERVAL",
     "MAX_SAMPLES_LINE",
 ]
 
-SAMPLES_HEADER = "experiment,k,t,u,y"
+SAMPLES_COLUMNS = ("experiment", "k", "t", "u", "y")
+"""The columns every ``samples.csv`` has; ``i`` and ``r`` (:data:`motorid.sink.CHANNELS`)
+follow them when the run recorded them."""
+SAMPLES_HEADER = ",".join(SAMPLES_COLUMNS)
+"""The header of a session without the optional columns."""
 SESSION_FORMAT = 1
 STATUSES = ("running", "complete", "aborted", "crashed")
 COUNTS_INTERVAL = 0.05
@@ -107,6 +126,24 @@ _CHUNK = 16 << 20
 
 class SessionError(RuntimeError):
     """A session folder cannot be created, written or read; the message says which and why."""
+
+
+def samples_header(channels: tuple[str, ...] = ()) -> str:
+    """The header of ``samples.csv`` for a run that records ``channels`` (``"i"``, ``"r"``).
+
+    Examples
+    --------
+    >>> samples_header(("i",))
+    'experiment,k,t,u,y,i'
+    """
+    unknown = [c for c in channels if c not in CHANNELS]
+    if unknown:
+        raise ValueError(f"unknown channels {unknown}; known: {', '.join(CHANNELS)}")
+    return ",".join([*SAMPLES_COLUMNS, *(c for c in CHANNELS if c in channels)])
+
+
+_HEADERS = {samples_header(tuple(c for c in CHANNELS if c in chosen)): chosen
+            for chosen in ((), ("i",), ("r",), ("i", "r"))}
 
 
 def _now() -> str:
@@ -244,6 +281,8 @@ class SessionWriter(SinkBase):
             except OSError:
                 pass  # a file system without locks: readers cannot tell it ended
         self._csv = os.fdopen(fd, "w", encoding="utf-8", newline="\n")
+        self.channels: tuple[str, ...] = ()
+        self.meta["columns"] = {c: CHANNEL_UNITS.get(c) for c in SAMPLES_COLUMNS}
         self._csv.write(SAMPLES_HEADER + "\n")
         self._csv.flush()
         self._last_update = 0.0
@@ -285,6 +324,9 @@ class SessionWriter(SinkBase):
             cal["volts_per_duty"] = info.supply_voltage / info.pwm_max
         if info.encoder_cpr:
             cal["rad_s_per_count"] = 2 * np.pi / (info.encoder_cpr * ctx.sample_period)
+        self._set_channels(ctx.channels)
+        for c in self.channels:
+            cal[f"{c}_unit"] = CHANNEL_UNITS[c]
         self.meta["calibration"] = cal
         self.meta["samples"]["planned"] = ex.experiments * ex.samples
         self.meta["samples"]["experiments_planned"] = ex.experiments
@@ -292,14 +334,43 @@ class SessionWriter(SinkBase):
             self.meta["true_model"] = ctx.true_model.to_dict()
         self._write_meta()
 
+    def _set_channels(self, channels: tuple[str, ...]) -> None:
+        """Give ``samples.csv`` the columns of ``channels`` (before its first sample)."""
+        channels = tuple(c for c in CHANNELS if c in channels)
+        self.meta["columns"] = {c: CHANNEL_UNITS.get(c)
+                                for c in samples_header(channels).split(",")}
+        if channels == self.channels:
+            return
+        if self.meta["samples"]["received"]:
+            raise SessionError("the columns of samples.csv cannot change after its first "
+                               "sample")
+        try:
+            self._csv.seek(0)
+            self._csv.truncate()
+            self._csv.write(samples_header(channels) + "\n")
+            self._csv.flush()
+        except OSError as e:
+            raise SessionError(f"cannot write {self.path / 'samples.csv'}: {e}") from None
+        self.channels = channels
+
     def block(self, block: SampleBlock) -> None:
         """Append one block to ``samples.csv``, flush it to the operating system, and write
-        the counts (at most every :data:`COUNTS_INTERVAL` s)."""
+        the counts (at most every :data:`COUNTS_INTERVAL` s).
+
+        A channel of the session that the block lacks is written ``nan`` (never made up)."""
         e = block.experiment_id
-        ks = range(block.k0, block.k0 + len(block))
-        text = "".join(f"{e},{k},{t!r},{u!r},{y!r}\n"
-                       for k, t, u, y in zip(ks, block.t.tolist(), block.u.tolist(),
-                                             block.y.tolist(), strict=True))
+        n = len(block)
+        ks = range(block.k0, block.k0 + n)
+        cols = [block.t.tolist(), block.u.tolist(), block.y.tolist()]
+        for c in self.channels:
+            v = getattr(block, c)
+            cols.append([math.nan] * n if v is None else np.asarray(v, dtype=float).tolist())
+        if len(cols) == 3:
+            text = "".join(f"{e},{k},{t!r},{u!r},{y!r}\n"
+                           for k, t, u, y in zip(ks, *cols, strict=True))
+        else:
+            text = "".join(f"{e},{k}," + ",".join(map(repr, row)) + "\n"
+                           for k, row in zip(ks, zip(*cols, strict=True), strict=True))
         with interrupts.deferred():  # a signal never separates the rows from their count
             try:
                 self._csv.write(text)
@@ -531,6 +602,10 @@ def check_meta(meta: Any, where: str | Path = "session.json") -> dict[str, Any]:
         except ValueError as e:
             c.fail("true_model", str(e), got=False)
     c.table(meta, "link", "link", nullable=True)
+    columns = c.table(meta, "columns", "columns", nullable=True)
+    if columns is not None:
+        for name in columns:
+            c.text(columns, name, f"columns.{name}")
     writer = c.table(meta, "writer", "writer", nullable=True)
     if writer is not None:
         c.count(writer, "pid", "writer.pid", nullable=True)
@@ -564,6 +639,10 @@ class ExperimentData:
     t: np.ndarray
     u: np.ndarray
     y: np.ndarray
+    i: np.ndarray | None = None
+    """The motor current, A, when the session recorded it."""
+    r: np.ndarray | None = None
+    """The speed setpoint, rad/s, when the session ran in closed loop."""
 
     def pieces(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
         """``(k, t, u, y)`` of each run of consecutive sample indices."""
@@ -592,6 +671,13 @@ class SessionData:
     """The record said ``running`` but no process writes it any more."""
     models_error: str | None = None
     """Why ``models.json`` could not be read (``models`` is then ``None``)."""
+    columns: tuple[str, ...] = SAMPLES_COLUMNS
+    """The columns of ``samples`` (``experiment, k, t, u, y`` then ``i``, ``r`` if any)."""
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        """The optional channels the session recorded (``"i"``, ``"r"``)."""
+        return tuple(c for c in self.columns if c in CHANNELS)
 
     @property
     def status(self) -> str:
@@ -626,16 +712,33 @@ class SessionData:
         e = s[:, 0].astype(np.int64)
         cuts = np.flatnonzero(np.diff(e) != 0) + 1
         bounds = [0, *cuts.tolist(), len(e)]
+        extra = {c: self.columns.index(c) for c in self.channels}
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
             yield ExperimentData(int(e[a]), s[a:b, 1].astype(np.int64), s[a:b, 2],
-                                 s[a:b, 3], s[a:b, 4])
+                                 s[a:b, 3], s[a:b, 4],
+                                 **{c: s[a:b, j] for c, j in extra.items()})
 
 
 def read_samples(path: str | Path) -> np.ndarray:
-    """``samples.csv`` as an (n, 5) float array; a torn last line (a crash) is ignored.
+    """``samples.csv`` as an (n, columns) float array; a torn last line (a crash) is
+    ignored. The first five columns are always ``experiment, k, t, u, y``
+    (:func:`read_samples_columns` also names the others).
 
-    Only a regular file is read, in chunks, and no line may be longer than
-    :data:`MAX_SAMPLES_LINE` bytes.
+    Raises
+    ------
+    SessionError
+        As :func:`read_samples_columns`.
+    """
+    return read_samples_columns(path)[1]
+
+
+def read_samples_columns(path: str | Path) -> tuple[tuple[str, ...], np.ndarray]:
+    """The column names of ``samples.csv`` and its samples as an (n, columns) float array.
+
+    A torn last line (a crash) is ignored, and so is a file a crash left empty (no
+    samples). Only a regular file is read, in chunks, and no line may be longer than
+    :data:`MAX_SAMPLES_LINE` bytes. The header is ``experiment,k,t,u,y`` followed by
+    ``i``, ``r`` or both (:func:`samples_header`).
 
     Raises
     ------
@@ -653,6 +756,8 @@ def read_samples(path: str | Path) -> np.ndarray:
     except OSError as e:
         raise SessionError(str(e)) from None
     parts: list[np.ndarray] = []
+    columns: tuple[str, ...] = SAMPLES_COLUMNS
+    expected = " or ".join(repr(h) for h in _HEADERS)
     with f:
         rest, line_no, carry, header = b"", 1, 0, None
         while True:
@@ -677,9 +782,9 @@ def read_samples(path: str | Path) -> np.ndarray:
             if header is None:
                 first = body.find(b"\n")
                 header = body[:first].decode("utf-8", "replace").strip()
-                if header != SAMPLES_HEADER:
-                    raise SessionError(f"{path}: header is {header!r}, expected "
-                                       f"{SAMPLES_HEADER!r}")
+                if header not in _HEADERS:
+                    raise SessionError(f"{path}: header is {header!r}, expected {expected}")
+                columns = tuple(header.split(","))
                 body = body[first + 1:]
             if not body.strip():
                 continue
@@ -687,14 +792,16 @@ def read_samples(path: str | Path) -> np.ndarray:
                 arr = np.loadtxt(BytesIO(body), delimiter=",", dtype=float, ndmin=2)
             except ValueError as e:
                 raise SessionError(f"{path}: not a motorid samples file: {e}") from None
-            if arr.shape[1] != 5:
-                raise SessionError(f"{path}: expected 5 columns ({SAMPLES_HEADER}), got "
-                                   f"{arr.shape[1]}")
+            if arr.shape[1] != len(columns):
+                raise SessionError(f"{path}: expected {len(columns)} columns "
+                                   f"({','.join(columns)}), got {arr.shape[1]}")
             parts.append(arr)
     if header is None:
+        if not rest:  # a crash between creating the file and writing its header
+            return columns, np.empty((0, len(columns)))
         raise SessionError(f"{path}: header is {rest[:40].decode('utf-8', 'replace')!r}, "
-                           f"expected {SAMPLES_HEADER!r}")
-    return np.concatenate(parts) if parts else np.empty((0, 5))
+                           f"expected {expected}")
+    return columns, (np.concatenate(parts) if parts else np.empty((0, len(columns))))
 
 
 def _writer_alive(folder: Path, meta: dict[str, Any]) -> bool | None:
@@ -836,7 +943,7 @@ def load_session(folder: str | Path) -> SessionData:
     """
     folder = Path(folder)
     meta = read_meta(folder)
-    samples = read_samples(folder / "samples.csv")
+    columns, samples = read_samples_columns(folder / "samples.csv")
     meta, crashed = _observed(folder, meta, samples)
     models, models_error = None, None
     if os.path.lexists(folder / "models.json"):
@@ -845,7 +952,7 @@ def load_session(folder: str | Path) -> SessionData:
         except (OSError, SessionError) as e:
             models_error = str(e)
     return SessionData(folder, meta, samples, models, crashed=crashed,
-                       models_error=models_error)
+                       models_error=models_error, columns=columns)
 
 
 def repair_session(data: SessionData) -> str | None:

@@ -24,8 +24,15 @@ import numpy as np
 from motorid.config import Config
 from motorid.transport.base import DeviceInfo, ExperimentStats, SampleBlock, TrueModel
 
-__all__ = ["RunContext", "ExperimentRecord", "LiveEstimate", "Sink", "SinkBase",
-           "contiguous_pieces"]
+__all__ = ["CHANNELS", "CHANNEL_UNITS", "RunContext", "ExperimentRecord", "LiveEstimate",
+           "Sink", "SinkBase", "contiguous_pieces"]
+
+CHANNELS = ("i", "r")
+"""The optional channels of a run, beside ``u`` and ``y``: the motor current and the
+closed-loop setpoint (:class:`~motorid.transport.base.SampleBlock` ``.i`` and ``.r``)."""
+
+CHANNEL_UNITS = {"t": "s", "u": "V", "y": "rad/s", "i": "A", "r": "rad/s"}
+"""The unit of every recorded quantity, as ``session.json`` states it."""
 
 
 def contiguous_pieces(k: np.ndarray, t: np.ndarray, u: np.ndarray,
@@ -70,6 +77,11 @@ class RunContext:
         The exact model of a simulated device; ``None`` for hardware.
     realtime : bool
         Samples arrive at wall-clock pace (sinks then show every experiment as it ends).
+    channels : tuple of str
+        The optional channels the run records beside ``u`` and ``y``, in the order of
+        :data:`CHANNELS`: ``"i"`` the motor current (A), ``"r"`` the speed loop's
+        setpoint (rad/s, closed loop). The session writer gives each a column of
+        ``samples.csv``.
     """
 
     info: DeviceInfo
@@ -80,6 +92,13 @@ class RunContext:
     first_row: int
     true_model: TrueModel | None = None
     realtime: bool = False
+    channels: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        unknown = [c for c in self.channels if c not in CHANNELS]
+        if unknown:
+            raise ValueError(f"unknown channels {unknown}; known: {', '.join(CHANNELS)}")
+        self.channels = tuple(c for c in CHANNELS if c in self.channels)
 
     @property
     def true_theta(self) -> np.ndarray | None:
@@ -97,8 +116,10 @@ class RunContext:
 class ExperimentRecord:
     """One finished (or stopped) experiment: its samples, counts and fitted model.
 
-    ``model`` is the per-experiment least-squares fit (pooled over the experiment's
-    contiguous pieces when a gap split it), fitted once by
+    ``i`` is the motor current (A) when the experiment recorded it and ``r`` the speed
+    loop's setpoint (rad/s) in closed loop, each ``None`` otherwise (and aligned with ``k``
+    when given). ``model`` is the per-experiment least-squares fit (pooled over the
+    experiment's contiguous pieces when a gap split it), fitted once by
     :func:`motorid.analysis.fit_records`; ``error`` says why there is none.
     """
 
@@ -111,6 +132,8 @@ class ExperimentRecord:
     model: Any = None
     error: str | None = None
     gaps: int | None = None
+    i: np.ndarray | None = None
+    r: np.ndarray | None = None
 
     @property
     def n_gaps(self) -> int:
@@ -135,10 +158,15 @@ class ExperimentRecord:
             t = np.concatenate([b.t for b in blocks])
             u = np.concatenate([b.u for b in blocks])
             y = np.concatenate([b.y for b in blocks])
+            i = (np.concatenate([b.i for b in blocks])
+                 if all(b.i is not None for b in blocks) else None)
+            r = (np.concatenate([b.r for b in blocks])
+                 if all(b.r is not None for b in blocks) else None)
         else:
             k = np.zeros(0, dtype=np.int64)
             t = u = y = np.zeros(0)
-        return cls(experiment_id, stats, k, t, u, y)
+            i = r = None
+        return cls(experiment_id, stats, k, t, u, y, i=i, r=r)
 
 
 @dataclass

@@ -83,6 +83,11 @@ def load_study_config(name: str | None, args: argparse.Namespace | None = None) 
     if args is not None:
         cfg = cfg.with_overrides(experiments=args.experiments, excitation=args.excitation,
                                  seed=args.seed, samples=args.samples)
+        if getattr(args, "no_current", False):
+            import dataclasses
+
+            cfg = dataclasses.replace(
+                cfg, experiment=dataclasses.replace(cfg.experiment, current=False))
     return cfg
 
 

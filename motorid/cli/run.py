@@ -67,6 +67,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "[excitation.<kind>] table, else the kind's defaults")
     r.add_argument("--seed", type=count, metavar="S",
                    help="seed of the simulated noise and load (overrides [sim] seed)")
+    r.add_argument("--no-current", action="store_true",
+                   help="do not record the motor current even when the device has a current "
+                        "channel (by default it is recorded whenever the device's INFO offers "
+                        "one; [experiment] current = false does the same)")
     r.add_argument("--out", metavar="DIR", default="sessions",
                    type=nonempty("give a folder, e.g. --out sessions"),
                    help="parent folder of session folders (default ./sessions)")
