@@ -54,7 +54,10 @@ def test_paper_run_completes_with_every_sample(paper_session):
     assert meta["gaps"]["total"] == 0 and meta["gaps"]["per_experiment"] == [0] * N_PAPER
     assert meta["start"] and meta["end"] and meta["versions"]["motorid"]
     rows = _csv_rows(folder / "samples.csv")
-    assert rows.shape == (N_PAPER * 32, 5)
+    # the sim has a current channel, so the run records the current (column i, in A)
+    assert (folder / "samples.csv").read_text().startswith("experiment,k,t,u,y,i\n")
+    assert meta["columns"]["i"] == "A"
+    assert rows.shape == (N_PAPER * 32, 6)
     assert np.unique(rows[:, 0]).tolist() == list(range(N_PAPER))
     # the unit step at k = 1 of every experiment
     assert set(rows[rows[:, 1] == 0, 3]) == {0.0} and set(rows[rows[:, 1] >= 1, 3]) == {1.0}
@@ -196,7 +199,7 @@ def test_prbs_run_on_the_uno_rig_fits_the_mean_speed_model(tmp_path):
     assert r.returncode == 0, r.stderr
     folder = _only_session(tmp_path / "out")
     rows = _csv_rows(folder / "samples.csv")
-    assert rows.shape == (2 * 1000, 5)
+    assert rows.shape == (2 * 1000, 6)  # experiment,k,t,u,y,i
     meta = json.loads((folder / "session.json").read_text())
     assert meta["transport"]["device"]["encoder_cpr"] == 4000
     assert meta["calibration"]["volts_per_duty"] == pytest.approx(12 / 255)
@@ -232,7 +235,7 @@ def test_prbs_excitation_on_the_paper_motor(tmp_path):
     r = motorid("run", "--config", str(cfg), "--quiet", "--no-plots", "--out", "s", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     folder = _only_session(tmp_path / "s")
-    assert _csv_rows(folder / "samples.csv").shape == (15 * 62, 5)
+    assert _csv_rows(folder / "samples.csv").shape == (15 * 62, 6)  # with i
     m = json.loads((folder / "models.json").read_text())
     assert set(m["models"]) == {"first", "mean", "arx", "sriv", "oe"}
     # OE is efficient: within 4 Cramér–Rao standard deviations of the truth, per parameter
