@@ -17,8 +17,9 @@ The set (:func:`design`), every experiment from rest and of the same length:
 the current against the voltage), fits :func:`motorid.ident.physical.fit_physical` with
 the current when there is one, and simulates the card's model against the held-out
 experiment (:class:`HeldOutCheck`, fit % of speed and current). Without a current channel
-the speed alone fixes three combinations of R, L, K, J and b; the card then says so and
-how a known R (``--known R=…``, an ohmmeter reading) determines the rest.
+the speed alone fixes three combinations of R, L, K, J and b (with the friction, the dead
+zone and the break-away voltage); the card then says so, and a known R (``--known R=…``,
+an ohmmeter reading) with one of Kv (the datasheet's), J or b = 0 determines the rest.
 """
 
 from __future__ import annotations
@@ -163,7 +164,8 @@ def check_current(records: Sequence[ExperimentRecord], amps_per_count: float | N
             f"{float(np.std(i)) if len(i) else 0.0:.2g} A over {len(i)} samples while the "
             f"voltage went from {float(np.min(u)):.3g} to {float(np.max(u)):.3g} V): the "
             "current sensor is not wired or not powered; check its output on the analog "
-            "pin (A0) and its supply; fitted from the speed alone")
+            "pin (A0) and its supply; fitted from the speed alone (R, L and the split of K, J, "
+            "b need --known R=<ohms> with b=0 or Kv=<rpm/V>)")
     driven = np.abs(u) > 0.05 * float(np.max(np.abs(u)))
     X = np.column_stack([i[driven], y[driven], np.sign(u[driven])])
     coef, *_ = np.linalg.lstsq(X, u[driven], rcond=None)
@@ -357,6 +359,8 @@ def characterize(transport: Transport, config: Config, *, sinks: Sequence[Sink] 
                     s.block(block)
                 blocks.append(block)
             record = ExperimentRecord.from_blocks(e, blocks, transport.last_stats)
+            if not record_i:
+                record.i = None  # not asked for: a device may send it anyway, unused
             records.append(record)
             live = LiveEstimate(0, np.zeros(0), np.zeros(0))
             for s in sinks:

@@ -147,6 +147,8 @@ class Runner:
                     blocks.append(block)
                 running = None
                 record = ExperimentRecord.from_blocks(e, blocks, self.transport.last_stats)
+                if not current:
+                    record.i = None  # not asked for ([experiment] current, --no-current)
                 self.records.append(record)
                 rls_theta = np.array(rls.theta, dtype=float)
                 pending.append((record, rls_theta if np.isfinite(rls_theta).all() else None))

@@ -36,15 +36,16 @@ mechanical time constants and the no-load speed at the supply voltage, then the 
 model simulated against the held-out experiment (fit %%). The session folder keeps the
 samples (with the current), the card as characterization.json, models.json and
 report.md. Without a current channel (or with --no-current) the speed alone does not
-determine R and L: the card says what it could determine, and --known R=<ohms> (an
-ohmmeter reading across the motor's terminals) determines the rest."""
+separate R, L, K, J and b: the card says what it could determine, and --known R=<ohms>
+(an ohmmeter reading across the motor's terminals) with b=0 or Kv=<rpm/V> determines the
+rest."""
 
 EPILOG = """\
 examples:
   motorid characterize --sim --config uno
   motorid characterize --port /dev/ttyACM0 --config uno
   motorid characterize --can virtual:bus0 --config can --json
-  motorid characterize --port /dev/ttyACM0 --config uno --no-current --known R=3.1
+  motorid characterize --port /dev/ttyACM0 --config uno --no-current --known R=3.1 b=0
 """
 
 
@@ -215,8 +216,9 @@ def _print(c: Any) -> None:
     if c.check is not None:
         print(c.check.line())
     if c.current.status == "none":
-        print("no current channel: R and L are not determined by the speed alone; measure R "
-              "across the motor's terminals with an ohmmeter and pass --known R=<ohms> "
-              "(L then follows from the electrical time constant)")
+        print("no current channel: the speed alone gives the gain, the time constants, the "
+              "dead zone and the break-away voltage, not R, L, K, J and b apart; measure R "
+              "across the motor's terminals with an ohmmeter and pass --known R=<ohms> with "
+              "b=0 (small motors) or Kv=<rpm/V> (the datasheet's)")
     for note in c.notes:
         print(f"note: {note}")
