@@ -9,8 +9,10 @@ Entities (signal first, then experiment, so one view overlays all experiments)::
 
     u/exp0003, y/exp0003            input (V) and speed (rad/s) of experiment 3 (the first
                                     OVERLAY_LIMIT experiments)
+    i/exp0003                       the motor current (A), when the run records it
     u/session/exp0003, y/session/exp0003   every sample of experiment 3 on the device
-                                    clock (one series per experiment: no line across a rest)
+                                    clock (one series per experiment: no line across a rest);
+                                    i/session/exp0003 the current's
     theta/<p>/{experiment,mean,rls,true}        live: each experiment's LS, the running
                                                 mean (the paper), recursive LS, the truth
     theta/<p>/<method>, theta/<p>/<method>_band/{upper,lower}, theta/<p>/crb/{upper,lower}
@@ -18,6 +20,8 @@ Entities (signal first, then experiment, so one view overlays all experiments)::
                                     experiments, its ± band, the Cramér–Rao band
     y_model/exp0003, residual/exp0003   the featured estimate simulated on experiment 3's
                                     input, and the simulation error (MODEL_VIEW_EXPERIMENTS)
+    y_physical/exp0003, i_physical/exp0003   the physical model's speed and current
+                                    simulated from the input (a linear model has no current)
     step/{true,continuous,mean,arx,iv,sriv,oe,...}   unit-step responses (paper Fig. 4–5)
 
 Rerun 0.41 plots every view against the one active timeline, so every view is on one:
@@ -140,7 +144,8 @@ def _range(lo: float, hi: float) -> Any:
 def default_blueprint(param_names: list[str], methods: list[str], *,
                       experiment_seconds: float = 3.2, session: tuple[float, float] = (0.0, 1.0),
                       step_seconds: float | None = None,
-                      model_experiments: list[int] | None = None) -> Any:
+                      model_experiments: list[int] | None = None,
+                      current: bool = False) -> Any:
     """The views a session opens with (stored inside the ``.rrd``).
 
     Parameters
@@ -155,6 +160,9 @@ def default_blueprint(param_names: list[str], methods: list[str], *,
         x range of the step responses (default: one experiment).
     model_experiments : list of int, optional
         Experiments the "model vs measurement" tab shows (default: the first few).
+    current : bool
+        The session records the motor current: a current view beside u and y (and the
+        physical model's current over the measured one).
     """
     import rerun.blueprint as rrb
 
@@ -162,21 +170,31 @@ def default_blueprint(param_names: list[str], methods: list[str], *,
     ses_x = _range(*session)
     no_legend = rrb.PlotLegend(visible=False)
     corner = rrb.PlotLegend(corner="RightBottom")
+    current_views = [rrb.TimeSeriesView(origin="i", name="current i (A) of each experiment",
+                                        axis_x=exp_x, plot_legend=no_legend,
+                                        contents=["+ /i/**", "- /i/session/**"])
+                     ] if current else []
     experiments = rrb.Vertical(
         rrb.TimeSeriesView(origin="u", name="input u (V) of each experiment", axis_x=exp_x,
                            plot_legend=no_legend, contents=["+ /u/**", "- /u/session/**"]),
         rrb.TimeSeriesView(origin="y", name="speed y (rad/s) of each experiment, x: time since "
                            "its start (s)", axis_x=exp_x, plot_legend=no_legend,
                            contents=["+ /y/**", "- /y/session/**"]),
+        *current_views,
         name="experiments",
     )
     chosen = model_experiments if model_experiments is not None else list(
         range(MODEL_VIEW_EXPERIMENTS))
-    pairs = [f"+ /{what}/exp{e:04d}" for e in chosen for what in ("y", "y_model")]
+    pairs = [f"+ /{what}/exp{e:04d}" for e in chosen
+             for what in ("y", "y_model", "y_physical")]
+    current_pairs = [f"+ /{what}/exp{e:04d}" for e in chosen for what in ("i", "i_physical")]
     model = rrb.Vertical(
         rrb.TimeSeriesView(name="model (line) vs measurement (dots), rad/s; one colour per "
                            "experiment", contents=pairs or ["+ /y_model/**"], axis_x=exp_x,
                            plot_legend=corner),
+        *([rrb.TimeSeriesView(name="current: physical model (line) vs measurement (dots), A",
+                              contents=current_pairs or ["+ /i_physical/**"], axis_x=exp_x,
+                              plot_legend=corner)] if current else []),
         rrb.TimeSeriesView(name="simulation error y − model (rad/s)", axis_x=exp_x,
                            contents=[f"+ /residual/exp{e:04d}" for e in chosen]
                            or ["+ /residual/**"], plot_legend=no_legend),
@@ -200,6 +218,8 @@ def default_blueprint(param_names: list[str], methods: list[str], *,
                            axis_x=ses_x, plot_legend=no_legend),
         rrb.TimeSeriesView(contents=["+ /y/session/**"], name="y (rad/s), device time (s)",
                            axis_x=ses_x, plot_legend=no_legend),
+        *([rrb.TimeSeriesView(contents=["+ /i/session/**"], name="i (A), device time (s)",
+                              axis_x=ses_x, plot_legend=no_legend)] if current else []),
         name="session",
     )
     return rrb.Blueprint(
@@ -347,7 +367,8 @@ def log_physical(rec: Any, result: Any, records: list[Any]) -> None:
     """The physical model of a study, when there is one: its datasheet card (Markdown) at
     ``physical/card``, and at ``y_physical/expNNNN`` the speed it simulates from the input
     alone (friction and dead zone included) for the experiments the model views pair, to
-    set against ``y/expNNNN``."""
+    set against ``y/expNNNN``; where the record carries the current, the current it
+    simulates at ``i_physical/expNNNN``, over ``i/expNNNN``."""
     import rerun as rr
 
     model = getattr(result, "physical", None)
@@ -364,8 +385,12 @@ def log_physical(rec: Any, result: Any, records: list[Any]) -> None:
         e = int(r.experiment_id)
         _k, tt, u, _y = pieces[0]
         _lines(rec, f"y_physical/exp{e:04d}", f"physical model, exp {e}", rgb("true"), 1.5)
-        _send(rec, f"y_physical/exp{e:04d}", tt - tt[0],
-              model.simulate(np.asarray(u, dtype=float)))
+        speed, current = model.simulate(np.asarray(u, dtype=float), current=True)
+        _send(rec, f"y_physical/exp{e:04d}", tt - tt[0], speed)
+        if getattr(r, "i", None) is not None:
+            _lines(rec, f"i_physical/exp{e:04d}", f"physical model current, exp {e}",
+                   rgb("true"), 1.5)
+            _send(rec, f"i_physical/exp{e:04d}", tt - tt[0], current)
 
 
 def _model_blueprint(result: Any, records: list[Any], chosen: list[int]) -> Any:
@@ -375,7 +400,8 @@ def _model_blueprint(result: Any, records: list[Any], chosen: list[int]) -> Any:
     return default_blueprint(result.param_names, list(result.methods),
                              experiment_seconds=longest * result.dt, session=session,
                              step_seconds=(max(result.step_samples, 2) - 1) * result.dt,
-                             model_experiments=chosen)
+                             model_experiments=chosen,
+                             current=any(getattr(r, "i", None) is not None for r in records))
 
 
 class RerunSink(SinkBase):
@@ -409,7 +435,8 @@ class RerunSink(SinkBase):
         self.rec: Any = None
         self.views: Any = None
         self.records: list[Any] = []
-        self._session: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._session: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.current = False
         self._session_styled: set[int] = set()
         self._buffered = 0
         self._est_rows: list[tuple[int, float, np.ndarray, np.ndarray, np.ndarray | None]] = []
@@ -428,9 +455,10 @@ class RerunSink(SinkBase):
         self.param_names = list(ctx.param_names)
         self.rec = rr.RecordingStream("motorid", recording_id=uuid.uuid4())
         ex = ctx.config.experiment
+        self.current = "i" in getattr(ctx, "channels", ())
         bp = default_blueprint(self.param_names, list(ctx.methods),
                                experiment_seconds=ex.samples * ex.sample_period,
-                               session=_session_span(ctx))
+                               session=_session_span(ctx), current=self.current)
         from motorid.safefile import claim
 
         sinks: list[Any] = [rr.FileSink(str(claim(self.path)))]
@@ -463,10 +491,15 @@ class RerunSink(SinkBase):
                 c = _experiment_color(e)
                 _lines(self.rec, f"u/exp{e:04d}", f"u, exp {e}", c, 1.0, step=True)
                 _points(self.rec, f"y/exp{e:04d}", f"y, exp {e}", c, 1.5)
+                if self.current:
+                    _points(self.rec, f"i/exp{e:04d}", f"i, exp {e}", c, 1.5)
+        i = block.i if self.current and block.i is not None else np.full(len(block), np.nan)
         if e < self.overlay_limit:
             _send(self.rec, f"u/exp{e:04d}", block.t - self._t0[e], block.u)
             _send(self.rec, f"y/exp{e:04d}", block.t - self._t0[e], block.y)
-        self._session.append((e, block.t, block.u, block.y))
+            if self.current:
+                _send(self.rec, f"i/exp{e:04d}", block.t - self._t0[e], i)
+        self._session.append((e, block.t, block.u, block.y, i))
         self._buffered += len(block)
         if self._buffered >= _SESSION_BUFFER or self.ctx.realtime:
             self._send_session()
@@ -525,9 +558,9 @@ class RerunSink(SinkBase):
     def _send_session(self) -> None:
         if not self._buffered:
             return
-        by_exp: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
-        for e, t, u, y in self._session:
-            by_exp.setdefault(e, []).append((t, u, y))
+        by_exp: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]] = {}
+        for e, t, u, y, i in self._session:
+            by_exp.setdefault(e, []).append((t, u, y, i))
         for e, parts in by_exp.items():
             # one series per experiment: no line is drawn across the rest between two
             if e not in self._session_styled:
@@ -535,9 +568,14 @@ class RerunSink(SinkBase):
                 c = _experiment_color(e)
                 _lines(self.rec, f"u/session/exp{e:04d}", f"u, exp {e}", c, 1.0, step=True)
                 _lines(self.rec, f"y/session/exp{e:04d}", f"y, exp {e}", c, 1.0)
+                if self.current:
+                    _lines(self.rec, f"i/session/exp{e:04d}", f"i, exp {e}", c, 1.0)
             t = np.concatenate([x[0] for x in parts])
             _send(self.rec, f"u/session/exp{e:04d}", t, np.concatenate([x[1] for x in parts]))
             _send(self.rec, f"y/session/exp{e:04d}", t, np.concatenate([x[2] for x in parts]))
+            if self.current:
+                _send(self.rec, f"i/session/exp{e:04d}", t,
+                      np.concatenate([x[3] for x in parts]))
         self._session.clear()
         self._buffered = 0
 
@@ -567,7 +605,7 @@ class RerunSink(SinkBase):
 def update_model_views(path: str | Path, result: Any, records: list[Any], views: Any) -> Path:
     """Rewrite a session's recording with the model views of a new fit.
 
-    The measured samples (``u/*``, ``y/*``) are copied from the recording as they are; the
+    The measured samples (``u/*``, ``y/*``, ``i/*``) are copied from the recording as they are; the
     estimates (per experiment, running mean, recursive LS and every pooled estimator), the
     model outputs and the step responses are logged again from ``result``, and the
     blueprint is replaced. The new file is written beside the old one and renamed over it.
@@ -589,7 +627,7 @@ def _rewrite_model_views(rr: Any, ident: Any, reader: Any, tmp: Path, result: An
     rec = rr.RecordingStream("motorid", recording_id=uuid.uuid4())
     try:
         rec.save(str(tmp))
-        rec.send_chunks(reader.stream().filter(content=["+ /u/**", "+ /y/**"]))
+        rec.send_chunks(reader.stream().filter(content=["+ /u/**", "+ /y/**", "+ /i/**"]))
         names = result.param_names
         for p in names:
             _points(rec, f"theta/{p}/experiment", f"{p}, one experiment's LS", rgb("experiment"))
