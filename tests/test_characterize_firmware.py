@@ -1,0 +1,59 @@
+"""``motorid characterize`` through the real firmware: the ELF in simavr (the harness's
+Uno, firmware/sim), against the harness's plant, with the current the firmware samples on
+A0. Runs once the firmware measures the current (its INFO offers the ``current``
+capability); until then it skips and says so."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from backends import build_firmware, load_harness
+
+from motorid.transport.serial import SerialTransport
+
+pytestmark = [pytest.mark.firmware, pytest.mark.serial, pytest.mark.slow]
+
+
+@pytest.fixture(scope="module")
+def firmware_build(tmp_path_factory):
+    """The firmware ELF and uno-sim, built once per session (as the contract suite's)."""
+    return build_firmware(tmp_path_factory.getbasetemp())
+
+
+def test_characterize_through_the_firmware_in_simavr(firmware_build, tmp_path):
+    harness = load_harness()
+    elf, uno_sim = firmware_build
+    sim = harness.UnoSim(elf, uno_sim, tmp_path / "uno-sim")
+    sim.start()
+    try:
+        with SerialTransport(sim.port, 1_000_000) as tr:
+            info = tr.info
+        if not info.supports("current"):
+            pytest.skip("the firmware built from firmware/ reports no current channel: its "
+                        "INFO lacks protocol v2's 'current' capability (firmware v2's ADC "
+                        "current on A0, with its CURRENT_* calibration); characterize then "
+                        "has no current to fit")
+        r = subprocess.run([sys.executable, "-m", "motorid", "characterize", "--port",
+                            sim.port, "--config", "uno", "--out", str(tmp_path / "s"),
+                            "--json", "--quiet"],
+                           capture_output=True, text=True, timeout=900)
+    finally:
+        sim.stop()
+    assert r.returncode == 0, r.stderr
+    card = json.loads(r.stdout)
+    assert card["current"]["status"] == "measured", card["current"]
+    rows = {q["name"]: q for q in card["card"]}
+    plant = harness.PLANT
+    # the harness's plant: within 5 % of it (issue 14)
+    for name, truth in (("R", plant.R), ("L", plant.L), ("K", plant.K1), ("J", plant.J)):
+        assert rows[name]["value"] == pytest.approx(truth, rel=0.05), name
+    # the plant has no Coulomb friction and no dead zone: what is found is small against
+    # the stall torque and the supply
+    stall_torque = plant.K2 * info.supply_voltage / plant.R
+    assert abs(rows["Fc"]["value"]) < 0.05 * stall_torque
+    assert abs(rows["u_dz"]["value"]) < 0.05 * info.supply_voltage
+    assert card["held_out"]["speed_fit_percent"] > 90
+    assert card["held_out"]["current_fit_percent"] > 80
