@@ -48,12 +48,14 @@ def test_characterize_through_the_firmware_in_simavr(firmware_build, tmp_path):
     rows = {q["name"]: q for q in card["card"]}
     plant = harness.PLANT
     # the harness's plant: within 5 % of it (issue 14)
-    for name, truth in (("R", plant.R), ("L", plant.L), ("K", plant.K1), ("J", plant.J)):
+    for name, truth in (("R", plant.R), ("L", plant.L), ("K", plant.K1), ("J", plant.J),
+                        ("b", plant.b)):
         assert rows[name]["value"] == pytest.approx(truth, rel=0.05), name
-    # the plant has no Coulomb friction and no dead zone: what is found is small against
-    # the stall torque and the supply
+    # the plant has no Coulomb friction and no dead zone: the card finds them not
+    # determined (at their bound, 0) or small against the stall torque and the supply
     stall_torque = plant.K2 * info.supply_voltage / plant.R
-    assert abs(rows["Fc"]["value"]) < 0.05 * stall_torque
-    assert abs(rows["u_dz"]["value"]) < 0.05 * info.supply_voltage
+    fc, dz = rows["Fc"]["value"], rows["u_dz"]["value"]
+    assert fc is None or abs(fc) < 0.05 * stall_torque
+    assert dz is None or abs(dz) < 0.05 * info.supply_voltage
     assert card["held_out"]["speed_fit_percent"] > 90
     assert card["held_out"]["current_fit_percent"] > 80
