@@ -50,6 +50,7 @@ from motorid.colors import EXPERIMENT_CYCLE, rgb
 from motorid.sink import SinkBase
 
 __all__ = ["RerunSink", "default_blueprint", "log_model_views", "update_model_views",
+           "write_characterization_recording",
            "OVERLAY_LIMIT", "MODEL_VIEW_EXPERIMENTS", "TIMELINE", "ViewerUnreachable",
            "has_display", "probe_viewer", "rerun_executable"]
 
@@ -666,3 +667,68 @@ def _rewrite_model_views(rr: Any, ident: Any, reader: Any, tmp: Path, result: An
         rec.flush()
     finally:
         rec.disconnect()
+
+
+def write_characterization_recording(path: str | Path, records: list[Any], model: Any,
+                                     names: list[str]) -> Path:
+    """The recording of ``motorid characterize``: for each experiment (``names[e]``) the
+    measured u, y and i (``u/expNNNN``, ``y/expNNNN``, ``i/expNNNN``, dots) with the card's
+    model simulated from the input (``y_physical/expNNNN``, ``i_physical/expNNNN``, lines),
+    and the card at ``physical/card``; one view per signal, time since the experiment's
+    start."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    from motorid.datasheet import card_markdown
+    from motorid.safefile import claim
+
+    path = Path(path)
+    rec = rr.RecordingStream("motorid", recording_id=uuid.uuid4())
+    longest = max((float(r.t[-1] - r.t[0]) for r in records if len(r.t) > 1), default=1.0)
+    x = _range(0.0, longest)
+    corner = rrb.PlotLegend(corner="RightBottom")
+    has_i = any(getattr(r, "i", None) is not None for r in records)
+    views = [rrb.TimeSeriesView(origin="u", name="input u (V)", axis_x=x, plot_legend=corner),
+             rrb.TimeSeriesView(name="speed (rad/s): measured (dots), the card's model (line)",
+                                contents=["+ /y/**", "+ /y_physical/**"], axis_x=x,
+                                plot_legend=corner)]
+    if has_i:
+        views.append(rrb.TimeSeriesView(
+            name="current (A): measured (dots), the card's model (line)",
+            contents=["+ /i/**", "+ /i_physical/**"], axis_x=x, plot_legend=corner))
+    bp = rrb.Blueprint(rrb.Tabs(rrb.Vertical(*views, name="experiments"),
+                                rrb.TextDocumentView(origin="physical/card", name="card")),
+                       rrb.TimePanel(timeline=TIMELINE, play_state="paused"))
+    try:
+        rec.set_sinks(rr.FileSink(str(claim(path))), default_blueprint=bp)
+        rec.log("physical/card", rr.TextDocument(card_markdown(model),
+                                                 media_type="text/markdown"), static=True)
+        for r in records:
+            pieces = r.pieces_kt
+            if not pieces:
+                continue
+            e = int(r.experiment_id)
+            c = _experiment_color(e)
+            name = names[e] if e < len(names) else f"exp {e}"
+            k, tt, u, y = pieces[0]
+            t = tt - tt[0]
+            _lines(rec, f"u/exp{e:04d}", f"u, {name}", c, 1.0, step=True)
+            _send(rec, f"u/exp{e:04d}", t, u)
+            _points(rec, f"y/exp{e:04d}", f"y, {name}", c, 1.5)
+            _send(rec, f"y/exp{e:04d}", t, y)
+            i = getattr(r, "i", None)
+            if i is not None:
+                _points(rec, f"i/exp{e:04d}", f"i, {name}", c, 1.5)
+                _send(rec, f"i/exp{e:04d}", t, np.asarray(i, dtype=float)[:len(k)])
+            if int(k[0]) != 0:   # simulated from rest: only a record that starts there
+                continue
+            speed, current = model.simulate(np.asarray(u, dtype=float), current=True)
+            _lines(rec, f"y_physical/exp{e:04d}", f"model, {name}", c, 1.5)
+            _send(rec, f"y_physical/exp{e:04d}", t, speed)
+            if i is not None:
+                _lines(rec, f"i_physical/exp{e:04d}", f"model current, {name}", c, 1.5)
+                _send(rec, f"i_physical/exp{e:04d}", t, current)
+        rec.flush()
+    finally:
+        rec.disconnect()
+    return path

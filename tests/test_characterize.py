@@ -225,7 +225,12 @@ def test_characterize_sim_end_to_end(tmp_path):
     assert len(data.samples) == 10 * 2000
     card = json.loads((folder / "characterization.json").read_text())
     _check_card(card, 0.05)
-    assert {"models.json", "report.md"} <= {p.name for p in folder.iterdir()}
+    assert {"models.json", "report.md", "recording.rrd"} <= {p.name for p in folder.iterdir()}
+    import rerun as rr
+
+    paths = set(rr.chunk.RrdReader(folder / "recording.rrd").store().schema().entity_paths())
+    assert {f"/{w}/exp{e:04d}" for w in ("u", "y", "i", "y_physical", "i_physical")
+            for e in range(10)} | {"/physical/card"} <= paths
     r = _cli("--sim", "--config", "uno", "--out", "s", "--json", "--quiet", cwd=tmp_path)
     assert r.returncode == 0 and r.stderr == ""
     assert json.loads(r.stdout)["card"] == card["card"]   # seeded: the same run

@@ -34,8 +34,9 @@ PRBS, for the dynamics, one of them held out), fits the physical model of the mo
 prints the card: each value with its ± (one standard deviation), the electrical and
 mechanical time constants and the no-load speed at the supply voltage, then the card's
 model simulated against the held-out experiment (fit %%). The session folder keeps the
-samples (with the current), the card as characterization.json, models.json and
-report.md. Without a current channel (or with --no-current) the speed alone does not
+samples (with the current), the card as characterization.json, models.json,
+report.md and recording.rrd (`motorid view SESSION`: every experiment measured, the
+card's model over it). Without a current channel (or with --no-current) the speed alone does not
 separate R, L, K, J and b: the card says what it could determine, and --known R=<ohms>
 (an ohmmeter reading across the motor's terminals) with b=0 or Kv=<rpm/V> determines the
 rest."""
@@ -195,6 +196,10 @@ def _write(session: Any, c: Any, card: dict[str, Any]) -> None:
     if c.current.message:
         lines += [f"- {c.current.message}", ""]
     (session.path / "report.md").write_text("\n".join(lines), encoding="utf-8")
+    from motorid.viz import write_characterization_recording
+
+    write_characterization_recording(session.path / "recording.rrd", c.records, model,
+                                     [p.name for p in c.plan])
     g = model["gain"].value if _has(model, "gain") else None
     taus = [model[n].value for n in ("tau_e", "tau_m") if _has(model, n)]
     session.end("complete", summary={"method": "physical", "static_gain": g,
