@@ -23,9 +23,10 @@ def motorid(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def physical_session(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     cwd = tmp_path_factory.mktemp("run")
+    # speed only (the sim has a current channel, which would determine everything)
     r = motorid("run", "--sim", "--config", "uno-physical", "--experiments", "3", "--no-plots",
                 "--model", "physical", "--friction", "--deadzone", "--known", "R=3",
-                "--out", "out", cwd=cwd)
+                "--no-current", "--out", "out", cwd=cwd)
     assert r.returncode == 0, r.stderr
     (folder,) = (cwd / "out").iterdir()
     return folder, r

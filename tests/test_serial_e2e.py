@@ -159,7 +159,9 @@ def test_paper_study_over_the_emulator_matches_a_sim_session(tmp_path, emulator,
     assert set(sim_session["samples"]) == set(session["samples"])
     assert set(sim_session["gaps"]) == set(session["gaps"])
     assert sorted(p.name for p in sim_path.iterdir()) == sorted(p.name for p in path.iterdir())
-    assert list(csv_rows(sim_path)[0]) == list(rows[0]) == ["experiment", "k", "t", "u", "y"]
+    # both devices have a current channel: both sessions carry it
+    assert list(csv_rows(sim_path)[0]) == list(rows[0]) == ["experiment", "k", "t", "u", "y",
+                                                            "i"]
 
 
 @pytest.mark.slow
