@@ -10,7 +10,8 @@ A config has four tables (``[report]`` is optional)::
                   noise_percent encoder_cpr supply_voltage pwm_max friction
                   friction_negative viscous_negative torque_offset deadzone substeps,
                   [sim.load], [sim.current] (the current sensor: mv_per_a zero_mv
-                  ref_mv bits noise_std bidirectional)
+                  ref_mv bits noise_std bidirectional), [sim.drift] (parameters that
+                  change with running time: ``b = { change = 0.3, at = 3600, ramp = 0 }``)
     [can]         bitrate: the CAN bus of the node (optional)
 
 Every error is a :class:`ConfigError` whose message is one line naming the file, the key,
@@ -29,7 +30,14 @@ from pathlib import Path
 from typing import Any
 
 from motorid.motor import DCMotor
-from motorid.rig import LOAD_KINDS, CurrentSensor, LoadTorque, RigOptions
+from motorid.rig import (
+    DRIFT_PARAMETERS,
+    LOAD_KINDS,
+    CurrentSensor,
+    LoadTorque,
+    ParameterDrift,
+    RigOptions,
+)
 from motorid.signals import Excitation, excitation_from_dict
 
 if sys.version_info >= (3, 11):
@@ -153,8 +161,11 @@ class Config:
         sim: dict[str, Any] = dict(self.sim.motor.to_dict())
         sim["seed"] = self.sim.seed
         for f in dataclasses.fields(rig):
-            if f.name != "load":
+            if f.name not in ("load", "drift"):
                 sim[f.name] = getattr(rig, f.name)
+        if rig.drift:
+            sim["drift"] = {d.parameter: {"change": d.change, "at": d.at, "ramp": d.ramp}
+                            for d in rig.drift}
         sim["load"] = dataclasses.asdict(rig.load)
         if self.sim.current is not None:
             sim["current"] = dataclasses.asdict(self.sim.current)
@@ -250,7 +261,8 @@ _MOTOR_KEYS = ("J", "b", "R", "L", "K1", "K2")
 _RIG_KEYS = ("noise_std", "noise_percent", "encoder_cpr", "supply_voltage", "pwm_max",
              "friction", "substeps", "friction_negative", "viscous_negative", "torque_offset",
              "deadzone")
-_SIM_KEYS = {*_MOTOR_KEYS, *_RIG_KEYS, "seed", "load", "current"}
+_SIM_KEYS = {*_MOTOR_KEYS, *_RIG_KEYS, "seed", "load", "current", "drift"}
+_DRIFT_KEYS = {"change", "at", "ramp"}
 _LOAD_KEYS = {f.name for f in dataclasses.fields(LoadTorque)}
 _CURRENT_KEYS = {f.name for f in dataclasses.fields(CurrentSensor)}
 
@@ -389,9 +401,37 @@ def _sim(s: dict[str, Any], where: str) -> SimConfig:
     if rig_kw["noise_std"] and rig_kw["noise_percent"]:
         raise ConfigError(f"{where}: [sim] set either noise_std or noise_percent, not both "
                           f"(got {rig_kw['noise_std']!r} and {rig_kw['noise_percent']!r})")
-    rig = RigOptions(load=load, **rig_kw)
+    rig = RigOptions(load=load, drift=_drift(s.get("drift", {}), where), **rig_kw)
     seed = _check_int(f"{where}: [sim] seed", s.get("seed", 0), 0, None)
     return SimConfig(motor=motor, rig=rig, seed=seed, current=_current(s, where))
+
+
+def _drift(d: Any, where: str) -> tuple[ParameterDrift, ...]:
+    """``[sim.drift]``: ``parameter = { change = …, at = …, ramp = … }`` per parameter."""
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where}: [sim.drift] must be a table such as "
+                          f"b = {{ change = 0.3, at = 3600 }}, got {d!r}")
+    out = []
+    for name, spec in d.items():
+        key = f"{where}: [sim.drift] {name}"
+        if name not in DRIFT_PARAMETERS:
+            raise ConfigError(f"{key}: {name!r} is not a parameter that can drift; allowed: "
+                              f"{', '.join(DRIFT_PARAMETERS)}")
+        if not isinstance(spec, dict):
+            raise ConfigError(f"{key} must be a table such as {{ change = 0.3, at = 3600, "
+                              f"ramp = 0 }}, got {spec!r}")
+        _check_keys(where, f"sim.drift.{name}", spec, _DRIFT_KEYS)
+        if "change" not in spec:
+            raise ConfigError(f"{key}: 'change' is missing; give the relative change "
+                              "(0.3 = +30 %, -0.1 = -10 %)")
+        change = _check_float(f"{key} change", spec["change"], None, None)
+        if change <= -1:
+            raise ConfigError(f"{key} change = {change!r} would make {name} ≤ 0; allowed "
+                              "above -1 (a relative change)")
+        out.append(ParameterDrift(
+            name, change, at=_check_float(f"{key} at", spec.get("at", 0.0), 0.0, None),
+            ramp=_check_float(f"{key} ramp", spec.get("ramp", 0.0), 0.0, None)))
+    return tuple(out)
 
 
 def _current(s: dict[str, Any], where: str) -> CurrentSensor | None:

@@ -31,7 +31,8 @@ from scipy.linalg import expm
 
 from motorid.motor import DCMotor
 
-__all__ = ["LOAD_KINDS", "LoadTorque", "RigOptions", "MotorRig", "RigSample", "CurrentSensor"]
+__all__ = ["LOAD_KINDS", "DRIFT_PARAMETERS", "DRIFT_RESOLUTION", "LoadTorque", "ParameterDrift",
+           "RigOptions", "MotorRig", "RigSample", "CurrentSensor"]
 
 
 LOAD_KINDS = ("none", "constant", "step", "random")
@@ -75,6 +76,96 @@ class LoadTorque:
             raise ValueError(f"load correlation_time must be ≥ 0 s, got {self.correlation_time!r}")
 
 
+DRIFT_PARAMETERS = ("J", "b", "R", "L", "K", "K1", "K2", "friction", "deadzone",
+                    "torque_offset")
+"""Physical parameters a :class:`ParameterDrift` can change (``K`` changes K1 and K2 together,
+as wear or a weakened magnet does)."""
+
+DRIFT_RESOLUTION = 1.0
+"""s: a ramp's parameter is held constant over each second of rig time (a step is exact to
+the sample)."""
+
+
+@dataclass(frozen=True)
+class ParameterDrift:
+    """A physical parameter that changes with the rig's running time: a step or a ramp.
+
+    Parameters
+    ----------
+    parameter : str
+        One of :data:`DRIFT_PARAMETERS`.
+    change : float
+        Relative change at the end: 0.3 is +30 %, −0.1 is −10 %, 1.0 doubles it (> −1).
+    at : float
+        Rig time (s since the rig was powered on) when the change starts.
+    ramp : float
+        Seconds over which it grows linearly to ``change``; 0 is a step at ``at``.
+
+    Examples
+    --------
+    >>> d = ParameterDrift("b", 0.3, at=3600.0, ramp=7200.0)
+    >>> d.factor(0.0), d.factor(7200.0), d.factor(20000.0)
+    (1.0, 1.15, 1.3)
+    """
+
+    parameter: str
+    change: float
+    at: float = 0.0
+    ramp: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.parameter not in DRIFT_PARAMETERS:
+            raise ValueError(f"drift parameter {self.parameter!r} is not one of "
+                             f"{', '.join(DRIFT_PARAMETERS)}")
+        if not (math.isfinite(self.change) and self.change > -1):
+            raise ValueError(f"drift change must be a relative change > −1 (0.3 = +30 %), got "
+                             f"{self.change!r}")
+        for name in ("at", "ramp"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"drift {name} must be ≥ 0 s, got {value!r}")
+
+    def factor(self, t: float) -> float:
+        """The parameter's multiplier at rig time ``t`` (s)."""
+        if t < self.at:
+            return 1.0
+        if not self.ramp or t >= self.at + self.ramp:
+            return 1.0 + self.change
+        return 1.0 + self.change * (t - self.at) / self.ramp
+
+    def changes_after(self, t: float) -> float:
+        """The next rig time after ``t`` at which the held value changes (``inf``: never)."""
+        if t < self.at:
+            return self.at
+        if self.ramp and t < self.at + self.ramp:
+            return min(self.at + self.ramp,
+                       (math.floor(t / DRIFT_RESOLUTION + 1e-9) + 1) * DRIFT_RESOLUTION)
+        return math.inf
+
+    def held(self, t: float) -> float:
+        """The multiplier the rig holds at ``t``: a ramp's value at the start of its second."""
+        if self.ramp and self.at < t < self.at + self.ramp:
+            return self.factor(max(self.at, math.floor(t / DRIFT_RESOLUTION + 1e-9)
+                                   * DRIFT_RESOLUTION))
+        return self.factor(t)
+
+
+def drifted(motor: DCMotor, options: RigOptions, t: float) -> tuple[DCMotor, RigOptions]:
+    """The motor and rig options that ``options.drift`` gives at rig time ``t``."""
+    m: dict[str, float] = {}
+    o: dict[str, float] = {}
+    for d in options.drift:
+        f = d.held(t)
+        names = ("K1", "K2") if d.parameter == "K" else (d.parameter,)
+        for name in names:
+            if name in ("friction", "deadzone", "torque_offset"):
+                o[name] = o.get(name, getattr(options, name)) * f
+            else:
+                m[name] = m.get(name, getattr(motor, name)) * f
+    return (dataclasses.replace(motor, **m) if m else motor,
+            dataclasses.replace(options, **o) if o else options)
+
+
 @dataclass(frozen=True)
 class RigOptions:
     """What a real rig adds around the linear motor. Defaults are the ideal linear motor.
@@ -115,6 +206,8 @@ class RigOptions:
     substeps : int
         Integration steps per sample period when friction is on (the linear motor is
         integrated exactly, in one step per period).
+    drift : tuple of ParameterDrift
+        Physical parameters that change with the rig's running time (``[sim.drift]``).
     """
 
     noise_std: float = 0.0
@@ -129,8 +222,10 @@ class RigOptions:
     viscous_negative: float | None = None
     torque_offset: float = 0.0
     deadzone: float = 0.0
+    drift: tuple[ParameterDrift, ...] = ()
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "drift", tuple(self.drift))
         for name in ("noise_std", "noise_percent", "supply_voltage", "friction", "deadzone"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -305,16 +400,24 @@ class MotorRig:
                  seed: int = 0) -> None:
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt!r}")
-        self.motor = motor
         self.dt = float(dt)
-        self.options = options if options is not None else RigOptions()
-        self.discrete = motor.discretize(self.dt)
+        self.base_motor = motor
+        self.base_options = options if options is not None else RigOptions()
+        self.clock = 0.0
+        """Rig time, s since power-on (experiments and rests): what drifts follow."""
         self.rng = np.random.default_rng(seed)
         self.x = np.zeros(3)
         self._t_exp = 0.0
         self._tau_random = 0.0
         self._count_prev = 0
         self.noise_sigma = 0.0
+        self._tune(*drifted(motor, self.base_options, 0.0))
+
+    def _tune(self, motor: DCMotor, options: RigOptions) -> None:
+        """Discretise ``motor`` with ``options`` (the parameters in force now)."""
+        self.motor = motor
+        self.options = options
+        self.discrete = motor.discretize(self.dt)
         self._rest_cache: dict[tuple[float, float], np.ndarray] = {}
         o = self.options
         sub = o.substeps
@@ -337,10 +440,27 @@ class MotorRig:
         """
         if abs(dt - self.dt) <= 1e-15:
             return self
-        rig = MotorRig(self.motor, dt, self.options)
+        rig = MotorRig(self.base_motor, dt, self.base_options)
         rig.x, rig.rng, rig._tau_random = self.x.copy(), self.rng, self._tau_random
         rig._count_prev, rig.noise_sigma = self._count_prev, self.noise_sigma
+        rig.clock = self.clock
+        if self.base_options.drift:
+            rig._tune(*drifted(rig.base_motor, rig.base_options, rig.clock))
         return rig
+
+    def _follow_drift(self) -> None:
+        """Re-discretise when a drift has changed a parameter by now."""
+        motor, options = drifted(self.base_motor, self.base_options, self.clock + 1e-12)
+        if motor != self.motor or options != self.options:
+            self._tune(motor, options)
+
+    def _drift_run(self, n: int) -> int:
+        """How many of the next ``n`` periods run before a drift changes a parameter."""
+        nxt = min((d.changes_after(self.clock + 1e-12) for d in self.base_options.drift),
+                  default=math.inf)
+        if nxt == math.inf:
+            return n
+        return max(1, min(n, int(math.ceil((nxt - self.clock) / self.dt - 1e-9))))
 
     @property
     def state(self) -> np.ndarray:
@@ -402,9 +522,21 @@ class MotorRig:
         """Advance over ``len(u)`` periods; the states at the instants before each input."""
         u = np.asarray(u_applied, dtype=float)
         n = len(u)
-        states = self._advance(u, self._load(n))
-        self._t_exp += n * self.dt
-        return states[:n]
+        if not self.base_options.drift:
+            states = self._advance(u, self._load(n))
+            self._t_exp += n * self.dt
+            self.clock += n * self.dt
+            return states[:n]
+        out = np.empty((n, 3))
+        done = 0
+        while done < n:
+            self._follow_drift()
+            m = self._drift_run(n - done)
+            out[done:done + m] = self._advance(u[done:done + m], self._load(m))[:m]
+            self._t_exp += m * self.dt
+            self.clock += m * self.dt
+            done += m
+        return out
 
     def _counts(self, states: np.ndarray) -> np.ndarray:
         counts = np.floor(states[:, 2] * (self.options.encoder_cpr / (2 * math.pi)))
@@ -469,6 +601,9 @@ class MotorRig:
         """
         if duration <= 0:
             return
+        if self.base_options.drift:
+            self._follow_drift()
+        self.clock += duration
         if self.options.encoder_cpr and duration > self.dt:
             self._coast(duration - self.dt)
             reference = self._count(self.x[2])
