@@ -822,8 +822,12 @@ def refuse_links(folder: str | Path) -> None:
             safefile.check_target(path)
 
 
-def load_session(folder: str | Path) -> SessionData:
+def load_session(folder: str | Path,
+                 time_range: tuple[float | None, float | None] | None = None) -> SessionData:
     """Read a session folder (``session.json``, ``samples.csv``, ``models.json`` if any).
+
+    A monitoring session (``motorid monitor``) keeps its samples in rotating chunks; of
+    those only the ones in ``time_range`` (device seconds, either end open) are read.
 
     A ``models.json`` that cannot be read does not stop the load: ``models`` is then
     ``None`` and ``models_error`` says why.
@@ -836,7 +840,12 @@ def load_session(folder: str | Path) -> SessionData:
     """
     folder = Path(folder)
     meta = read_meta(folder)
-    samples = read_samples(folder / "samples.csv")
+    if meta.get("kind") == "monitor":  # a monitoring session keeps its samples in chunks
+        from motorid.monitor.record import read_chunks
+
+        samples = read_chunks(folder, meta, *(time_range or (None, None)))
+    else:
+        samples = read_samples(folder / "samples.csv")
     meta, crashed = _observed(folder, meta, samples)
     models, models_error = None, None
     if os.path.lexists(folder / "models.json"):

@@ -1,0 +1,289 @@
+"""The monitor: sample blocks in, window estimates, drift statistics and alarms out.
+
+:class:`Monitor` holds only sums and a few lags (bounded memory, whatever the run's length):
+the rows of each block (:mod:`motorid.monitor.regression`), the sliding window
+(:mod:`motorid.monitor.window`), and the two tests (:mod:`motorid.monitor.drift`). Its
+:meth:`Monitor.update` returns what happened in the block: the windows that ended
+(:class:`WindowReport`) and the events (alarms, and the input becoming too poor, or rich
+enough again, to tell).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.linalg import eigh
+
+from motorid.monitor.baseline import Baseline
+from motorid.monitor.drift import (
+    Cusum,
+    chi2_threshold,
+    cusum_threshold,
+    mahalanobis,
+)
+from motorid.monitor.regression import RowBuilder
+from motorid.monitor.window import SlidingWindow, WindowEstimate
+from motorid.transport.base import SampleBlock
+
+__all__ = ["MonitorSettings", "WindowReport", "Monitor", "derived", "EXCITATION_RATIO"]
+
+EXCITATION_RATIO = 1e4
+"""A window can tell when its parameters are known at most this many times worse (in
+variance, the geometric mean over the directions of the two covariances) than the baseline
+knows them: σ at most 100× the baseline's. Beyond, the input (an idling motor, a constant
+voltage without dither) does not excite the model."""
+
+
+@dataclass(frozen=True)
+class MonitorSettings:
+    """How the monitor tests (the CLI's options).
+
+    Parameters
+    ----------
+    window : float
+        s of samples in each estimate (``--window``).
+    hop : float
+        s between estimates.
+    false_alarms : float
+        Chosen false-alarm rate, alarms per second (``--false-alarms 1/day``).
+    cusum_block : float
+        s of samples in each CUSUM increment.
+    excitation_ratio : float
+        :data:`EXCITATION_RATIO`.
+    """
+
+    window: float = 30.0
+    hop: float = 5.0
+    false_alarms: float = 1.0 / 86400.0
+    cusum_block: float = 1.0
+    excitation_ratio: float = EXCITATION_RATIO
+
+    def __post_init__(self) -> None:
+        for name in ("window", "hop", "false_alarms", "cusum_block", "excitation_ratio"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.hop > self.window:
+            raise ValueError(f"the hop ({self.hop:g} s) is longer than the window "
+                             f"({self.window:g} s)")
+
+
+def derived(theta: np.ndarray, na: int, nb: int, dt: float) -> np.ndarray:
+    """What a user reads from θ: the static gain (rad/s per V), the time constant (s: the
+    mean delay of the model's poles, ``−dt · A′(1)/A(1)``, the sum of the time constants of
+    real poles) and the speed lost to friction and dead zone (rad/s, ``−c / A(1)``)."""
+    a = theta[:na]
+    b = theta[na:na + nb]
+    a1 = 1.0 + float(np.sum(a))
+    if not a1:
+        return np.full(3, math.nan)
+    gain = float(np.sum(b)) / a1
+    tau = -dt * float(np.sum(np.arange(1, na + 1) * a)) / a1
+    loss = -float(theta[-1]) / a1
+    return np.array([gain, tau, loss])
+
+
+DERIVED_NAMES = ("gain", "tau", "friction_speed")
+
+
+def derived_std(theta: np.ndarray, cov: np.ndarray, na: int, nb: int, dt: float
+                ) -> np.ndarray:
+    """σ of :func:`derived` by the delta method (a numerical Jacobian)."""
+    f0 = derived(theta, na, nb, dt)
+    jac = np.empty((3, len(theta)))
+    for j in range(len(theta)):
+        h = 1e-6 * max(1.0, abs(theta[j]))
+        t = theta.copy()
+        t[j] += h
+        jac[:, j] = (derived(t, na, nb, dt) - f0) / h
+    return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", jac, cov, jac), 0.0))
+
+
+@dataclass
+class WindowReport:
+    """One window's verdict."""
+
+    t: float
+    estimate: WindowEstimate
+    excited: bool
+    d2: float
+    d2_threshold: float
+    cusum: float
+    cusum_threshold: float
+    derived: np.ndarray
+    derived_std: np.ndarray
+    baseline_derived: np.ndarray
+    why_not: str = ""
+
+
+@dataclass
+class Monitor:
+    """Monitors one continuous experiment against ``baseline``.
+
+    Parameters
+    ----------
+    baseline : Baseline
+    settings : MonitorSettings
+    """
+
+    baseline: Baseline
+    settings: MonitorSettings = field(default_factory=MonitorSettings)
+
+    def __post_init__(self) -> None:
+        b, s = self.baseline, self.settings
+        dt = b.sample_period
+        self.p = b.structure.n_params
+        hop = max(1, int(round(s.hop / dt)))
+        window = hop * max(1, int(round(s.window / s.hop)))
+        self.builder = RowBuilder(b.structure, b.theta)
+        self.window = SlidingWindow(self.p, window, hop)
+        self.hop_seconds = hop * dt
+        self.window_seconds = window * dt
+        self.d2_threshold = chi2_threshold(s.false_alarms, self.hop_seconds, self.p)
+        self.cusum_n = max(1, int(round(s.cusum_block / dt)))
+        self.cusum = Cusum(cusum_threshold(s.false_alarms, self.cusum_n * dt))
+        self._cu_sum = 0.0
+        self._cu_psi = np.zeros(self.p)
+        self._cu_valid = 0
+        self._cu_n = 0
+        self._expected_k: int | None = None
+        self.excited: bool | None = None
+        self.alarms = 0
+        self._last_alarm = {"parameters": -math.inf, "residuals": -math.inf}
+        self.n_samples = 0
+        self.gaps = 0
+        self.baseline_derived = derived(b.theta, b.structure.na, b.structure.nb, dt)
+        self.last: WindowReport | None = None
+        self._cusum_held = False
+
+    # -- the block -----------------------------------------------------------------------
+    def update(self, block: SampleBlock) -> tuple[list[WindowReport], list[dict[str, Any]]]:
+        """Feed one block; the windows that ended in it and the events it raised."""
+        events: list[dict[str, Any]] = []
+        if self._expected_k is not None and block.k0 != self._expected_k:
+            self.gaps += 1
+            self.builder.restart()
+            self.window.restart()
+            events.append({"t": float(block.t[0]), "event": "gap",
+                           "missing_samples": int(block.k0 - self._expected_k),
+                           "message": f"{block.k0 - self._expected_k} samples missing before "
+                                      f"sample {block.k0}: the estimates restart after it"})
+        self._expected_k = block.k0 + len(block)
+        self.n_samples += len(block)
+        rows = self.builder.rows(block.u, block.y)
+        events += self._cusum_rows(rows, block.t)
+        reports = []
+        for est in self.window.update(rows, block.t):
+            report = self._judge(est)
+            reports.append(report)
+            events += self._window_events(report)
+            self.last = report
+        return reports, events
+
+    # -- the window test -----------------------------------------------------------------
+    def _judge(self, est: WindowEstimate) -> WindowReport:
+        b = self.baseline
+        st = b.structure
+        dt = b.sample_period
+        why = ""
+        excited = bool(np.all(np.isfinite(est.theta)) and np.all(np.isfinite(est.covariance)))
+        if not excited:
+            why = "the shaft did not turn under a varying drive in this window"
+        elif est.n_rows < est.n_samples // 2:
+            excited = False
+            why = (f"only {100 * est.n_rows / max(est.n_samples, 1):.0f} % of the window has "
+                   "the shaft turning the way it is driven")
+        else:
+            try:
+                ratios = eigh(est.covariance, b.covariance, eigvals_only=True)
+                poorer = float(np.exp(np.mean(np.log(ratios)))) if np.all(ratios > 0) \
+                    else math.inf
+            except (np.linalg.LinAlgError, ValueError):
+                poorer = math.inf
+            if not poorer <= self.settings.excitation_ratio:
+                excited = False
+                why = (f"the input does not excite the model: the window knows it "
+                       f"{math.sqrt(poorer):.0f}× less well than the baseline; add dither "
+                       "(--dither)")
+        d2 = mahalanobis(est.theta, est.covariance, b.theta, b.covariance) if excited \
+            else math.nan
+        if excited:
+            der = derived(est.theta, st.na, st.nb, dt)
+            der_std = derived_std(est.theta, est.covariance, st.na, st.nb, dt)
+        else:
+            der = der_std = np.full(3, math.nan)
+        return WindowReport(est.t_end, est, excited, d2, self.d2_threshold,
+                            self.cusum.statistic, self.cusum.h, der, der_std,
+                            self.baseline_derived, why)
+
+    def _window_events(self, r: WindowReport) -> list[dict[str, Any]]:
+        events: list[dict[str, Any]] = []
+        if r.excited != self.excited:
+            if not r.excited:
+                events.append({"t": r.t, "event": "not_exciting", "message":
+                               f"cannot tell: {r.why_not}; no alarm until it can"})
+            elif self.excited is not None:
+                events.append({"t": r.t, "event": "exciting",
+                               "message": "the input excites the model again"})
+            self.excited = r.excited
+        if r.excited and r.d2 > r.d2_threshold:
+            ev = self._alarm("parameters", r.t, r.d2, r.d2_threshold)
+            if ev is not None:
+                ev["theta"] = r.estimate.theta.tolist()
+                ev["std"] = r.estimate.std.tolist()
+                events.append(ev)
+        return events
+
+    # -- the sequential test -------------------------------------------------------------
+    def _cusum_rows(self, rows: Any, t: np.ndarray) -> list[dict[str, Any]]:
+        events = []
+        n = len(rows.y)
+        start = 0
+        resid = rows.y - rows.xhat
+        while start < n:
+            take = min(n - start, self.cusum_n - self._cu_n)
+            sl = slice(start, start + take)
+            v = rows.valid[sl]
+            self._cu_sum += float(resid[sl][v].sum())
+            self._cu_psi += rows.psi[sl][v].sum(axis=0)
+            self._cu_valid += int(v.sum())
+            self._cu_n += take
+            start += take
+            if self._cu_n == self.cusum_n:
+                ev = self._cusum_increment(float(t[start - 1]))
+                if ev is not None:
+                    events.append(ev)
+                self._cu_sum, self._cu_psi, self._cu_valid, self._cu_n = \
+                    0.0, np.zeros(self.p), 0, 0
+        return events
+
+    def _cusum_increment(self, t: float) -> dict[str, Any] | None:
+        if self._cu_valid < self.cusum_n // 2 or self.excited is False:
+            return None  # the test holds while the model does not apply or cannot tell
+        b = self.baseline
+        mean = self._cu_sum / self._cu_valid
+        psi = self._cu_psi / self._cu_valid
+        sigma = math.sqrt(b.residual_variance / self._cu_valid)
+        beta = math.sqrt(max(float(psi @ b.covariance @ psi), 0.0))
+        if self.cusum.update(mean, sigma, beta):
+            stat = self.cusum.statistic
+            self.cusum.reset()
+            return self._alarm("residuals", t, stat, self.cusum.h)
+        return None
+
+    def _alarm(self, test: str, t: float, statistic: float, threshold: float
+               ) -> dict[str, Any] | None:
+        """An alarm event, at most one per test per window (an alarm is the onset)."""
+        if t - self._last_alarm[test] < self.window_seconds:
+            return None
+        self._last_alarm[test] = t
+        self.alarms += 1
+        what = ("the window's parameters differ from the baseline's" if test == "parameters"
+                else "the baseline model's residuals have drifted")
+        name = "d²" if test == "parameters" else "CUSUM"
+        return {"t": t, "event": "alarm", "test": test, "statistic": statistic,
+                "threshold": threshold,
+                "message": f"DRIFT at t = {t:.1f} s: {what} ({name} {statistic:.1f} > "
+                           f"{threshold:.1f})"}

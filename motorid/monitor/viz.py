@@ -1,0 +1,145 @@
+"""The monitor's Rerun recording: trends with confidence bands, the baseline, the statistics
+against their thresholds, alarm markers, and the speed and voltage decimated to 10 Hz.
+
+Entity paths: ``trend/<quantity>/{window,upper,lower,baseline}`` for the static gain, the
+slowest time constant and the speed lost to friction (the band is ±2σ of the window's
+estimate), ``test/d2/{value,threshold}``, ``test/cusum/{value,threshold}``,
+``alarms/{marker,log}``, ``signal/{u,y}``. Everything is sent by columns (one call per
+window, never per sample), against the device-time timeline ``t``.
+"""
+
+from __future__ import annotations
+
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from motorid.viz import TIMELINE, ViewerUnreachable, _lines, _points, _send, probe_viewer
+
+__all__ = ["MonitorRecording", "QUANTITIES", "DECIMATE_SECONDS", "ViewerUnreachable"]
+
+QUANTITIES = (("gain", "static gain", "rad/s per V"),
+              ("tau", "slowest time constant", "s"),
+              ("friction_speed", "speed lost to friction and dead zone", "rad/s"))
+
+DECIMATE_SECONDS = 0.1
+"""u and y are logged as their means over this long (the samples are in the chunks)."""
+
+_BLUE, _GREY, _RED, _ORANGE = [31, 119, 180], [140, 140, 140], [214, 39, 40], [255, 127, 14]
+
+
+def _blueprint() -> Any:
+    import rerun.blueprint as rrb
+
+    trends = [rrb.TimeSeriesView(origin=f"trend/{q}", name=f"{title} ({unit})")
+              for q, title, unit in QUANTITIES]
+    tests = [rrb.TimeSeriesView(name="d² (window vs baseline)",
+                                contents=["test/d2/**", "alarms/marker"]),
+             rrb.TimeSeriesView(name="CUSUM of the baseline's residuals",
+                                contents=["test/cusum/**", "alarms/marker"])]
+    signals = rrb.TimeSeriesView(origin="signal", name="u (V) and y (rad/s), 10 Hz means")
+    return rrb.Blueprint(
+        rrb.Horizontal(rrb.Vertical(*trends), rrb.Vertical(*tests, signals,
+                                                           rrb.TextLogView(origin="alarms"))),
+        rrb.TimePanel(timeline=TIMELINE), collapse_panels=True)
+
+
+class MonitorRecording:
+    """Writes ``recording.rrd`` (and feeds a viewer at ``connect``, when given).
+
+    Parameters
+    ----------
+    path : path
+    connect : str, optional
+        A viewer's gRPC URL (probed first: :class:`~motorid.viz.ViewerUnreachable`).
+    """
+
+    def __init__(self, path: str | Path, connect: str | None = None) -> None:
+        import rerun as rr
+
+        from motorid.safefile import claim
+
+        self.rec = rr.RecordingStream("motorid", recording_id=uuid.uuid4())
+        sinks: list[Any] = [rr.FileSink(str(claim(Path(path))))]
+        if connect:
+            probe_viewer(connect)
+            sinks.append(rr.GrpcSink(connect))
+        self.rec.set_sinks(*sinks, default_blueprint=_blueprint())
+        for q, title, _ in QUANTITIES:
+            _lines(self.rec, f"trend/{q}/window", f"{title}, window", _BLUE, 2.0)
+            _lines(self.rec, f"trend/{q}/upper", "+2σ", _BLUE, 0.6)
+            _lines(self.rec, f"trend/{q}/lower", "−2σ", _BLUE, 0.6)
+            _lines(self.rec, f"trend/{q}/baseline", f"{title}, baseline", _GREY, 1.5)
+        _lines(self.rec, "test/d2/value", "d²", _BLUE, 1.5)
+        _lines(self.rec, "test/d2/threshold", "d² threshold", _RED, 1.0)
+        _lines(self.rec, "test/cusum/value", "CUSUM", _ORANGE, 1.5)
+        _lines(self.rec, "test/cusum/threshold", "CUSUM threshold", _RED, 1.0)
+        _points(self.rec, "alarms/marker", "alarm", _RED, 6.0)
+        _lines(self.rec, "signal/u", "u (V)", _ORANGE, 1.0, step=True)
+        _lines(self.rec, "signal/y", "y (rad/s)", _BLUE, 1.0)
+        self._sig: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._sig_n = 0
+        self._dec: tuple[float, float, float, int] | None = None
+
+    def block(self, block: Any, sample_period: float) -> None:
+        """Decimate a block's u and y to :data:`DECIMATE_SECONDS` means."""
+        n = max(1, int(round(DECIMATE_SECONDS / sample_period)))
+        k = block.k0 + np.arange(len(block))
+        bins = k // n
+        cuts = np.flatnonzero(np.diff(bins)) + 1
+        starts = np.r_[0, cuts]
+        counts = np.diff(np.r_[starts, len(k)])
+        keep = counts == n
+        if keep.any():
+            t = block.t[starts[keep]]
+            u = np.add.reduceat(block.u, starts)[keep] / n
+            y = np.add.reduceat(block.y, starts)[keep] / n
+            self._sig.append((t, u, y))
+            self._sig_n += len(t)
+        if self._sig_n >= 50:
+            self._send_signals()
+
+    def _send_signals(self) -> None:
+        if not self._sig:
+            return
+        t = np.concatenate([s[0] for s in self._sig])
+        _send(self.rec, "signal/u", t, np.concatenate([s[1] for s in self._sig]))
+        _send(self.rec, "signal/y", t, np.concatenate([s[2] for s in self._sig]))
+        self._sig.clear()
+        self._sig_n = 0
+
+    def window(self, report: Any) -> None:
+        """One window's trends and statistics."""
+        t = np.array([report.t])
+        for j, (q, _, _) in enumerate(QUANTITIES):
+            v, s = report.derived[j], report.derived_std[j]
+            _send(self.rec, f"trend/{q}/window", t, np.array([v]))
+            _send(self.rec, f"trend/{q}/upper", t, np.array([v + 2 * s]))
+            _send(self.rec, f"trend/{q}/lower", t, np.array([v - 2 * s]))
+            _send(self.rec, f"trend/{q}/baseline", t, np.array([report.baseline_derived[j]]))
+        _send(self.rec, "test/d2/value", t, np.array([report.d2]))
+        _send(self.rec, "test/d2/threshold", t, np.array([report.d2_threshold]))
+        _send(self.rec, "test/cusum/value", t, np.array([report.cusum]))
+        _send(self.rec, "test/cusum/threshold", t, np.array([report.cusum_threshold]))
+
+    def event(self, event: dict[str, Any]) -> None:
+        """An alarm (a marker and a log line) or a notice (a log line)."""
+        import rerun as rr
+
+        self.rec.set_time(TIMELINE, duration=np.timedelta64(int(round(event["t"] * 1e9)),
+                                                            "ns"))
+        level = "WARN" if event["event"] == "alarm" else "INFO"
+        self.rec.log("alarms/log", rr.TextLog(event["message"], level=level))
+        if event["event"] == "alarm":
+            self.rec.log("alarms/marker", rr.Scalars(float(event["statistic"])))
+
+    def close(self) -> None:
+        """Send what is buffered and close the recording."""
+        if self.rec is None:
+            return
+        self._send_signals()
+        self.rec.flush()
+        self.rec.disconnect()
+        self.rec = None
