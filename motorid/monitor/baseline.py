@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from motorid.monitor.regression import RowBuilder, Structure
-from motorid.monitor.window import HAC_LAGS, HacSums, accumulate, bartlett
+from motorid.monitor.window import BatchState, HacSums, accumulate
 from motorid.session import SessionError, load_session
 
 __all__ = ["Baseline", "BaselineError", "fit_baseline", "NOISE_PIECE"]
@@ -142,14 +142,15 @@ def fit_baseline(folder: str | Path) -> Baseline:
     for u, y in pieces:
         rows = RowBuilder(structure, dummy, settle=False).rows(u, y)
         rows.z = rows.phi
-        accumulate(sums, rows, slice(None), np.zeros((0, p * (p + 1))), bartlett(0))
+        state = BatchState(p * (p + 1))
+        accumulate(sums, rows, slice(None), state)
+        state.close(sums)
     est = sums.solve(0.0)
     if est is None:
         raise BaselineError(f"{where}: its samples do not determine the model (the shaft "
                             "must turn, driven by a varying input); record a baseline with "
                             "a PRBS (motorid run)")
     theta = est.theta
-    weights = bartlett(HAC_LAGS)
     for _ in range(2):
         sums = HacSums(p)
         for u, y in pieces:
@@ -157,7 +158,9 @@ def fit_baseline(folder: str | Path) -> Baseline:
                 rows = RowBuilder(structure, theta, settle=False).rows(u, y)
             except ValueError as e:
                 raise BaselineError(f"{where}: {e}") from None
-            accumulate(sums, rows, slice(None), np.zeros((0, p * (p + 1))), weights)
+            state = BatchState(p * (p + 1))
+            accumulate(sums, rows, slice(None), state)
+            state.close(sums)
         est = sums.solve(0.0)
         if est is None:
             raise BaselineError(f"{where}: the instrumental-variable fit is singular; "

@@ -15,26 +15,24 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.linalg import eigh
 
 from motorid.monitor.baseline import Baseline
 from motorid.monitor.drift import (
     Cusum,
     chi2_threshold,
     cusum_threshold,
-    mahalanobis,
+    resolved_distance,
 )
 from motorid.monitor.regression import RowBuilder
 from motorid.monitor.window import SlidingWindow, WindowEstimate
 from motorid.transport.base import SampleBlock
 
-__all__ = ["MonitorSettings", "WindowReport", "Monitor", "derived", "EXCITATION_RATIO"]
+__all__ = ["MonitorSettings", "WindowReport", "Monitor", "derived", "MAX_VARIANCE_RATIO"]
 
-EXCITATION_RATIO = 1e4
-"""A window can tell when its parameters are known at most this many times worse (in
-variance, the geometric mean over the directions of the two covariances) than the baseline
-knows them: σ at most 100× the baseline's. Beyond, the input (an idling motor, a constant
-voltage without dither) does not excite the model."""
+MAX_VARIANCE_RATIO = 100.0
+"""The parameter test uses the directions of θ a window knows to within 10× the baseline's
+σ (100× its variance); a window that knows none cannot tell (an idling motor, a constant
+voltage without dither), says so, and does not alarm."""
 
 
 @dataclass(frozen=True)
@@ -51,18 +49,18 @@ class MonitorSettings:
         Chosen false-alarm rate, alarms per second (``--false-alarms 1/day``).
     cusum_block : float
         s of samples in each CUSUM increment.
-    excitation_ratio : float
-        :data:`EXCITATION_RATIO`.
+    max_ratio : float
+        :data:`MAX_VARIANCE_RATIO`.
     """
 
     window: float = 30.0
     hop: float = 5.0
     false_alarms: float = 1.0 / 86400.0
     cusum_block: float = 1.0
-    excitation_ratio: float = EXCITATION_RATIO
+    max_ratio: float = MAX_VARIANCE_RATIO
 
     def __post_init__(self) -> None:
-        for name in ("window", "hop", "false_alarms", "cusum_block", "excitation_ratio"):
+        for name in ("window", "hop", "false_alarms", "cusum_block", "max_ratio"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.hop > self.window:
@@ -86,6 +84,7 @@ def derived(theta: np.ndarray, na: int, nb: int, dt: float) -> np.ndarray:
 
 
 DERIVED_NAMES = ("gain", "tau", "friction_speed")
+DERIVED_TITLES = ("static gain", "time constant", "friction speed")
 
 
 def derived_std(theta: np.ndarray, cov: np.ndarray, na: int, nb: int, dt: float
@@ -116,6 +115,8 @@ class WindowReport:
     derived_std: np.ndarray
     baseline_derived: np.ndarray
     why_not: str = ""
+    resolved: int = 0
+    """Directions of θ the parameter test used (its χ² degrees of freedom)."""
 
 
 @dataclass
@@ -142,6 +143,8 @@ class Monitor:
         self.hop_seconds = hop * dt
         self.window_seconds = window * dt
         self.d2_threshold = chi2_threshold(s.false_alarms, self.hop_seconds, self.p)
+        """The parameter test's threshold when the window resolves every direction."""
+        self._thresholds: dict[int, float] = {}
         self.cusum_n = max(1, int(round(s.cusum_block / dt)))
         self.cusum = Cusum(cusum_threshold(s.false_alarms, self.cusum_n * dt))
         self._cu_sum = 0.0
@@ -195,28 +198,31 @@ class Monitor:
             excited = False
             why = (f"only {100 * est.n_rows / max(est.n_samples, 1):.0f} % of the window has "
                    "the shaft turning the way it is driven")
-        else:
-            try:
-                ratios = eigh(est.covariance, b.covariance, eigvals_only=True)
-                poorer = float(np.exp(np.mean(np.log(ratios)))) if np.all(ratios > 0) \
-                    else math.inf
-            except (np.linalg.LinAlgError, ValueError):
-                poorer = math.inf
-            if not poorer <= self.settings.excitation_ratio:
+        d2, q = math.nan, 0
+        if excited:
+            d2, q = resolved_distance(est.theta, est.covariance, b.theta, b.covariance,
+                                      self.settings.max_ratio)
+            if q == 0:
                 excited = False
-                why = (f"the input does not excite the model: the window knows it "
-                       f"{math.sqrt(poorer):.0f}× less well than the baseline; add dither "
-                       "(--dither)")
-        d2 = mahalanobis(est.theta, est.covariance, b.theta, b.covariance) if excited \
-            else math.nan
+                why = (f"the input does not excite the model: this window knows no direction "
+                       f"of its parameters to within {math.sqrt(self.settings.max_ratio):.0f}× "
+                       "the baseline's σ; add dither (--dither)")
         if excited:
             der = derived(est.theta, st.na, st.nb, dt)
             der_std = derived_std(est.theta, est.covariance, st.na, st.nb, dt)
         else:
             der = der_std = np.full(3, math.nan)
-        return WindowReport(est.t_end, est, excited, d2, self.d2_threshold,
+            d2 = math.nan
+        threshold = self._threshold(q) if q else math.nan
+        return WindowReport(est.t_end, est, excited, d2, threshold,
                             self.cusum.statistic, self.cusum.h, der, der_std,
-                            self.baseline_derived, why)
+                            self.baseline_derived, why, q)
+
+    def _threshold(self, q: int) -> float:
+        if q not in self._thresholds:
+            self._thresholds[q] = chi2_threshold(self.settings.false_alarms,
+                                                 self.hop_seconds, q)
+        return self._thresholds[q]
 
     def _window_events(self, r: WindowReport) -> list[dict[str, Any]]:
         events: list[dict[str, Any]] = []

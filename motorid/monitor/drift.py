@@ -29,7 +29,8 @@ import numpy as np
 from scipy.optimize import brentq
 from scipy.stats import chi2
 
-__all__ = ["parse_rate", "chi2_threshold", "cusum_threshold", "mahalanobis", "Cusum",
+__all__ = ["parse_rate", "chi2_threshold", "cusum_threshold", "mahalanobis",
+           "resolved_distance", "Cusum",
            "CUSUM_ALLOWANCE", "BASELINE_ALLOWANCE"]
 
 CUSUM_ALLOWANCE = 0.5
@@ -85,6 +86,33 @@ def cusum_threshold(rate: float, block: float, k: float = CUSUM_ALLOWANCE) -> fl
     if _siegmund_arl(0.0, k) >= arl:
         return 0.0
     return float(brentq(lambda h: math.log(_siegmund_arl(h, k)) - math.log(arl), 0.0, 200.0))
+
+
+def resolved_distance(theta: np.ndarray, cov: np.ndarray, theta0: np.ndarray,
+                      cov0: np.ndarray, max_ratio: float) -> tuple[float, int]:
+    """``d²`` in the directions the window resolves, and how many there are.
+
+    In the coordinates where the baseline's covariance is the identity, the directions
+    (eigenvectors of ``P₀^{-1/2} (P + P₀) P₀^{-T/2}``) whose variance is at most
+    ``1 + max_ratio`` times the baseline's are kept: ``d² = Σ (vᵢᵀ Δ)² / λᵢ`` over them, χ²
+    with as many degrees of freedom. A direction the input does not excite (an idle motor, a
+    dither too small for one of the poles) has a huge variance, carries no information, and
+    is left out rather than allowed to spread a poorly estimated parameter's tails into the
+    test.
+    """
+    d = np.asarray(theta, float) - np.asarray(theta0, float)
+    try:
+        low = np.linalg.cholesky(np.asarray(cov0, float))
+        dw = np.linalg.solve(low, d)
+        sw = np.linalg.solve(low, np.linalg.solve(low, np.asarray(cov) + cov0).T)
+        lam, vec = np.linalg.eigh(0.5 * (sw + sw.T))
+    except np.linalg.LinAlgError:
+        return math.nan, 0
+    keep = (lam > 0) & (lam <= 1.0 + max_ratio)
+    if not keep.any():
+        return math.nan, 0
+    proj = vec[:, keep].T @ dw
+    return float(np.sum(proj * proj / lam[keep])), int(keep.sum())
 
 
 def mahalanobis(theta: np.ndarray, cov: np.ndarray, theta0: np.ndarray,

@@ -2,14 +2,15 @@
 
 A window of ``W`` seconds is the sum of ``W / hop`` sub-windows. Each sub-window keeps only
 sums: ``Zᵀ Φ`` and ``Zᵀ y`` (the IV normal equations), the row count, and the lag products
-of ``V(k) = ζ(k) [y(k), φ(k)ᵀ]``, from which the heteroscedasticity- and
-autocorrelation-consistent (HAC, Bartlett-weighted Newey–West) covariance of the estimate
-is formed for *its own* residuals ``e = y − φᵀθ̂`` once ``θ̂`` is known::
+of the batch sums ``H_j = Σ_{k in batch j} V(k)`` of ``V(k) = ζ(k) [y(k), φ(k)ᵀ]`` over
+batches of :data:`HAC_BATCH` samples, from which the autocorrelation-consistent
+covariance of the estimate (batch means, with the neighbouring batches' products at
+weight ½) is formed for *its own* residuals ``e = y − φᵀθ̂`` once ``θ̂`` is known::
 
     θ̂ = (Zᵀ Φ)⁻¹ Zᵀ y,     Cov θ̂ = (Zᵀ Φ)⁻¹ S (Zᵀ Φ)⁻ᵀ,
-    S = Σ_{|l| ≤ m} (1 − |l|/(m+1)) Σ_k ζ(k) e(k) e(k−l) ζ(k−l)ᵀ
+    S = Σ_j g_j g_jᵀ + ½ Σ_j (g_j g_{j−1}ᵀ + g_{j−1} g_jᵀ),   g_j = Σ_{k in batch j} ζ(k) e(k)
 
-(``S`` is quadratic in ``θ̂``: with ``w = [1, −θ̂]``, ``ζ(k) e(k) = V(k) w``). The memory is
+(``S`` is quadratic in ``θ̂``: with ``w = [1, −θ̂]``, ``g_j = H_j w``). The memory is
 ``W / hop`` sub-windows of ``p² (p+1)²`` numbers each, whatever the run's length.
 """
 
@@ -22,11 +23,13 @@ import numpy as np
 
 from motorid.monitor.regression import Rows
 
-__all__ = ["WindowEstimate", "SlidingWindow", "HacSums", "HAC_LAGS", "accumulate", "bartlett"]
+__all__ = ["WindowEstimate", "SlidingWindow", "HacSums", "BatchState", "HAC_BATCH",
+           "accumulate"]
 
-HAC_LAGS = 10
-"""Lags of the Newey–West sum: the equation error of an encoder's mean speed is a moving
-average of a few samples (its quantisation differenced, through the model's poles)."""
+HAC_BATCH = 20
+"""Samples per batch of the covariance's batch means: many times the correlation length of
+the equation error (an encoder's mean speed has its quantisation differenced, through the
+model's poles: a moving average of a few samples)."""
 
 
 @dataclass(frozen=True)
@@ -44,11 +47,6 @@ class WindowEstimate:
     def std(self) -> np.ndarray:
         """Standard deviations of ``theta``."""
         return np.sqrt(np.maximum(np.diag(self.covariance), 0.0))
-
-
-def bartlett(lags: int) -> np.ndarray:
-    """Newey–West weights ``1 − l/(m+1)``, ``l = 0 … m``."""
-    return 1.0 - np.arange(lags + 1) / (lags + 1)
 
 
 class HacSums:
@@ -101,23 +99,23 @@ class SlidingWindow:
         Parameters.
     window, hop : int
         Samples; ``window`` a multiple of ``hop``.
-    lags : int
-        Newey–West lags.
+    batch : int
+        Samples per batch of the covariance's batch means.
     """
 
-    def __init__(self, p: int, window: int, hop: int, lags: int = HAC_LAGS) -> None:
+    def __init__(self, p: int, window: int, hop: int, batch: int = HAC_BATCH) -> None:
         if hop < 1 or window < hop or window % hop:
             raise ValueError(f"the window ({window} samples) must be a whole number of hops "
                              f"({hop} samples)")
-        self.p, self.window, self.hop, self.lags = p, window, hop, lags
-        self.weights = bartlett(lags)
+        self.p, self.window, self.hop, self.batch = p, window, hop, batch
         self._subs: deque[HacSums] = deque(maxlen=window // hop)
         self._current = HacSums(p)
-        self._carry = np.zeros((0, p * (p + 1)))
+        self._state = BatchState(p * (p + 1))
 
     def restart(self) -> None:
-        """A gap: no lag product spans it."""
-        self._carry = np.zeros((0, self.p * (self.p + 1)))
+        """A gap: no product spans it."""
+        self._state.close(self._current)
+        self._state.restart()
 
     @property
     def filled(self) -> bool:
@@ -150,15 +148,51 @@ class SlidingWindow:
         return out
 
     def _add(self, rows: Rows, sl: slice) -> None:
-        self._carry = accumulate(self._current, rows, sl, self._carry, self.weights)
+        accumulate(self._current, rows, sl, self._state, self.batch)
+        if self._current.n_samples == self.hop:
+            self._state.close(self._current)
 
 
-def accumulate(sums: HacSums, rows: Rows, sl: slice, carry: np.ndarray,
-               weights: np.ndarray) -> np.ndarray:
-    """Add ``rows[sl]`` to ``sums``; ``carry`` holds the last rows of ``V`` before them (for
-    the lag products across the cut), and the new carry is returned."""
+class BatchState:
+    """The batch in progress and the last complete one, carried from block to block."""
+
+    def __init__(self, q: int) -> None:
+        self.partial = np.zeros(q)
+        self.count = 0
+        self.prev: np.ndarray | None = None
+
+    def close(self, sums: HacSums) -> None:
+        """End the batch in progress (at a gap, or at the end of a piece)."""
+        if self.count:
+            _batches(sums, self, self.partial[None, :])
+        self.partial = np.zeros_like(self.partial)
+        self.count = 0
+
+    def restart(self) -> None:
+        """Forget everything (nothing spans a gap): the partial batch is dropped from the
+        covariance's cross terms but its rows stay in the normal equations."""
+        self.partial = np.zeros_like(self.partial)
+        self.count = 0
+        self.prev = None
+
+
+def _batches(sums: HacSums, state: BatchState, h: np.ndarray) -> None:
+    """Add complete batch sums ``h`` (rows): their products and the products of neighbours
+    (Bartlett weight ½ at batch lag 1)."""
+    sums.vv += h.T @ h
+    cross = h[1:].T @ h[:-1] if len(h) > 1 else 0.0
+    if state.prev is not None:
+        cross = cross + np.outer(h[0], state.prev)
+    if not np.isscalar(cross):
+        sums.vv += 0.5 * (cross + cross.T)
+    state.prev = h[-1].copy()
+
+
+def accumulate(sums: HacSums, rows: Rows, sl: slice, state: BatchState,
+               batch: int = HAC_BATCH) -> None:
+    """Add ``rows[sl]`` to ``sums``, the covariance's products by batch means of
+    ``batch`` samples (``state`` carries the batch in progress across calls)."""
     p = sums.p
-    lags = len(weights) - 1
     valid = rows.valid[sl]
     sums.n_samples += int(valid.size)
     z = rows.z[sl] * valid[:, None]
@@ -170,17 +204,19 @@ def accumulate(sums: HacSums, rows: Rows, sl: slice, carry: np.ndarray,
     # V(k) = ζ(k) [y(k), φ(k)ᵀ]: rows of length p (p + 1), zero where invalid
     psi = np.concatenate([y[:, None], phi], axis=1)
     v = (z[:, :, None] * psi[:, None, :]).reshape(len(y), p * (p + 1))
-    c = len(carry)
-    full = np.concatenate([carry, v]) if c else v
     m = len(v)
-    acc = weights[0] * (v.T @ v)
-    for lag in range(1, lags + 1):
-        first = max(c, lag)
-        if first >= c + m:
-            break
-        later = full[first:]
-        earlier = full[first - lag:c + m - lag]
-        cross = later.T @ earlier
-        acc += weights[lag] * (cross + cross.T)
-    sums.vv += acc
-    return full[-lags:].copy() if lags else full[:0].copy()
+    i = 0
+    if state.count:
+        i = min(batch - state.count, m)
+        state.partial += v[:i].sum(axis=0)
+        state.count += i
+        if state.count == batch:
+            state.close(sums)
+    full = (m - i) // batch
+    if full:
+        h = v[i:i + full * batch].reshape(full, batch, -1).sum(axis=1)
+        _batches(sums, state, h)
+        i += full * batch
+    if i < m:
+        state.partial += v[i:].sum(axis=0)
+        state.count += m - i
