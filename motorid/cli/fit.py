@@ -47,6 +47,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                "--json",
         formatter_class=ExamplesFormatter)
     f.add_argument("session", nargs="?", help="session folder (sessions/<id>)")
+    f.add_argument("--from", dest="t_from", metavar="DURATION", type=_duration, default=None,
+                   help="a monitoring session (motorid monitor): fit from this far into it, "
+                        "e.g. 1h (default: its start)")
+    f.add_argument("--to", dest="t_to", metavar="DURATION", type=_duration, default=None,
+                   help="a monitoring session: fit up to this far into it, e.g. 90min")
     f.add_argument("--method", nargs="+", metavar="M",
                    help="estimators to run: arx iv sriv oe (default: the config's [fit] methods)")
     f.add_argument("--orders", nargs=3, type=int, metavar=("NA", "NB", "NK"),
@@ -244,7 +249,8 @@ def _refit(args: argparse.Namespace) -> int:
     )
     from motorid.viz import update_model_views
 
-    data = load_session(args.session)
+    span = getattr(args, "t_from", None), getattr(args, "t_to", None)
+    data = load_session(args.session, time_range=span if span != (None, None) else None)
     refuse_links(data.path)
     cfg = session_config(data.meta)
     fit = with_orders(cfg.fit, args.orders, args.method)
@@ -289,6 +295,12 @@ def _refit(args: argparse.Namespace) -> int:
     print(f"re-fitted {args.session}: models.json, models.mat, report.md"
           f"{' and the recording' if with_rrd else ''} rewritten")
     return EXIT_OK
+
+
+def _duration(text: str) -> float:
+    from motorid.cli.monitor import parse_duration
+
+    return parse_duration(text)
 
 
 def cmd(args: argparse.Namespace) -> int:

@@ -157,11 +157,10 @@ def cmd(args: argparse.Namespace) -> int:
     from motorid.transport import TransportError
 
     try:
-        with quiet_numerics():
-            baseline = fit_baseline(args.baseline)
         cfg = _config(args, read_meta(args.baseline))
-        baseline.check_matches(cfg.experiment.sample_period,
-                               (cfg.fit.na, cfg.fit.nb, cfg.fit.nk), {})
+        with quiet_numerics():
+            baseline = fit_baseline(args.baseline, cfg.experiment.sample_period,
+                                    (cfg.fit.na, cfg.fit.nb, cfg.fit.nk))
         settings = MonitorSettings(window=args.window, hop=args.hop,
                                    false_alarms=args.false_alarms)
         limit = args.voltage_limit or cfg.experiment.voltage_limit

@@ -114,13 +114,18 @@ def _orders(meta: dict[str, Any], where: str) -> Structure:
                             ) from None
 
 
-def fit_baseline(folder: str | Path) -> Baseline:
+def fit_baseline(folder: str | Path, sample_period: float | None = None,
+                 orders: tuple[int, int, int] | None = None) -> Baseline:
     """Fit the baseline from a session folder.
+
+    ``sample_period`` and ``orders``, when given, are checked before anything is fitted
+    (:meth:`Baseline.check_matches`).
 
     Raises
     ------
     BaselineError
-        Not a session, no usable samples, or a fit that the data do not determine.
+        Not a session, another motor set-up, no usable samples, or a fit that the data do
+        not determine.
     """
     folder = Path(folder)
     try:
@@ -130,6 +135,9 @@ def fit_baseline(folder: str | Path) -> Baseline:
         raise BaselineError(f"--baseline: {e}") from None
     where = f"baseline {folder}"
     structure = _orders(data.meta, where)
+    if sample_period is not None:
+        Baseline(structure, dt, np.zeros(0), np.zeros((0, 0)), 0.0, 0,
+                 str(data.meta.get("id", folder.name))).check_matches(sample_period, orders, {})
     pieces = [(u, y) for e in data.experiments() for (_, _, u, y) in e.pieces()
               if len(u) > structure.lags + 1]
     if not pieces:

@@ -210,11 +210,22 @@ class MonitorSession:
 def read_chunks(folder: str | Path, meta: dict[str, Any], t_from: float | None = None,
                 t_to: float | None = None) -> np.ndarray:
     """The samples of a monitoring session's chunks (n, 5), within ``[t_from, t_to]`` if
-    given (device seconds); only the chunks that overlap the range are read."""
+    given (seconds since the session's first sample); only the chunks that overlap the
+    range are read."""
     from motorid.session import read_samples
 
     folder = Path(folder)
     chunks = sorted((folder / CHUNKS_FOLDER).glob("samples-*.csv"))
+    listed = (meta.get("monitor") or {}).get("chunks") or []
+    if listed and (t_from is not None or t_to is not None):
+        t0 = float(listed[0]["t0"])
+        t_from = None if t_from is None else t0 + t_from
+        t_to = None if t_to is None else t0 + t_to
+    elif t_from is not None or t_to is not None:
+        first = read_samples(chunks[0]) if chunks else np.zeros((0, 5))
+        t0 = float(first[0, 2]) if len(first) else 0.0
+        t_from = None if t_from is None else t0 + t_from
+        t_to = None if t_to is None else t0 + t_to
     parts = []
     for path in chunks:
         data = read_samples(path)

@@ -1,0 +1,266 @@
+"""``motorid monitor``'s figures: false alarms, detection delays, memory, CPU.
+
+    python benchmarks/bench_monitor.py false-alarms --hours 24      # no drift, virtual time
+    python benchmarks/bench_monitor.py delays --seeds 20            # b +10 %, K −10 %, 2× Fc
+    python benchmarks/bench_monitor.py memory --samples 1e7         # resident memory, flat?
+    python benchmarks/bench_monitor.py cost                         # CPU per sample at 1 kHz
+
+Everything runs on the uno-drift rig (configs/uno-drift.toml) at the monitor's defaults
+(30 s window, 5 s hop, 1/day false alarms, 0.3 V dither on the simulated duty cycle); the
+baselines are ``motorid run --sim --config uno-drift`` sessions (20 experiments of 1 s).
+It prints its figures; docs/monitoring.md holds the table of the last run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from motorid.config import load_config  # noqa: E402
+from motorid.monitor.baseline import fit_baseline  # noqa: E402
+from motorid.monitor.core import Monitor, MonitorSettings  # noqa: E402
+from motorid.monitor.profile import SIM_PROFILE, streamed_input  # noqa: E402
+from motorid.rig import ParameterDrift  # noqa: E402
+from motorid.transport import create_transport  # noqa: E402
+from motorid.transport.base import ExperimentRequest  # noqa: E402
+
+DT = 1e-3
+
+
+def _config(seed: int, drift: tuple[ParameterDrift, ...] = ()):
+    cfg = load_config("uno-drift")
+    rig = dataclasses.replace(cfg.sim.rig, drift=drift)
+    return dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, rig=rig, seed=seed))
+
+
+def record_baseline(seed: int, out: Path) -> Path:
+    """A baseline session of the uno-drift rig with noise seed ``seed``."""
+    # the PRBS's seed and the rig's
+    text = (REPO / "configs" / "uno-drift.toml").read_text().replace("seed = 1\n",
+                                                                      f"seed = {seed}\n")
+    toml = out / f"seed{seed}.toml"
+    toml.write_text(text)
+    sessions = out / f"base{seed}"
+    subprocess.run([sys.executable, "-m", "motorid", "run", "--sim", "--config", str(toml),
+                    "--out", str(sessions), "--no-plots", "--quiet", "--no-viewer"],
+                   check=True, capture_output=True, cwd=REPO)
+    (path,) = sessions.iterdir()
+    return path
+
+
+def monitored(cfg, baseline, seconds: float, seed: int, stop_at_alarm: bool = False,
+              progress: bool = False):
+    """Run the monitor for ``seconds`` of device time; the alarms and the wall time."""
+    monitor = Monitor(baseline, MonitorSettings())
+    alarms = []
+    t0 = time.perf_counter()
+    with create_transport("sim", config=cfg) as tr:
+        req = ExperimentRequest(1, DT, None, None, 10.0,
+                                source=streamed_input(SIM_PROFILE, DT, 0.3, 10.0, seed=seed))
+        blocks = tr.run(req)
+        last = 0.0
+        try:
+            for block in blocks:
+                _, events = monitor.update(block)
+                alarms += [e for e in events if e["event"] == "alarm"]
+                if stop_at_alarm and alarms:
+                    break
+                if progress and block.t[-1] - last >= 3600:
+                    last = block.t[-1]
+                    print(f"  {block.t[-1] / 3600:.0f} h: {len(alarms)} alarm(s), "
+                          f"{time.perf_counter() - t0:.0f} s wall", flush=True)
+                if block.t[-1] >= seconds:
+                    break
+        finally:
+            blocks.close()
+    return alarms, time.perf_counter() - t0, monitor
+
+
+def false_alarms(args: argparse.Namespace) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        base = fit_baseline(record_baseline(1, Path(tmp)))
+    seconds = args.hours * 3600
+    alarms, wall, monitor = monitored(_config(2), base, seconds, seed=2, progress=True)
+    rate = MonitorSettings().false_alarms * 86400
+    by = {}
+    for a in alarms:
+        by[a["test"]] = by.get(a["test"], 0) + 1
+    print(f"false alarms: {len(alarms)} in {args.hours:g} simulated hours (no drift) at a "
+          f"chosen rate of {rate:g}/day, i.e. {rate * args.hours / 24:.2f} allowed on average; "
+          f"by test: {by or 'none'}; {monitor.n_samples} samples in {wall:.0f} s wall")
+    for a in alarms:
+        print(f"  {a['message']}")
+
+
+SCENARIOS = (("b +10 %", ParameterDrift("b", 0.10, at=60.0)),
+             ("K −10 %", ParameterDrift("K", -0.10, at=60.0)),
+             ("Coulomb friction ×2", ParameterDrift("friction", 1.0, at=60.0)))
+
+
+def delays(args: argparse.Namespace) -> None:
+    horizon = 60.0 + args.horizon
+    results: dict[str, list[float]] = {name: [] for name, _ in SCENARIOS}
+    tests: dict[str, dict[str, int]] = {name: {} for name, _ in SCENARIOS}
+    early = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in range(args.seeds):
+            base = fit_baseline(record_baseline(100 + seed, Path(tmp)))
+            for name, drift in SCENARIOS:
+                alarms, _, _ = monitored(_config(200 + seed, (drift,)), base, horizon,
+                                         seed=seed, stop_at_alarm=True)
+                if alarms and alarms[0]["t"] < drift.at:
+                    early += 1
+                    alarms = [a for a in alarms if a["t"] >= drift.at]
+                delay = alarms[0]["t"] - drift.at if alarms else float("inf")
+                results[name].append(delay)
+                if alarms:
+                    test = alarms[0]["test"]
+                    tests[name][test] = tests[name].get(test, 0) + 1
+            print(f"  seed {seed}: " + ", ".join(f"{n} {results[n][-1]:.1f} s"
+                                                 for n, _ in SCENARIOS), flush=True)
+    print(f"\ndetection delay after a step at 60 s, median over {args.seeds} seeds "
+          f"(false-alarm rate 1/day; {early} alarm(s) before the step):")
+    print("| drift | median delay | range | detected | first alarm by |")
+    print("|---|---|---|---|---|")
+    for name, _ in SCENARIOS:
+        d = results[name]
+        found = [x for x in d if np.isfinite(x)]
+        med = statistics.median(d)
+        print(f"| {name} | {med:.1f} s | {min(d):.1f}–{max(d):.1f} s | "
+              f"{len(found)}/{len(d)} within {args.horizon:g} s | "
+              f"{', '.join(f'{k} {v}' for k, v in tests[name].items())} |")
+
+
+def _rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _synthetic_blocks(baseline, n_total: int, block: int = 4096, seed: int = 0):
+    """The baseline model's own output plus an encoder-like noise, under the profile and
+    dither, in blocks as a transport yields them (cheap to make: the monitor is measured)."""
+    from motorid.monitor.regression import RowBuilder
+    from motorid.transport.base import SampleBlock
+
+    rng = np.random.default_rng(seed)
+    source = streamed_input(SIM_PROFILE, DT, 0.3, 10.0, seed=seed, chunk=block)
+    sim = RowBuilder(baseline.structure, baseline.theta)
+    k = 0
+    while k < n_total:
+        u = next(source)
+        rows = sim.rows(u, np.zeros(block))
+        y = rows.xhat + rng.normal(0.0, 0.45, block)
+        yield SampleBlock(1, k // block, k, (k + np.arange(block)) * DT, u, y)
+        k += block
+
+
+def memory(args: argparse.Namespace) -> None:
+    from motorid.monitor.record import MonitorSession
+    from motorid.monitor.viz import MonitorRecording
+
+    n_total = int(float(args.samples))
+    with tempfile.TemporaryDirectory() as tmp:
+        base = fit_baseline(record_baseline(1, Path(tmp)))
+        monitor = Monitor(base, MonitorSettings())
+        session = MonitorSession(Path(tmp) / "s", "sim", {}, ["bench"])
+        rec = MonitorRecording(session.path / "recording.rrd")
+        marks = {int(n_total * f) for f in (0.01, 0.1, 0.25, 0.5, 0.75, 1.0)}
+        rss = []
+        t0 = time.perf_counter()
+        done = 0
+        for block in _synthetic_blocks(base, n_total):
+            session.block(block)
+            rec.block(block, DT)
+            reports, events = monitor.update(block)
+            for r in reports:
+                session.estimate(r, base.structure.names)
+                rec.window(r)
+            done += len(block)
+            if any(done - len(block) < m <= done for m in marks):
+                rss.append((done, _rss_mb()))
+                print(f"  {done:>11,} samples: RSS {rss[-1][1]:.1f} MB", flush=True)
+        rec.close()
+        session.end("complete")
+        wall = time.perf_counter() - t0
+        disk = sum(p.stat().st_size for p in session.path.rglob("*") if p.is_file())
+    first, last = rss[1][1], rss[-1][1]
+    print(f"memory: RSS {first:.1f} MB after {rss[1][0]:,} samples, {last:.1f} MB after "
+          f"{rss[-1][0]:,} ({last - first:+.1f} MB); {disk / 1e6:.0f} MB on disk; "
+          f"{wall:.0f} s wall")
+
+
+def cost(args: argparse.Namespace) -> None:
+    """µs per sample of each part, measured side by side on the same blocks."""
+    from motorid.monitor.record import MonitorSession
+    from motorid.monitor.viz import MonitorRecording
+
+    n = int(float(args.samples))
+    with tempfile.TemporaryDirectory() as tmp:
+        base = fit_baseline(record_baseline(1, Path(tmp)))
+        blocks = list(_synthetic_blocks(base, n, block=50))  # 50 ms blocks, as from a device
+        monitor = Monitor(base, MonitorSettings())
+        session = MonitorSession(Path(tmp) / "s", "sim", {}, ["bench"])
+        rec = MonitorRecording(session.path / "recording.rrd")
+        parts = {"estimates and tests": 0.0, "session chunks": 0.0, "Rerun": 0.0}
+        c0 = time.process_time()
+        for block in blocks:
+            a = time.perf_counter()
+            reports, _ = monitor.update(block)
+            b = time.perf_counter()
+            session.block(block)
+            for r in reports:
+                session.estimate(r, base.structure.names)
+            c = time.perf_counter()
+            rec.block(block, DT)
+            for r in reports:
+                rec.window(r)
+            d = time.perf_counter()
+            parts["estimates and tests"] += b - a
+            parts["session chunks"] += c - b
+            parts["Rerun"] += d - c
+        cpu = time.process_time() - c0
+        rec.close()
+        session.end("complete")
+    total = sum(parts.values())
+    print(f"cost of monitoring {n:,} samples in blocks of 50 (one every 50 ms at 1 kHz):")
+    for name, s in parts.items():
+        print(f"  {name:22s} {s / n * 1e6:6.2f} µs/sample = {s / n * 1e3 * 100:.2f} % of a "
+              "core at 1 kHz")
+    print(f"  {'total (wall)':22s} {total / n * 1e6:6.2f} µs/sample = "
+          f"{total / n * 1e3 * 100:.2f} % of a core at 1 kHz; process CPU "
+          f"{cpu / n * 1e3 * 100:.2f} %")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="what", required=True)
+    f = sub.add_parser("false-alarms")
+    f.add_argument("--hours", type=float, default=24.0)
+    d = sub.add_parser("delays")
+    d.add_argument("--seeds", type=int, default=20)
+    d.add_argument("--horizon", type=float, default=600.0,
+                   help="s after the step without an alarm that count as not detected")
+    m = sub.add_parser("memory")
+    m.add_argument("--samples", default="1e7")
+    c = sub.add_parser("cost")
+    c.add_argument("--samples", default="3e5")
+    args = p.parse_args()
+    {"false-alarms": false_alarms, "delays": delays, "memory": memory, "cost": cost}[
+        args.what](args)
+
+
+if __name__ == "__main__":
+    main()
