@@ -203,7 +203,8 @@ def memory(args: argparse.Namespace) -> None:
 
 
 def cost(args: argparse.Namespace) -> None:
-    """µs per sample of each part, measured side by side on the same blocks."""
+    """CPU µs per sample of each part (thread CPU time, so a loaded machine does not inflate
+it), measured side by side on the same blocks."""
     from motorid.monitor.record import MonitorSession
     from motorid.monitor.viz import MonitorRecording
 
@@ -217,17 +218,17 @@ def cost(args: argparse.Namespace) -> None:
         parts = {"estimates and tests": 0.0, "session chunks": 0.0, "Rerun": 0.0}
         c0 = time.process_time()
         for block in blocks:
-            a = time.perf_counter()
+            a = time.thread_time()
             reports, _ = monitor.update(block)
-            b = time.perf_counter()
+            b = time.thread_time()
             session.block(block)
             for r in reports:
                 session.estimate(r, base.structure.names)
-            c = time.perf_counter()
+            c = time.thread_time()
             rec.block(block, DT)
             for r in reports:
                 rec.window(r)
-            d = time.perf_counter()
+            d = time.thread_time()
             parts["estimates and tests"] += b - a
             parts["session chunks"] += c - b
             parts["Rerun"] += d - c
@@ -235,11 +236,12 @@ def cost(args: argparse.Namespace) -> None:
         rec.close()
         session.end("complete")
     total = sum(parts.values())
-    print(f"cost of monitoring {n:,} samples in blocks of 50 (one every 50 ms at 1 kHz):")
+    print(f"CPU of monitoring {n:,} samples in blocks of 50 (one every 50 ms at 1 kHz), "
+          "the main thread's CPU time per part, and the process's (Rerun's threads too):")
     for name, s in parts.items():
         print(f"  {name:22s} {s / n * 1e6:6.2f} µs/sample = {s / n * 1e3 * 100:.2f} % of a "
               "core at 1 kHz")
-    print(f"  {'total (wall)':22s} {total / n * 1e6:6.2f} µs/sample = "
+    print(f"  {'total, main thread':22s} {total / n * 1e6:6.2f} µs/sample = "
           f"{total / n * 1e3 * 100:.2f} % of a core at 1 kHz; process CPU "
           f"{cpu / n * 1e3 * 100:.2f} %")
 

@@ -297,7 +297,7 @@ def test_a_stop_signal_completes_the_session_with_every_sample(baseline, tmp_pat
     try:
         # wait for the first status line: the monitor is running and samples are on disk
         for line in proc.stderr:
-            if "CUSUM" in line:
+            if line.startswith("00:") and "CUSUM" in line:
                 break
         proc.send_signal(signum)
         _, rest = proc.communicate(timeout=60)

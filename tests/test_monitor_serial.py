@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from backends import load_harness
 from conftest import require, require_tools
 
@@ -116,7 +115,7 @@ def test_an_unplugged_device_aborts_the_session_and_keeps_every_sample(baseline,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         for line in proc.stderr:  # the first status line: it is monitoring
-            if "CUSUM" in line:
+            if line.startswith("00:") and "CUSUM" in line:
                 break
         emu.proc.kill()  # the cable is pulled
         _, rest = proc.communicate(timeout=60)

@@ -157,6 +157,7 @@ class Monitor:
         self._last_alarm = {"parameters": -math.inf, "residuals": -math.inf}
         self.n_samples = 0
         self.gaps = 0
+        self.underruns = 0
         self.baseline_derived = derived(b.theta, b.structure.na, b.structure.nb, dt)
         self.last: WindowReport | None = None
         self._cusum_held = False
@@ -175,6 +176,13 @@ class Monitor:
                                       f"sample {block.k0}: the estimates restart after it"})
         self._expected_k = block.k0 + len(block)
         self.n_samples += len(block)
+        if block.underruns > self.underruns:
+            events.append({"t": float(block.t[-1]), "event": "underrun",
+                           "underruns": int(block.underruns), "message":
+                           f"the host fell behind: {block.underruns - self.underruns} streamed "
+                           "samples ran at the underrun voltage (a gap in the input; the "
+                           "estimates leave them out)"})
+            self.underruns = block.underruns
         rows = self.builder.rows(block.u, block.y)
         events += self._cusum_rows(rows, block.t)
         reports = []

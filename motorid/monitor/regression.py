@@ -67,9 +67,21 @@ class Structure:
         return den, num_u, num_s
 
 
-def warmup_samples(structure: Structure, theta: np.ndarray, decay: float = 1e-3) -> int:
+def _run_lengths(ok: np.ndarray, before: int) -> np.ndarray:
+    """For each entry, how many consecutive ``ok`` entries end there (``before`` carried in
+    from earlier blocks)."""
+    n = len(ok)
+    idx = np.arange(1, n + 1)
+    last_bad = np.maximum.accumulate(np.where(ok, 0, idx))
+    runs = idx - last_bad
+    first = last_bad == 0  # no bad entry yet in this block: the run continues from before
+    return np.where(first, runs + before, runs)
+
+
+def warmup_samples(structure: Structure, theta: np.ndarray, decay: float = 1e-8) -> int:
     """Samples after a (re)start until the simulated output has forgotten its initial state
-    to ``decay`` (from the slowest pole of ``theta``)."""
+    to ``decay`` (from the slowest pole of ``theta``): far below the noise of a block mean,
+    which the sequential test compares it with."""
     den = structure.polynomials(theta)[0]
     radius = float(np.max(np.abs(np.roots(den)))) if len(den) > 1 else 0.0
     if radius >= 1.0:
@@ -129,6 +141,7 @@ class RowBuilder:
         self._y = np.zeros(L)
         self._x = np.zeros(L)
         self._have = 0
+        self._held = 0
         self._zu = np.zeros(max(len(self.den), len(self.num_u)) - 1)
         self._zs = np.zeros(max(len(self.den), len(self.num_s)) - 1)
         self._zpsi = np.zeros((p, len(self.den) - 1))
@@ -166,9 +179,14 @@ class RowBuilder:
             valid &= np.sign(eu[idx - nk - i + 1]) == s
         for i in range(1, na + 1):
             valid &= np.sign(ey[idx - i]) == s
-        # lags from before a restart are not there; the simulation settles after warmup
+        # lags from before a restart are not there; and wherever the model did not hold
+        # (a restart, a stretch at zero or reversing), the simulation's error takes
+        # `warmup` samples to die away: a row counts after that many that held
         position = self._have + np.arange(n)
-        valid &= position >= max(L, self.warmup)
+        valid &= position >= L
+        held = _run_lengths(valid, self._held)
+        self._held = int(held[-1]) if n else self._held
+        valid &= held > self.warmup
         psi = np.empty((n, p))
         for j in range(p):
             psi[:, j], self._zpsi[j] = lfilter([1.0], self.den, z[:, j], zi=self._zpsi[j])
