@@ -114,7 +114,7 @@ def delays(args: argparse.Namespace) -> None:
     tests: dict[str, dict[str, int]] = {name: {} for name, _ in SCENARIOS}
     early = 0
     with tempfile.TemporaryDirectory() as tmp:
-        for seed in range(args.seeds):
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
             base = fit_baseline(record_baseline(100 + seed, Path(tmp)))
             for name, drift in SCENARIOS:
                 alarms, _, _ = monitored(_config(200 + seed, (drift,)), base, horizon,
@@ -176,23 +176,26 @@ def memory(args: argparse.Namespace) -> None:
         base = fit_baseline(record_baseline(1, Path(tmp)))
         monitor = Monitor(base, MonitorSettings())
         session = MonitorSession(Path(tmp) / "s", "sim", {}, ["bench"])
-        rec = MonitorRecording(session.path / "recording.rrd")
+        rec = None if args.no_rerun else MonitorRecording(session.path / "recording.rrd")
         marks = {int(n_total * f) for f in (0.01, 0.1, 0.25, 0.5, 0.75, 1.0)}
         rss = []
         t0 = time.perf_counter()
         done = 0
         for block in _synthetic_blocks(base, n_total):
             session.block(block)
-            rec.block(block, DT)
+            if rec is not None:
+                rec.block(block, DT)
             reports, events = monitor.update(block)
             for r in reports:
                 session.estimate(r, base.structure.names)
-                rec.window(r)
+                if rec is not None:
+                    rec.window(r)
             done += len(block)
             if any(done - len(block) < m <= done for m in marks):
                 rss.append((done, _rss_mb()))
                 print(f"  {done:>11,} samples: RSS {rss[-1][1]:.1f} MB", flush=True)
-        rec.close()
+        if rec is not None:
+            rec.close()
         session.end("complete")
         wall = time.perf_counter() - t0
         disk = sum(p.stat().st_size for p in session.path.rglob("*") if p.is_file())
@@ -253,10 +256,12 @@ def main() -> None:
     f.add_argument("--hours", type=float, default=24.0)
     d = sub.add_parser("delays")
     d.add_argument("--seeds", type=int, default=20)
+    d.add_argument("--first-seed", type=int, default=0)
     d.add_argument("--horizon", type=float, default=600.0,
                    help="s after the step without an alarm that count as not detected")
     m = sub.add_parser("memory")
     m.add_argument("--samples", default="1e7")
+    m.add_argument("--no-rerun", action="store_true", help="leave the recording out")
     c = sub.add_parser("cost")
     c.add_argument("--samples", default="3e5")
     args = p.parse_args()

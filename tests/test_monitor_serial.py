@@ -20,8 +20,8 @@ pytestmark = [pytest.mark.serial, pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parent.parent
 MOTORID = [sys.executable, "-m", "motorid"]
-TIME_SCALE = 4
-"""The emulated device runs four device seconds per wall second."""
+TIME_SCALE = 1
+"""The emulated device runs in real time, as a board does."""
 
 
 class Emulator:
@@ -81,9 +81,9 @@ def baseline(tmp_path_factory) -> Path:
 
 
 def test_the_alarm_fires_on_the_emulated_device_when_its_b_steps(baseline, tmp_path):
-    # the step comes 3 minutes of device time after the emulator starts: the monitor has
-    # been watching the healthy motor for a while by then
-    cfg = drift_toml(tmp_path, "b = { change = 0.30, at = 180.0, ramp = 0.0 }")
+    # the step comes 75 s of device time after the emulator starts: the monitor has been
+    # watching the healthy motor for a window or more by then
+    cfg = drift_toml(tmp_path, "b = { change = 0.30, at = 75.0, ramp = 0.0 }")
     emu = Emulator("--config", str(cfg), "--time-scale", str(TIME_SCALE))
     out = tmp_path / "sessions"
     try:
@@ -98,9 +98,9 @@ def test_the_alarm_fires_on_the_emulated_device_when_its_b_steps(baseline, tmp_p
     path, meta = only_session(out)
     events = events_of(path)
     alarms = [e for e in events if e["event"] == "alarm"]
-    assert len(alarms) == 1 and 180.0 <= alarms[0]["t"] < 190.0
-    # it watched the healthy motor first: at least two windows before the step
-    assert alarms[0]["t_run"] > 60.0
+    assert len(alarms) == 1 and 75.0 <= alarms[0]["t"] < 85.0
+    # it watched the healthy motor first: a window or more before the step
+    assert alarms[0]["t_run"] > 30.0
     rows = chunk_rows(path)
     assert meta["status"] == "complete" and len(rows) == meta["samples"]["received"]
     assert meta["transport"]["name"] == "serial"

@@ -2,7 +2,8 @@
 
 The baseline session's samples (a ``motorid run`` study) are fitted with the structure of
 :mod:`motorid.monitor.regression`: least squares first, then instrumental variables twice,
-each time with the instruments simulated from the previous estimate; its covariance is the
+each time with the instruments simulated from the previous estimate (an iteration whose
+model is unstable, as weak instruments can make it, is not taken); its covariance is the
 same HAC covariance every monitored window gets. The noise of the simulation residual's
 block means (for the CUSUM) is measured on the same samples, in pieces of
 :data:`NOISE_PIECE` s.
@@ -158,22 +159,21 @@ def fit_baseline(folder: str | Path, sample_period: float | None = None,
         raise BaselineError(f"{where}: its samples do not determine the model (the shaft "
                             "must turn, driven by a varying input); record a baseline with "
                             "a PRBS (motorid run)")
+    if not _stable(structure, est.theta):
+        raise BaselineError(f"{where}: its least-squares model is unstable; record a "
+                            "baseline with a PRBS that keeps the shaft turning (motorid run)")
     theta = est.theta
     for _ in range(2):
         sums = HacSums(p)
         for u, y in pieces:
-            try:
-                rows = RowBuilder(structure, theta, settle=False).rows(u, y)
-            except ValueError as e:
-                raise BaselineError(f"{where}: {e}") from None
+            rows = RowBuilder(structure, theta, settle=False).rows(u, y)
             state = BatchState(p * (p + 1))
             accumulate(sums, rows, slice(None), state)
             state.close(sums)
-        est = sums.solve(0.0)
-        if est is None:
-            raise BaselineError(f"{where}: the instrumental-variable fit is singular; "
-                                "record a baseline with a PRBS (motorid run)")
-        theta = est.theta
+        step = sums.solve(0.0)
+        if step is None or not _stable(structure, step.theta):
+            break  # keep the last stable estimate (weak instruments can throw IV far off)
+        est, theta = step, step.theta
     residual_variance = _residual_variance(structure, theta, pieces, dt)
     cal = data.meta.get("calibration") or {}
     device = {"transport": (data.meta.get("transport") or {}).get("name"),
@@ -181,6 +181,12 @@ def fit_baseline(folder: str | Path, sample_period: float | None = None,
               "supply_voltage": cal.get("supply_voltage")}
     return Baseline(structure, dt, theta, est.covariance, residual_variance, est.n_rows,
                     str(data.meta.get("id", folder.name)), device)
+
+
+def _stable(structure: Structure, theta: np.ndarray) -> bool:
+    den = structure.polynomials(theta)[0]
+    return bool(np.all(np.isfinite(theta))) and (
+        len(den) == 1 or float(np.max(np.abs(np.roots(den)))) < 1.0)
 
 
 def _residual_variance(structure: Structure, theta: np.ndarray,

@@ -158,6 +158,8 @@ class Monitor:
         self.n_samples = 0
         self.gaps = 0
         self.underruns = 0
+        self._underruns_told = 0
+        self._underrun_told_at = -math.inf
         self.baseline_derived = derived(b.theta, b.structure.na, b.structure.nb, dt)
         self.last: WindowReport | None = None
         self._cusum_held = False
@@ -176,13 +178,17 @@ class Monitor:
                                       f"sample {block.k0}: the estimates restart after it"})
         self._expected_k = block.k0 + len(block)
         self.n_samples += len(block)
-        if block.underruns > self.underruns:
+        if block.underruns > self._underruns_told and (
+                float(block.t[-1]) - self._underrun_told_at >= self.window_seconds):
+            # once per window at most: a host that keeps falling behind is one line a window
             events.append({"t": float(block.t[-1]), "event": "underrun",
                            "underruns": int(block.underruns), "message":
-                           f"the host fell behind: {block.underruns - self.underruns} streamed "
-                           "samples ran at the underrun voltage (a gap in the input; the "
-                           "estimates leave them out)"})
-            self.underruns = block.underruns
+                           f"the host fell behind: {block.underruns - self._underruns_told} "
+                           "streamed samples ran at the underrun voltage (gaps in the input; "
+                           f"{block.underruns} in all; the estimates leave them out)"})
+            self._underruns_told = block.underruns
+            self._underrun_told_at = float(block.t[-1])
+        self.underruns = block.underruns
         rows = self.builder.rows(block.u, block.y)
         events += self._cusum_rows(rows, block.t)
         reports = []
