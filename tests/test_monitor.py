@@ -293,14 +293,16 @@ def test_a_stop_signal_completes_the_session_with_every_sample(baseline, tmp_pat
     out = tmp_path / "sessions"
     proc = subprocess.Popen([*MOTORID, "monitor", "--sim", "--config", "uno-drift",
                              "--baseline", str(baseline), "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         # wait for the first status line: the monitor is running and samples are on disk
         for line in proc.stderr:
             if line.startswith("00:") and "CUSUM" in line:
                 break
         proc.send_signal(signum)
-        _, rest = proc.communicate(timeout=60)
+        rest = proc.stderr.read()  # to its end: the monitor has exited
+        proc.stderr.close()
+        proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -309,7 +311,8 @@ def test_a_stop_signal_completes_the_session_with_every_sample(baseline, tmp_pat
     path, meta = only_session(out)
     assert meta["status"] == "complete"
     rows = chunk_rows(path)
-    assert len(rows) == meta["samples"]["received"] > 60_000
+    # the first status line comes with the first window (30 s): at least that many on disk
+    assert len(rows) == meta["samples"]["received"] >= 30_000
     np.testing.assert_array_equal(rows[:, 1], np.arange(len(rows)))
     assert events_of(path)[-1]["event"] == "end"
     assert os.path.getsize(path / "estimates.csv") > 0

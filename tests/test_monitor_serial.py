@@ -112,13 +112,15 @@ def test_an_unplugged_device_aborts_the_session_and_keeps_every_sample(baseline,
     proc = subprocess.Popen([*MOTORID, "monitor", "--port", emu.path, "--baseline",
                              str(baseline), "--profile", str(profile_csv(tmp_path)),
                              "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         for line in proc.stderr:  # the first status line: it is monitoring
             if line.startswith("00:") and "CUSUM" in line:
                 break
         emu.proc.kill()  # the cable is pulled
-        _, rest = proc.communicate(timeout=60)
+        rest = proc.stderr.read()  # to its end: the monitor has exited
+        proc.stderr.close()
+        proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()

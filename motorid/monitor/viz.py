@@ -24,6 +24,9 @@ QUANTITIES = (("gain", "static gain", "rad/s per V"),
               ("tau", "slowest time constant", "s"),
               ("friction_speed", "speed lost to friction and dead zone", "rad/s"))
 
+FLUSH_WINDOWS = 12
+"""The recording is flushed to its file every this many windows (a minute at the defaults)."""
+
 DECIMATE_SECONDS = 0.1
 """u and y are logged as their means over this long (the samples are in the chunks)."""
 
@@ -81,7 +84,7 @@ class MonitorRecording:
         _lines(self.rec, "signal/y", "y (rad/s)", _BLUE, 1.0)
         self._sig: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._sig_n = 0
-        self._dec: tuple[float, float, float, int] | None = None
+        self._windows = 0
 
     def block(self, block: Any, sample_period: float) -> None:
         """Decimate a block's u and y to :data:`DECIMATE_SECONDS` means."""
@@ -123,6 +126,10 @@ class MonitorRecording:
         _send(self.rec, "test/d2/threshold", t, np.array([report.d2_threshold]))
         _send(self.rec, "test/cusum/value", t, np.array([report.cusum]))
         _send(self.rec, "test/cusum/threshold", t, np.array([report.cusum_threshold]))
+        self._windows += 1
+        if self._windows % FLUSH_WINDOWS == 0:
+            self._send_signals()
+            self.rec.flush()  # a reader of the file sees the run so far
 
     def event(self, event: dict[str, Any]) -> None:
         """An alarm (a marker and a log line) or a notice (a log line)."""
