@@ -285,7 +285,8 @@ class Monitor:
         b = self.baseline
         mean = self._cu_sum / self._cu_valid
         psi = self._cu_psi / self._cu_valid
-        sigma = math.sqrt(b.residual_variance / self._cu_valid)
+        # a noise-free rig (a test's) has no noise floor: any change is drift
+        sigma = max(math.sqrt(b.residual_variance / self._cu_valid), 1e-12)
         beta = math.sqrt(max(float(psi @ b.covariance @ psi), 0.0))
         if self.cusum.update(mean, sigma, beta):
             stat = self.cusum.statistic
