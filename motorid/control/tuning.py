@@ -1,0 +1,130 @@
+"""``motorid tune``'s work: design, predict, check saturation and robustness, assemble the
+:class:`~motorid.control.controller.Controller`."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from motorid.control.controller import Controller
+from motorid.control.design import (
+    DesignError,
+    PIDesign,
+    design_loop_shaping,
+    design_pole_placement,
+)
+from motorid.control.margins import loop_margins
+from motorid.control.predict import simulate_closed_loop, smoothing_window, step_metrics
+from motorid.control.robustness import ROBUSTNESS_DRAWS, overshoot_spread
+
+__all__ = ["Specification", "tune", "step_setpoint", "achievable_bandwidth", "STEP_DELAY"]
+
+STEP_DELAY = 10
+"""Samples at setpoint 0 before the step, in predictions and in ``run --setpoint``."""
+
+
+@dataclass(frozen=True)
+class Specification:
+    """What the user asked for: a bandwidth and phase margin, or a settling time and
+    overshoot."""
+
+    bandwidth_hz: float | None = None
+    phase_margin_deg: float = 60.0
+    settling_time: float | None = None
+    overshoot_percent: float = 5.0
+
+    def design(self, plant: Any) -> PIDesign:
+        """The PI this specification gives on ``plant``."""
+        if self.settling_time is not None:
+            return design_pole_placement(plant, self.settling_time, self.overshoot_percent)
+        assert self.bandwidth_hz is not None
+        return design_loop_shaping(plant, self.bandwidth_hz, self.phase_margin_deg)
+
+
+def step_setpoint(speed: float, samples: int, delay: int = STEP_DELAY) -> np.ndarray:
+    """The setpoint of a step to ``speed`` rad/s after ``delay`` samples."""
+    r = np.zeros(int(samples))
+    r[delay:] = float(speed)
+    return r
+
+
+def _saturates(plant: Any, design: PIDesign, r: np.ndarray) -> bool:
+    return simulate_closed_loop(plant, design.gains, r).saturated > 0
+
+
+def achievable_bandwidth(plant: Any, spec: Specification, r: np.ndarray) -> float | None:
+    """The largest loop crossover (Hz) of the same kind of design whose predicted step does
+    not reach the voltage limit (bisection; ``None`` if even a slow one does)."""
+    def design_at(scale: float) -> PIDesign | None:
+        try:
+            if spec.settling_time is not None:
+                return design_pole_placement(plant, spec.settling_time / scale,
+                                             spec.overshoot_percent)
+            assert spec.bandwidth_hz is not None
+            return design_loop_shaping(plant, spec.bandwidth_hz * scale, spec.phase_margin_deg)
+        except DesignError:
+            return None
+
+    lo, hi = 0.0, 1.0
+    for _ in range(24):
+        mid = (lo + hi) / 2
+        d = design_at(mid) if mid > 0 else None
+        if d is not None and not _saturates(plant, d, r):
+            lo = mid
+        else:
+            hi = mid
+    best = design_at(lo) if lo > 0 else None
+    if best is None:
+        return None
+    return loop_margins(plant, best.kp, best.ki).crossover_hz
+
+
+def tune(plant: Any, spec: Specification, step_speed: float, samples: int,
+         draws: int = ROBUSTNESS_DRAWS, seed: int = 0) -> Controller:
+    """Design a PI for ``plant`` to ``spec`` and predict its step to ``step_speed`` rad/s.
+
+    Raises
+    ------
+    DesignError
+        The specification cannot be met by a PI, or the step is beyond the no-load speed.
+    """
+    if abs(step_speed) > plant.no_load_speed:
+        raise DesignError(f"a step to {step_speed:g} rad/s is beyond the no-load speed at "
+                          f"the {plant.voltage_limit:g} V limit ({plant.no_load_speed:.1f} "
+                          "rad/s by the model); ask for less")
+    design = spec.design(plant)
+    r = step_setpoint(step_speed, samples)
+    resp = simulate_closed_loop(plant, design.gains, r)
+    window = smoothing_window(plant.speed_resolution, step_speed, plant.sample_period)
+    metrics = step_metrics(resp.t, resp.r, resp.y, resp.u, window)
+    margins = loop_margins(plant, design.kp, design.ki)
+    warnings: list[str] = []
+    achievable = None
+    if resp.saturated:
+        achievable = achievable_bandwidth(plant, spec, r)
+        what = (f"{achievable:.2g} Hz" if achievable is not None else "none found")
+        warnings.append(
+            f"saturation: the predicted step to {step_speed:g} rad/s holds the voltage "
+            f"limit ±{plant.voltage_limit:g} V for {resp.saturated} samples "
+            f"({resp.saturated * plant.sample_period * 1e3:.0f} ms), so the response is "
+            f"the limit's, not the design's; the achievable bandwidth without saturation "
+            f"is {what} (crossover) for this step")
+    if margins.phase_margin_deg < 30 or margins.ms > 2.0:
+        warnings.append(f"robustness: phase margin {margins.phase_margin_deg:.0f}°, Ms "
+                        f"{margins.ms:.2f} (Ms above 2 amplifies disturbances and model "
+                        "error)")
+    robust = overshoot_spread(plant, design.gains, r, window, draws, seed)
+    prediction = {"setpoint": float(step_speed), "samples": int(samples),
+                  "delay": STEP_DELAY, "smoothing_window": window,
+                  "metrics": metrics.to_dict(), "saturated_samples": resp.saturated,
+                  "no_load_speed": plant.no_load_speed,
+                  "achievable_bandwidth_hz": achievable}
+    return Controller(plant, design, prediction, margins.to_dict(), robust, warnings)
+
+
+def finite(x: float | None) -> bool:
+    """``x`` is a number (not None, NaN or inf)."""
+    return x is not None and math.isfinite(x)
