@@ -1,4 +1,4 @@
-"""The ``motorid`` command: run, fit, plan, view, sessions, ports, config, emulate.
+"""The ``motorid`` command: run, fit, tune, plan, view, sessions, ports, config, emulate.
 
 One module per subcommand (:mod:`motorid.cli.run`, :mod:`~motorid.cli.fit`,
 :mod:`~motorid.cli.view`, :mod:`~motorid.cli.sessions`, :mod:`~motorid.cli.ports`); each
@@ -19,14 +19,14 @@ import os
 import sys
 
 import motorid
-from motorid.cli import common, fit, plan, ports, run, sessions, view
+from motorid.cli import common, fit, plan, ports, run, sessions, tune, view
 from motorid.cli import config as config_cmd
 from motorid.cli.common import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError, err
 from motorid.interrupts import Terminated, stop_signals
 
 __all__ = ["main", "build_parser", "UsageError"]
 
-COMMANDS = (run, fit, plan, view, sessions, ports, config_cmd)
+COMMANDS = (run, fit, tune, plan, view, sessions, ports, config_cmd)
 """Subcommand modules, in the order ``--help`` lists them (``emulate`` comes last)."""
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -41,7 +42,9 @@ def loop_margins(plant: Any, kp: float, ki: float) -> LoopMargins:
     import control
 
     L = loop_tf(plant, kp, ki)
-    gm, pm, wpc, wgc = control.margin(L)
+    with warnings.catch_warnings():   # python-control notes when it falls back to 'frd'
+        warnings.filterwarnings("ignore", message="stability_margins", category=UserWarning)
+        gm, pm, wpc, wgc = control.margin(L)
     T = plant.sample_period
     w = np.linspace(1e-3, math.pi / T, 20000)
     resp = L(np.exp(1j * w * T))
