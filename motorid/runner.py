@@ -18,13 +18,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from motorid import ident
 from motorid.analysis import StudyResult, analyse, fit_records, param_names
 from motorid.config import Config
+from motorid.signals import Excitation
 from motorid.sink import ExperimentRecord, LiveEstimate, RunContext, Sink
+from motorid.speed_loop import SpeedLoopGains
 from motorid.transport.base import (
     ExperimentRequest,
     ExperimentStats,
@@ -33,11 +36,21 @@ from motorid.transport.base import (
     TransportError,
 )
 
-__all__ = ["Runner", "VoltageLimitExceeded", "FIT_BATCH_SECONDS", "FIT_BATCH_MAX"]
+__all__ = ["Runner", "ClosedLoopPlan", "VoltageLimitExceeded", "FIT_BATCH_SECONDS", "FIT_BATCH_MAX"]
 
 FIT_BATCH_SECONDS = 0.2
 FIT_BATCH_MAX = 512
 """Faster than real time, per-experiment fits are batched at most this often / this many."""
+
+
+@dataclass(frozen=True)
+class ClosedLoopPlan:
+    """A closed-loop study: the setpoint the device generates (rad/s) and the gains of
+    its PI speed loop, within ``voltage_limit`` V."""
+
+    setpoint: Excitation
+    gains: SpeedLoopGains
+    voltage_limit: float
 
 
 class VoltageLimitExceeded(RuntimeError):
@@ -76,6 +89,9 @@ class Runner:
         Every consumer of the run, called in this order (see :mod:`motorid.sink`).
     rls_forgetting : float
         Forgetting factor of the live recursive estimate.
+    closed_loop : ClosedLoopPlan, optional
+        Run every experiment in closed loop: the device's PI speed loop with these gains,
+        following this setpoint (instead of the config's excitation).
 
     Notes
     -----
@@ -87,8 +103,10 @@ class Runner:
     """
 
     def __init__(self, transport: Transport, config: Config, sinks: Sequence[Sink] = (),
-                 rls_forgetting: float = 1.0) -> None:
+                 rls_forgetting: float = 1.0, closed_loop: ClosedLoopPlan | None = None
+                 ) -> None:
         self.transport = transport
+        self.closed_loop = closed_loop
         self.config = config
         self.sinks = list(sinks)
         self.rls_forgetting = rls_forgetting
@@ -125,8 +143,7 @@ class Runner:
                 if e > 0 and ex.rest > 0 and not virtual:
                     self.transport.zero_output()
                     time.sleep(ex.rest)
-                request = ExperimentRequest(e, ex.sample_period, ex.samples, cfg.excitation,
-                                            ex.voltage_limit, ex.block_size)
+                request = self._request(e)
                 blocks: list[SampleBlock] = []
                 rls.new_experiment()
                 expected_k = 0
@@ -168,6 +185,16 @@ class Runner:
         for s in self.sinks:
             s.finish(result)
         return result
+
+    def _request(self, e: int) -> ExperimentRequest:
+        ex = self.config.experiment
+        plan = self.closed_loop
+        if plan is None:
+            return ExperimentRequest(e, ex.sample_period, ex.samples, self.config.excitation,
+                                     ex.voltage_limit, ex.block_size)
+        return ExperimentRequest(e, ex.sample_period, ex.samples, plan.setpoint,
+                                 min(plan.voltage_limit, ex.voltage_limit), ex.block_size,
+                                 mode="closed_loop", controller=plan.gains)
 
     def _check_limit(self, e: int, block: SampleBlock) -> None:
         limit = self.config.experiment.voltage_limit

@@ -18,12 +18,15 @@ from motorid.cli.common import (
     nothing_fitted,
     quiet_numerics,
 )
+from motorid.control.quantities import setpoint_profile
 from motorid.interrupts import Terminated
 
 __all__ = ["add_parser", "cmd", "make_transport", "planned_seconds", "EXCITATIONS",
            "CONFIRM_SECONDS"]
 
 EXCITATIONS = ("step", "prbs", "multisine", "chirp")
+STEP_DELAY = 10
+"""Samples at setpoint 0 before a closed-loop step (as the tune prediction has them)."""
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -89,6 +92,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="print nothing but errors (no progress bar, no table, no paths)")
     r.add_argument("--yes", "-y", action="store_true",
                    help="start a real-time run longer than 5 minutes without asking")
+    loop = r.add_argument_group("closed loop (a controller from `motorid tune`)")
+    loop.add_argument("--closed-loop", metavar="CONTROLLER", default=None,
+                      type=nonempty("give a controller.json written by `motorid tune`"),
+                      help="run the device's PI speed loop with this controller.json (or a "
+                           "session folder holding one) instead of the open-loop excitation, "
+                           "and report the measured response against its prediction")
+    loop.add_argument("--setpoint", metavar="PROFILE", default=None, type=setpoint_profile,
+                      help="--closed-loop: the setpoint, e.g. step:50rad/s (a step after "
+                           "10 samples at 0; default: the step the controller was tuned for)")
     physical.add_run_arguments(r)
     r.set_defaults(func=cmd)
 
@@ -170,6 +182,11 @@ def cmd(args: argparse.Namespace) -> int:
     except (ConfigError, physical.UsageError) as e:
         err(str(e))
         return EXIT_USAGE
+    try:
+        closed = _closed_loop(args, cfg)
+    except ValueError as e:
+        err(str(e))
+        return EXIT_USAGE
     if args.realtime and (args.port is not None or args.can is not None):
         err("--realtime paces the simulation; a device already runs in real time (drop it)")
         return EXIT_USAGE
@@ -208,6 +225,16 @@ def cmd(args: argparse.Namespace) -> int:
     except (KeyboardInterrupt, Terminated) as stop:
         transport.close()
         return _stop_code(stop)
+    if closed is not None:
+        from motorid.control import ControllerMismatch
+
+        try:
+            closed[0].check_device(transport.info, cfg.experiment.sample_period,
+                                   cfg.experiment.voltage_limit)
+        except ControllerMismatch as e:
+            transport.close()
+            err(f"{e} (nothing was recorded)")
+            return EXIT_USAGE
     with transport:  # from here on, every way out zeroes the output and releases the device
         try:
             session = SessionWriter(args.out, scheme, cfg.to_dict(), command=sys.argv)
@@ -217,9 +244,21 @@ def cmd(args: argparse.Namespace) -> int:
         rerun = RerunSink(session.path / "recording.rrd", viewer=args.viewer,
                           connect=args.connect)
         show = not args.quiet
+        loop_sink = None
+        plan = None
+        if closed is not None:
+            from motorid.control.validation import ClosedLoopSink
+            from motorid.runner import ClosedLoopPlan
+            from motorid.signals import Step
+
+            controller, speed = closed
+            loop_sink = ClosedLoopSink(controller, speed, session.path, rerun,
+                                       plots=not args.no_plots)
+            plan = ClosedLoopPlan(Step(speed, delay=STEP_DELAY), controller.gains,
+                                  controller.plant.voltage_limit)
         sinks: list[Any] = [session, *physical_sinks, rerun] + (
-            [ProgressBar()] if show else [])
-        runner = Runner(transport, cfg, sinks=sinks)
+            [loop_sink] if loop_sink is not None else []) + ([ProgressBar()] if show else [])
+        runner = Runner(transport, cfg, sinks=sinks, closed_loop=plan)
         if show:
             print(f"session {session.path}", file=sys.stderr)
         try:
@@ -239,7 +278,60 @@ def cmd(args: argparse.Namespace) -> int:
             return EXIT_USAGE
     for note in rerun.notes if show else ():
         print(f"note: {note}", file=sys.stderr)
-    return _write_results(args, session, result, runner, rerun)
+    code = _write_results(args, session, result, runner, rerun)
+    if loop_sink is not None:
+        code = _closed_loop_results(loop_sink, show, code)
+    return code
+
+
+def _closed_loop(args: argparse.Namespace, cfg: Any) -> tuple[Any, float] | None:
+    """The controller and the setpoint step of ``--closed-loop``, checked against the
+    config; ``None`` in open loop.
+
+    Raises
+    ------
+    ValueError
+        One line: a bad controller file, a setpoint beyond the no-load speed, --setpoint
+        without --closed-loop.
+    """
+    if args.closed_loop is None:
+        if args.setpoint is not None:
+            raise ValueError("--setpoint is for --closed-loop CONTROLLER; add it, or drop "
+                             "--setpoint")
+        return None
+    from motorid.control import load_controller
+
+    controller = load_controller(args.closed_loop)
+    speed = args.setpoint[1] if args.setpoint else controller.prediction.get("setpoint")
+    if speed is None:
+        raise ValueError("give the setpoint, e.g. --setpoint step:50rad/s")
+    plant = controller.plant
+    if abs(speed) > plant.no_load_speed:
+        raise ValueError(f"setpoint {speed:g} rad/s is beyond the motor's no-load speed at "
+                         f"the {plant.voltage_limit:g} V limit ({plant.no_load_speed:.1f} rad/s"
+                         " by its model): the loop would sit at full drive; ask for less")
+    return controller, float(speed)
+
+
+def _closed_loop_results(sink: Any, show: bool, code: int) -> int:
+    from motorid.control.validation import comparison_table
+
+    if sink.error or sink.summary is None:
+        err(f"closed loop: {sink.error or 'nothing to compare'}")
+        return code
+    try:
+        sink.write_report()
+    except OSError as e:
+        err(f"closed loop: report.md not updated ({e})")
+    if show:
+        print(f"closed loop, step to {sink.setpoint:g} rad/s:")
+        print(comparison_table(sink.summary))
+        ident = sink.summary.get("identification") or {}
+        if "static_gain" in ident:
+            print(f"closed-loop identification ({ident['method']}): static gain "
+                  f"{ident['static_gain']:.4g} rad/s/V")
+        print(f"closed_loop.json: {sink.folder / 'closed_loop.json'}")
+    return code
 
 
 def _stop_code(stop: BaseException) -> int:

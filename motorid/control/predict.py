@@ -29,7 +29,7 @@ METRIC_NAMES = {"rise_time": ("rise time (10–90 %)", "s"),
                 "settling_time": ("settling time (±2 %)", "s"),
                 "steady_state_error": ("steady-state error", "rad/s"),
                 "iae": ("IAE", "rad"),
-                "peak_u": ("peak |u|", "V")}
+                "peak_u": ("peak u", "V")}
 
 
 @dataclass(frozen=True)
