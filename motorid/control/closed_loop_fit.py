@@ -1,13 +1,14 @@
-"""Identification from closed-loop data with the known controller.
+"""Identification from closed-loop data, not fooled by the feedback.
 
 Under feedback the input ``u`` depends on earlier output noise, so least squares and output
 error on ``(u, y)`` are biased (:func:`motorid.ident.metrics.feedback_test` sees it). The
-setpoint ``r`` is independent of the noise, and the controller is known exactly (the
-device's integer loop). This is the joint input–output approach with ``r`` as the
-instrument: the noise-free closed loop is simulated from the measured ``r`` with the known
-controller and the current model, and its input and output, ``û`` and ``ŷ`` (functions of
-``r`` alone), are the instruments of an IV estimate of the ARX parameters from the measured
-``(u, y)``; the simulation is repeated with the new model until the estimate settles.
+setpoint ``r`` is independent of the noise. This is the two-stage form of the joint
+input–output approach, with the setpoint as the instrument: stage one takes the part of
+``u`` that the setpoint drives, which for experiments that repeat the same setpoint from
+rest is their mean (the noise's part averages out, by 1/N in variance); stage two fits the
+output-error model from that noise-free input to the mean speed, an open-loop problem.
+The known controller checks stage one: it must reproduce the mean input from the setpoint
+and the mean speed.
 """
 
 from __future__ import annotations
@@ -16,66 +17,39 @@ from typing import Any
 
 import numpy as np
 
-from motorid.control.predict import simulate_closed_loop
-from motorid.ident import Model
+from motorid.ident import Experiment, Model, fit
 
 __all__ = ["fit_closed_loop", "CLOSED_LOOP_METHOD"]
 
-CLOSED_LOOP_METHOD = ("joint input–output: IV with instruments simulated from the setpoint "
-                      "through the known controller")
+CLOSED_LOOP_METHOD = ("two-stage joint input–output: the setpoint-driven input (the mean "
+                      "over experiments of the same setpoint), then OE to the mean speed")
 
 
-def _lagged(x: np.ndarray, lags: range) -> np.ndarray:
-    n = len(x)
-    cols = [np.concatenate([np.zeros(j), x[:n - j]]) for j in lags]
-    return np.column_stack(cols)
-
-
-def _regressors(u: np.ndarray, y: np.ndarray, na: int, nb: int, nk: int) -> np.ndarray:
-    return np.hstack([-_lagged(y, range(1, na + 1)), _lagged(u, range(nk, nk + nb))])
-
-
-def fit_closed_loop(plant: Any, gains: Any, experiments: list[tuple[np.ndarray, np.ndarray,
-                                                                       np.ndarray]],
-                    iterations: int = 4) -> tuple[Model, dict[str, Any]]:
+def fit_closed_loop(plant: Any, gains: Any,
+                    experiments: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+                    ) -> tuple[Model, dict[str, Any]]:
     """A model of the plant from closed-loop experiments ``[(r, u, y), …]`` (rad/s, V,
-    rad/s, each from rest), starting from ``plant.model``'s orders and values.
+    rad/s, each from rest, the same setpoint), of ``plant.model``'s orders.
 
-    Returns
-    -------
-    model : motorid.ident.Model
-        ``method="iv"``, with the IV covariance.
-    info : dict
-        ``{"method", "iterations", "experiments", "samples", "condition"}``.
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        Fewer than two experiments of the same setpoint (one cannot separate the
+        setpoint's part of ``u`` from the noise's), or a fit that fails.
     """
+    n = min(len(r) for r, _u, _y in experiments) if experiments else 0
+    same = [e for e in experiments if np.array_equal(e[0][:n], experiments[0][0][:n])]
+    if len(same) < 2 or n < 10:
+        raise np.linalg.LinAlgError(
+            "closed-loop identification needs at least two experiments of the same setpoint "
+            "(run with --experiments 2 or more)")
+    u = np.mean([e[1][:n] for e in same], axis=0)
+    y = np.mean([e[2][:n] for e in same], axis=0)
     model = plant.model
-    na, nb, nk = model.na, model.nb, model.nk
-    p = na + nb
-    theta = model.theta.copy()
-    cond = float("nan")
-    for _ in range(iterations):
-        current = Model(theta, na, nb, nk, model.dt, "iv")
-        zz, zp, zy, rows = np.zeros((p, p)), np.zeros((p, p)), np.zeros(p), []
-        for r, u, y in experiments:
-            sim = simulate_closed_loop(plant.with_model(current), gains, r)
-            Z = _regressors(sim.u, sim.y_model, na, nb, nk)
-            Phi = _regressors(u, y, na, nb, nk)
-            zp += Z.T @ Phi
-            zy += Z.T @ y
-            zz += Z.T @ Z
-            rows.append((Z, Phi, y))
-        cond = float(np.linalg.cond(zp))
-        new = np.linalg.solve(zp, zy)
-        if np.allclose(new, theta, rtol=1e-6, atol=1e-12):
-            theta = new
-            break
-        theta = new
-    res = np.concatenate([y - Phi @ theta for _, Phi, y in rows])
-    n = len(res)
-    sigma2 = float(res @ res) / max(n - p, 1)
-    inv = np.linalg.inv(zp)
-    cov = sigma2 * inv @ zz @ inv.T
-    fitted = Model(theta, na, nb, nk, model.dt, "iv", covariance=cov, noise_variance=sigma2,
-                   n_samples=n, loss=float(res @ res) / n)
-    return fitted, {"method": CLOSED_LOOP_METHOD, "experiments": len(experiments),
-                    "samples": n, "condition": cond}
+    try:
+        fitted = fit([Experiment(u, y, model.dt)], na=model.na, nb=model.nb, nk=model.nk,
+                     method="oe")
+    except (ValueError, RuntimeError) as e:
+        raise np.linalg.LinAlgError(str(e)) from None
+    return fitted, {"method": CLOSED_LOOP_METHOD, "experiments": len(same), "samples": n,
+                    "converged": bool(fitted.converged)}

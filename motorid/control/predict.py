@@ -82,6 +82,8 @@ def simulate_closed_loop(plant: Any, gains: SpeedLoopGains, setpoint: Any
         for j in range(nbk):
             if k - j >= 0 and b_list[j]:
                 acc += b_list[j] * u[k - j]
+        if not abs(acc) < 1e9:
+            raise ValueError("the model's closed loop diverges under this controller")
         y[k] = acc
         angle += acc * T
         count = math.floor(angle * counts_per_rad)

@@ -214,7 +214,8 @@ def report_section(summary: dict[str, Any], plot: str | None) -> str:
         lines += [f"![closed loop: measured and predicted]({plot})", ""]
     ident = summary.get("identification") or {}
     if "model" in ident:
-        lines += [f"Closed-loop identification ({ident['method']}): static gain "
+        lines += [f"Closed-loop identification ({ident['method']}, {ident['experiments']} "
+                  f"experiments): static gain "
                   f"{ident['static_gain']:.4g} rad/s/V (the design's model: "
                   f"{ident['designed_on']['static_gain']:.4g}), time constants "
                   + ", ".join(f"{x * 1e3:.3g} ms" for x in ident["time_constants"]) + ".", ""]
