@@ -247,3 +247,55 @@ def test_the_closed_loop_fit_is_not_fooled_by_the_feedback(plant):
     ls = fit([Experiment(u, y, 0.001) for _r, u, y in data], method="arx", na=2, nb=3)
     assert abs(ls.static_gain / true_gain - 1) > 3 * abs(model.static_gain / true_gain - 1)
     assert info["experiments"] == 4 and info["samples"] == 1500
+
+
+# -- through the serial emulator -----------------------------------------------------------------
+def _emulator(*argv: str) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen([sys.executable, "-m", "motorid.emulator.cli", "--serial",
+                             "--config", "uno", *argv],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return proc, proc.stdout.readline().strip()
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    proc.communicate(timeout=10)
+
+
+@pytest.mark.serial
+@pytest.mark.slow
+def test_measured_matches_predicted_through_the_emulator(session, tmp_path):
+    _tune(session, "--bandwidth", "8Hz", "--step", "50rad/s", out=tmp_path / "controller.json")
+    proc, port = _emulator()
+    try:
+        out = tmp_path / "run"
+        assert main(["run", "--port", port, "--config", "uno", "--experiments", "2",
+                     "--quiet", "--no-plots", "--out", str(out), "--closed-loop",
+                     str(tmp_path / "controller.json"), "--setpoint", "step:50rad/s"]) == 0
+    finally:
+        _stop(proc)
+    (folder,) = out.iterdir()
+    cl = json.loads((folder / "closed_loop.json").read_text())
+    p, m = cl["predicted"], cl["measured"]
+    assert abs(m["overshoot"] - p["overshoot"]) <= OVERSHOOT_PP, (p, m)
+    assert abs(m["settling_time"] / p["settling_time"] - 1) <= SETTLING_REL, (p, m)
+
+
+@pytest.mark.serial
+def test_a_swapped_encoder_is_stopped_within_50_ms_naming_the_swap(session, tmp_path, capsys):
+    _tune(session, "--bandwidth", "8Hz", out=tmp_path / "controller.json")
+    proc, port = _emulator("--swap-encoder")
+    try:
+        out = tmp_path / "run"
+        code = main(["run", "--port", port, "--config", "uno", "--experiments", "1",
+                     "--quiet", "--no-plots", "--out", str(out), "--closed-loop",
+                     str(tmp_path / "controller.json"), "--setpoint", "step:40rad/s"])
+    finally:
+        _stop(proc)
+    line = capsys.readouterr().err
+    assert code == 1 and "RUNAWAY" in line and "swapped" in line and line.count("\n") == 1
+    (folder,) = out.iterdir()
+    rows = (folder / "samples.csv").read_text().splitlines()[1:]
+    last = rows[-1].split(",")
+    assert int(last[1]) < 10 + 50           # the step at sample 10, stopped within 50 ms
+    assert float(last[3]) == 0.0            # the tripping sample applied 0
