@@ -11,6 +11,10 @@ the wall clock, the experiments that ended within the last 0.2 s are fitted toge
 batched call before the sinks hear of them. At the end :func:`motorid.analysis.analyse` fits
 the pooled estimators on the same records, reusing their per-experiment fits.
 
+The motor current is recorded whenever the device has a current channel (its INFO says
+so) and ``[experiment] current`` is not ``false``; ``RunContext.channels`` then holds
+``"i"`` and every record carries ``i``.
+
 Data flows one way: transport → runner → sinks; nothing a sink does reaches back.
 """
 
@@ -128,9 +132,12 @@ class Runner:
         info = self.transport.open()
         virtual = bool(info.extra.get("virtual_time"))
         true_model = self.transport.true_model(ex.sample_period)
+        current = ex.current and info.supports("current")
         ctx = RunContext(info, cfg, ex.sample_period, param_names(fit.na, fit.nb),
                          list(fit.methods), max(fit.na, fit.nb + fit.nk - 1), true_model,
-                         realtime=not virtual)
+                         realtime=not virtual,
+                         channels=(("i",) if current else ()) + (("r",) if self.closed_loop
+                                                                  else ()))
         self._welford = _Welford(fit.na + fit.nb)
         rls = ident.RecursiveLeastSquares(fit.na, fit.nb, fit.nk, forgetting=self.rls_forgetting)
         running: int | None = None  # the experiment in progress, for an abort's counts
@@ -143,7 +150,7 @@ class Runner:
                 if e > 0 and ex.rest > 0 and not virtual:
                     self.transport.zero_output()
                     time.sleep(ex.rest)
-                request = self._request(e)
+                request = self._request(e, current)
                 blocks: list[SampleBlock] = []
                 rls.new_experiment()
                 expected_k = 0
@@ -186,15 +193,15 @@ class Runner:
             s.finish(result)
         return result
 
-    def _request(self, e: int) -> ExperimentRequest:
+    def _request(self, e: int, current: bool) -> ExperimentRequest:
         ex = self.config.experiment
         plan = self.closed_loop
         if plan is None:
             return ExperimentRequest(e, ex.sample_period, ex.samples, self.config.excitation,
-                                     ex.voltage_limit, ex.block_size)
+                                     ex.voltage_limit, ex.block_size, current=current)
         return ExperimentRequest(e, ex.sample_period, ex.samples, plan.setpoint,
                                  min(plan.voltage_limit, ex.voltage_limit), ex.block_size,
-                                 mode="closed_loop", controller=plan.gains)
+                                 current=current, mode="closed_loop", controller=plan.gains)
 
     def _check_limit(self, e: int, block: SampleBlock) -> None:
         limit = self.config.experiment.voltage_limit
