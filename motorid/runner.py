@@ -199,8 +199,9 @@ class Runner:
         if plan is None:
             return ExperimentRequest(e, ex.sample_period, ex.samples, self.config.excitation,
                                      ex.voltage_limit, ex.block_size, current=current)
+        # block_size 0: the transport fits the block to the wider rows (setpoint column)
         return ExperimentRequest(e, ex.sample_period, ex.samples, plan.setpoint,
-                                 min(plan.voltage_limit, ex.voltage_limit), ex.block_size,
+                                 min(plan.voltage_limit, ex.voltage_limit), 0,
                                  current=current, mode="closed_loop", controller=plan.gains)
 
     def _check_limit(self, e: int, block: SampleBlock) -> None:
