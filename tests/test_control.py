@@ -299,3 +299,39 @@ def test_a_swapped_encoder_is_stopped_within_50_ms_naming_the_swap(session, tmp_
     last = rows[-1].split(",")
     assert int(last[1]) < 10 + 50           # the step at sample 10, stopped within 50 ms
     assert float(last[3]) == 0.0            # the tripping sample applied 0
+
+
+# -- through the real firmware in simavr ---------------------------------------------------------
+@pytest.mark.serial
+@pytest.mark.firmware
+@pytest.mark.slow
+def test_measured_matches_predicted_on_the_firmware_in_simavr(tmp_path):
+    """Identify the harness's motor through the firmware, tune, run the tuned loop on the
+    firmware (its fixed-point PI), and hold the measured step against the prediction."""
+    from test_firmware import harness, require_firmware_toolchain
+    from test_firmware_run import write_config
+
+    require_firmware_toolchain()
+    build = harness.build(tmp_path / "firmware", 1_000_000)
+    config = write_config(tmp_path / "rig.toml", 0.001, 1000, 3, 5)
+
+    def on_harness(*argv: str) -> subprocess.CompletedProcess:
+        with harness.UnoSim(*build, tmp_path / "rig") as rig:
+            return subprocess.run([sys.executable, "-m", "motorid", "run", "--port", rig.port,
+                                   "--config", str(config), "--quiet", "--no-plots", *argv],
+                                  capture_output=True, text=True, timeout=120)
+
+    done = on_harness("--out", str(tmp_path / "ident"))
+    assert done.returncode == 0, done.stderr
+    (ident,) = (tmp_path / "ident").iterdir()
+    _tune(ident, "--bandwidth", "8Hz", "--step", "60rad/s", out=tmp_path / "controller.json")
+    done = on_harness("--out", str(tmp_path / "loop"), "--experiments", "2",
+                      "--closed-loop", str(tmp_path / "controller.json"),
+                      "--setpoint", "step:60rad/s")
+    assert done.returncode == 0, done.stderr
+    (loop,) = (tmp_path / "loop").iterdir()
+    cl = json.loads((loop / "closed_loop.json").read_text())
+    p, m = cl["predicted"], cl["measured"]
+    assert len([e for e in cl["experiments"] if "metrics" in e]) == 2
+    assert abs(m["overshoot"] - p["overshoot"]) <= OVERSHOOT_PP, (p, m)
+    assert abs(m["settling_time"] / p["settling_time"] - 1) <= SETTLING_REL, (p, m)
