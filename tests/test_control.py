@@ -23,7 +23,7 @@ from motorid.control import (
     simulate_closed_loop,
 )
 from motorid.control.closed_loop_fit import fit_closed_loop
-from motorid.control.design import realised_gains, ziegler_nichols
+from motorid.control.design import realised_gains
 from motorid.control.margins import loop_margins
 from motorid.control.tuning import step_setpoint
 from motorid.speed_loop import run_loop

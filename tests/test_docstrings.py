@@ -10,7 +10,8 @@ import pytest
 MODULES = ["motorid.ident.experiment", "motorid.ident.estimate", "motorid.ident.rls",
            "motorid.ident.crb", "motorid.ident.study", "motorid.motor", "motorid.rig",
            "motorid.sink", "motorid.transport.deadline", "motorid.protocol.frames",
-           "motorid.emulator.can_node", "motorid.interrupts"]
+           "motorid.emulator.can_node", "motorid.interrupts",
+           "motorid.control.quantities"]
 
 
 @pytest.mark.parametrize("name", MODULES)

@@ -150,9 +150,10 @@ def design_pole_placement(plant: Any, settling_time: float, overshoot_percent: f
     zeta = damping_for_overshoot(overshoot_percent)
     wn = 4.0 / (zeta * settling_time)
     wd = wn * math.sqrt(1 - zeta ** 2)
+    shortest = max(20 * T, 8 * T * math.sqrt(1 - zeta ** 2) / (math.pi * zeta))
     if not wd * T < math.pi * 0.5 or settling_time < 20 * T:
         raise DesignError(f"settling in {settling_time:g} s is too fast for the sample period "
-                          f"{T:g} s; ask for at least {max(20 * T, 8 / (zeta * math.pi / (2 * T) / math.sqrt(1 - zeta ** 2))):.3g} s")
+                          f"{T:g} s; ask for at least {shortest:.3g} s")
     z = complex(np.exp(complex(-zeta * wn, wd) * T))
     zi = 1.0 / z
     g = complex(np.polyval(plant.model.b[::-1], zi) / np.polyval(plant.model.a[::-1], zi))

@@ -128,6 +128,10 @@ class Plant:
         try:
             models = read_json(folder / "models.json", MAX_MODELS_BYTES)
             meta = read_json(folder / "session.json", MAX_META_BYTES)
+        except FileNotFoundError as e:
+            raise PlantError(f"{folder} has no {Path(e.filename or 'models.json').name}: give a "
+                             "session folder (`motorid sessions` lists them) that was fitted "
+                             f"(`motorid fit {folder}`)") from None
         except (SessionError, OSError) as e:
             raise PlantError(f"{e}; fit the session first with `motorid fit {folder}`"
                              ) from None

@@ -65,7 +65,7 @@ def plot_closed_loop(path: str | Path, measured: list[tuple[Any, Any, Any, Any]]
     from motorid.safefile import replacing
 
     fig, ax = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True, constrained_layout=True)
-    for i, (t, r, y, u) in enumerate(measured):
+    for i, (t, _r, y, u) in enumerate(measured):
         ax[0].plot(t, y, color="C0", lw=0.8, alpha=0.6, label="measured" if i == 0 else None)
         ax[1].plot(t, u, color="C0", lw=0.8, alpha=0.6, label="measured" if i == 0 else None)
     ax[0].plot(predicted.t, predicted.r, color="0.4", lw=1, label="setpoint")
