@@ -34,11 +34,24 @@ SETTLING_REL = 0.15
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory) -> Path:
-    """An open-loop identification session of the simulated Uno rig."""
+    """An open-loop identification session of the simulated Uno rig (its config's 20
+    experiments)."""
     out = tmp_path_factory.mktemp("sessions")
-    assert main(["run", "--sim", "--config", "uno", "--experiments", "5", "--quiet",
-                 "--no-plots", "--out", str(out)]) == 0
+    assert main(["run", "--sim", "--config", "uno", "--quiet", "--no-plots", "--out",
+                 str(out)]) == 0
     (folder,) = out.iterdir()
+    return folder
+
+
+@pytest.fixture(scope="module")
+def detrended(session, tmp_path_factory) -> Path:
+    """The same session fitted with --detrend: the rig's Coulomb friction, a constant torque
+    while the PRBS keeps the shaft turning one way, is an offset, not dynamics."""
+    import shutil
+
+    folder = tmp_path_factory.mktemp("detrended") / session.name
+    shutil.copytree(session, folder)
+    assert main(["fit", str(folder), "--detrend", "--no-plots"]) == 0
     return folder
 
 
@@ -143,9 +156,9 @@ def _closed_loop_run(out: Path, controller: Path, *extra: str, setpoint: str = "
 @pytest.mark.parametrize("spec", [("--bandwidth", "8Hz", "--phase-margin", "60"),
                                   ("--settling", "0.3s", "--overshoot", "5%")],
                          ids=["loop-shaping", "pole-placement"])
-def test_measured_overshoot_and_settling_match_the_prediction_on_the_sim(session, tmp_path,
+def test_measured_overshoot_and_settling_match_the_prediction_on_the_sim(detrended, tmp_path,
                                                                          spec):
-    _tune(session, *spec, "--step", "50rad/s", out=tmp_path / "controller.json")
+    _tune(detrended, *spec, "--step", "50rad/s", out=tmp_path / "controller.json")
     cl = _closed_loop_run(tmp_path / "run", tmp_path / "controller.json")
     p, m = cl["predicted"], cl["measured"]
     assert len([e for e in cl["experiments"] if "metrics" in e]) == 2
@@ -264,8 +277,8 @@ def _stop(proc: subprocess.Popen) -> None:
 
 @pytest.mark.serial
 @pytest.mark.slow
-def test_measured_matches_predicted_through_the_emulator(session, tmp_path):
-    _tune(session, "--bandwidth", "8Hz", "--step", "50rad/s", out=tmp_path / "controller.json")
+def test_measured_matches_predicted_through_the_emulator(detrended, tmp_path):
+    _tune(detrended, "--bandwidth", "8Hz", "--step", "50rad/s", out=tmp_path / "controller.json")
     proc, port = _emulator()
     try:
         out = tmp_path / "run"

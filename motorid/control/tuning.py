@@ -36,12 +36,45 @@ class Specification:
     settling_time: float | None = None
     overshoot_percent: float = 5.0
 
-    def design(self, plant: Any) -> PIDesign:
-        """The PI this specification gives on ``plant``."""
-        if self.settling_time is not None:
-            return design_pole_placement(plant, self.settling_time, self.overshoot_percent)
-        assert self.bandwidth_hz is not None
-        return design_loop_shaping(plant, self.bandwidth_hz, self.phase_margin_deg)
+    def design(self, plant: Any, r: np.ndarray | None = None) -> PIDesign:
+        """The PI this specification gives on ``plant``.
+
+        Pole placement is refined on the prediction for the step ``r`` when given: the PI's
+        zero adds overshoot to that of the placed pair, so the pair is moved (its overshoot
+        and settling time rescaled, a few fixed-point steps) until the predicted step shows
+        the asked overshoot and settling time; the placed values are kept in the targets.
+        """
+        if self.settling_time is None:
+            assert self.bandwidth_hz is not None
+            return design_loop_shaping(plant, self.bandwidth_hz, self.phase_margin_deg)
+        best = design_pole_placement(plant, self.settling_time, self.overshoot_percent)
+        if r is None:
+            return best
+        window = smoothing_window(plant.speed_resolution, float(r[-1]), plant.sample_period)
+        want_os, want_ts = self.overshoot_percent, self.settling_time
+        placed_os, placed_ts = want_os, want_ts
+
+        def miss(d: PIDesign) -> tuple[float, float, float]:
+            resp = simulate_closed_loop(plant, d.gains, r)
+            m = step_metrics(resp.t, resp.r, resp.y, resp.u, window)
+            ts = m.settling_time if math.isfinite(m.settling_time) else 10 * want_ts
+            return abs(m.overshoot - want_os) + 100 * abs(ts / want_ts - 1), m.overshoot, ts
+
+        score, os_, ts = miss(best)
+        for _ in range(12):
+            placed_os = min(90.0, max(0.05, placed_os * (want_os + 0.5) / (os_ + 0.5)))
+            placed_ts = placed_ts * want_ts / ts
+            try:
+                d = design_pole_placement(plant, placed_ts, placed_os)
+            except DesignError:
+                break
+            new, os_, ts = miss(d)
+            if new < score:
+                best, score = d, new
+        targets = {**best.targets, "settling_time": want_ts, "overshoot_percent": want_os,
+                   "placed_settling_time": best.targets["settling_time"],
+                   "placed_overshoot_percent": best.targets["overshoot_percent"]}
+        return PIDesign(best.kp, best.ki, best.gains, best.method, targets)
 
 
 def step_setpoint(speed: float, samples: int, delay: int = STEP_DELAY) -> np.ndarray:
@@ -95,8 +128,8 @@ def tune(plant: Any, spec: Specification, step_speed: float, samples: int,
         raise DesignError(f"a step to {step_speed:g} rad/s is beyond the no-load speed at "
                           f"the {plant.voltage_limit:g} V limit ({plant.no_load_speed:.1f} "
                           "rad/s by the model); ask for less")
-    design = spec.design(plant)
     r = step_setpoint(step_speed, samples)
+    design = spec.design(plant, r)
     resp = simulate_closed_loop(plant, design.gains, r)
     window = smoothing_window(plant.speed_resolution, step_speed, plant.sample_period)
     metrics = step_metrics(resp.t, resp.r, resp.y, resp.u, window)
