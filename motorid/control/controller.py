@@ -71,7 +71,8 @@ class Controller:
                 "design": self.design.to_dict(p),
                 "prediction": self.prediction, "margins": self.margins,
                 "robustness": self.robustness, "warnings": list(self.warnings),
-                "model": {"source": p.source, **p.model.to_dict()}}
+                "model": {"source": p.source, "speed_per_volt": p.speed_per_volt,
+                          **p.model.to_dict()}}
 
     def to_json(self) -> str:
         """The file's text."""
@@ -102,10 +103,13 @@ class Controller:
                                      f"{CONTROLLER_FORMAT}; tune again with this motorid")
         try:
             dev, des = d["device"], d["design"]
-            model = Model.from_dict({k: v for k, v in d["model"].items() if k != "source"})
+            model = Model.from_dict({k: v for k, v in d["model"].items()
+                                     if k not in ("source", "speed_per_volt")})
+            spv = d["model"].get("speed_per_volt")
             plant = Plant(model, float(dev["supply_voltage"]), int(dev["pwm_max"]),
                           int(dev["encoder_cpr"]), float(dev["voltage_limit"]),
-                          str(d["model"].get("source", "")))
+                          str(d["model"].get("source", "")),
+                          None if spv is None else float(spv))
             if not math.isclose(plant.sample_period, float(dev["sample_period"]),
                                 rel_tol=1e-9):
                 raise ValueError("its model's period is not its device's sample_period")

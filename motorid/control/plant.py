@@ -41,6 +41,11 @@ class Plant:
         V; the loop's output is clamped to ±this (as RUN's ``limit_duty``).
     source : str
         Where the model came from (a session folder), for the record.
+    speed_per_volt : float, optional
+        The steady speed per volt where the model's static gain does not give it: a model
+        fitted to detrended data describes the dynamics around the operating point, not the
+        offset (friction) that the means removed, so the session's mean speed over its mean
+        voltage is used instead.
     """
 
     model: Model
@@ -49,6 +54,7 @@ class Plant:
     encoder_cpr: int
     voltage_limit: float
     source: str = ""
+    speed_per_volt: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("supply_voltage", "pwm_max", "encoder_cpr", "voltage_limit"):
@@ -89,8 +95,11 @@ class Plant:
 
     @property
     def no_load_speed(self) -> float:
-        """rad/s the model reaches at the voltage limit (its static gain × the limit)."""
-        return abs(self.model.static_gain) * self.limit_duty * self.volts_per_duty
+        """rad/s the motor reaches at the voltage limit: the model's static gain (or
+        :attr:`speed_per_volt`) × the limit."""
+        gain = (abs(self.model.static_gain) if self.speed_per_volt is None
+                else self.speed_per_volt)
+        return gain * self.limit_duty * self.volts_per_duty
 
     def frequency_response(self, omega: np.ndarray) -> np.ndarray:
         """``G(e^{jωT})`` of the model (its input delay included) at ``omega`` rad/s."""
@@ -103,7 +112,7 @@ class Plant:
     def with_model(self, model: Model) -> Plant:
         """The same device with another model (a draw from the covariance, say)."""
         return Plant(model, self.supply_voltage, self.pwm_max, self.encoder_cpr,
-                     self.voltage_limit, self.source)
+                     self.voltage_limit, self.source, self.speed_per_volt)
 
     def device_dict(self) -> dict[str, Any]:
         """What a device must match to run a controller designed on this plant."""
@@ -149,4 +158,17 @@ class Plant:
             raise PlantError(f"session {folder}'s device reported no {', '.join(missing)}: a "
                              "closed loop needs an encoder and a PWM duty")
         return cls(model, float(cal["supply_voltage"]), int(cal["pwm_max"]),
-                   int(cal["encoder_cpr"]), float(limit), str(folder))
+                   int(cal["encoder_cpr"]), float(limit), str(folder),
+                   _detrended_speed_per_volt(models.get("detrended")))
+
+
+def _detrended_speed_per_volt(detrended: Any) -> float | None:
+    """Median of the experiments' mean speed over mean voltage (``None`` if not detrended)."""
+    if not isinstance(detrended, dict):
+        return None
+    u = np.asarray(detrended.get("u_mean") or [], dtype=float)
+    y = np.asarray(detrended.get("y_mean") or [], dtype=float)
+    ok = (np.abs(u) > 1e-9) & np.isfinite(u) & np.isfinite(y)
+    if len(u) != len(y) or not ok.any():
+        return None
+    return float(np.median(np.abs(y[ok] / u[ok])))

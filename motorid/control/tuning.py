@@ -138,13 +138,15 @@ def tune(plant: Any, spec: Specification, step_speed: float, samples: int,
     achievable = None
     if resp.saturated:
         achievable = achievable_bandwidth(plant, spec, r)
-        what = (f"{achievable:.2g} Hz" if achievable is not None else "none found")
+        what = (f"the achievable bandwidth without saturation is {achievable:.2g} Hz "
+                "(crossover) for this step" if achievable is not None else
+                "no design of this kind avoids saturation for this step; ask for a smaller "
+                "step")
         warnings.append(
             f"saturation: the predicted step to {step_speed:g} rad/s holds the voltage "
             f"limit ±{plant.voltage_limit:g} V for {resp.saturated} samples "
             f"({resp.saturated * plant.sample_period * 1e3:.0f} ms), so the response is "
-            f"the limit's, not the design's; the achievable bandwidth without saturation "
-            f"is {what} (crossover) for this step")
+            f"the limit's, not the design's; {what}")
     if margins.phase_margin_deg < 30 or margins.ms > 2.0:
         warnings.append(f"robustness: phase margin {margins.phase_margin_deg:.0f}°, Ms "
                         f"{margins.ms:.2f} (Ms above 2 amplifies disturbances and model "
