@@ -3,6 +3,10 @@
     python benchmarks/bench_ident.py               # full size, rewrites docs/performance.md#ident
     python benchmarks/bench_ident.py --print-only  # full size, prints only
     python benchmarks/bench_ident.py --quick       # smaller, prints only
+    python benchmarks/bench_ident.py --section physical [--quick] [--figure]
+                                                   # the physical model alone, prints only
+
+Only the full run (or ``--figure``) rewrites docs/images/emps_physical.png.
 
 Compared on the same data in the same process (best of several interleaved repeats):
 
@@ -149,12 +153,36 @@ def lost_sample_study(repetitions: int, lost_share: float = 0.1, n_experiments: 
     return out
 
 
-def main() -> None:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line (``argv`` defaults to ``sys.argv[1:]``)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="smaller sizes; do not write docs")
     parser.add_argument("--print-only", action="store_true",
-                        help="full sizes, but print only (docs/performance.md untouched)")
-    args = parser.parse_args()
+                        help="full sizes, but print only (docs/performance.md and "
+                        "docs/images/emps_physical.png untouched)")
+    parser.add_argument("--section", choices=("all", "physical"), default="all",
+                        help="run every section (default) or only the physical model's "
+                        "(section 6; prints only)")
+    parser.add_argument("--figure", action="store_true",
+                        help="(re)write docs/images/emps_physical.png, which otherwise only "
+                        "the full run writes")
+    return parser.parse_args(argv)
+
+
+def writes_figure(args: argparse.Namespace) -> bool:
+    """Whether this run rewrites docs/images/emps_physical.png: ``--figure``, or the full run
+    (the one that also rewrites docs/performance.md)."""
+    return args.figure or not (args.quick or args.print_only or args.section != "all")
+
+
+def main() -> None:
+    args = parse_args()
+    figure = writes_figure(args)
+    if args.section == "physical":
+        only: list[str] = []
+        physical_section(args.quick, only, [], figure=figure)
+        print("\n".join(only))
+        return
     rng = np.random.default_rng(0)
     warnings.simplefilter("ignore", RuntimeWarning)
     repeats = 3 if args.quick else 5
@@ -264,7 +292,7 @@ def main() -> None:
               f"MSE/CRB **{lost['estimated']:.2f}** (pieces simulated from rest: "
               f"{lost['from_rest']:.0f})")]
     # 6. the physical model ------------------------------------------------------------------
-    physical_section(args.quick, lines, rows)
+    physical_section(args.quick, lines, rows, figure=figure)
 
     print("\n".join(lines))
     if args.quick or args.print_only:
@@ -372,9 +400,20 @@ def emps_figure(t, v, v_linear, v_physical, err_linear: float, err_physical: flo
     return path
 
 
-def physical_section(quick: bool, lines: list[str], rows: list[tuple[str, str]]) -> None:
+def compare_cpu(fd_cpu: float, cpu: float) -> str:
+    """The CPU ratio of the finite-difference fit and ``fit_physical``, said the right way
+    round: "2.9× less CPU than finite differences" or "finite differences are 1.5× faster
+    here"."""
+    if fd_cpu >= cpu:
+        return f"{fd_cpu / cpu:.1f}× less CPU than finite differences"
+    return f"finite differences are {cpu / fd_cpu:.1f}× faster here"
+
+
+def physical_section(quick: bool, lines: list[str], rows: list[tuple[str, str]],
+                     figure: bool = False) -> None:
     """The physical estimator: speed on the EMPS and the paper's setup, against finite
-    differences, and the ±2σ coverage on the Uno rig; appends to ``lines`` and ``rows``."""
+    differences, and the ±2σ coverage on the Uno rig; appends to ``lines`` and ``rows``;
+    ``figure`` rewrites docs/images/emps_physical.png."""
     import dataclasses
 
     from motorid import ident
@@ -401,22 +440,22 @@ def physical_section(quick: bool, lines: list[str], rows: list[tuple[str, str]])
     evals = model.fit["evaluations"]
     lines.append(f"Physical model, EMPS ({e_est.n_samples:,} samples, direction-dependent "
                  "friction):")
-    lines.append(f"  fit_physical (sensitivities)   {wall:7.3f} s wall, {cpu:.3f} s CPU, "
+    lines.append(f"  fit_physical (sensitivities)   {cpu:7.3f} s CPU, {wall:.3f} s wall, "
                  f"{evals} simulations (target ≤ 2 s)")
-    lines.append(f"  least_squares, 2-point FD      {fd_wall:7.3f} s wall, {fd_cpu:.3f} s CPU, "
-                 f"{fd_nfev} simulations ({fd_cpu / cpu:.1f}× fit_physical's CPU)")
+    lines.append(f"  least_squares, 2-point FD      {fd_cpu:7.3f} s CPU, {fd_wall:.3f} s wall, "
+                 f"{fd_nfev} simulations (fit_physical: {compare_cpu(fd_cpu, cpu)})")
     lines.append(f"  validation on DATA_EMPS_PULSES ({EMPS_ERROR}):")
     lines.append(f"    linear OE (1, 1, 1)          {100 * err_lin:6.2f} %  (about 18 %)")
     lines.append(f"    physical, fit_physical       {100 * err_phys:6.2f} %  (target ≤ 6 %)")
     lines.append(f"    physical, FD least_squares   {100 * fd_err:6.2f} %")
-    if not quick:
+    if figure:
         emps_figure(val["t"], v_val, lin.simulate(val["vir"]), model.simulate(val["vir"]),
                     err_lin, err_phys)
         lines.append("  (figure: docs/images/emps_physical.png)")
     rows += [("Physical, EMPS fit (24,841 samples, asymmetric friction)",
-              f"{wall:.2f} s, {evals} simulations (**{fd_cpu / cpu:.1f}× less CPU** than "
-              f"`least_squares` with finite differences: {fd_wall:.2f} s, {fd_nfev} "
-              "simulations)"),
+              f"{cpu:.2f} s CPU ({wall:.2f} s wall), {evals} simulations; `least_squares` "
+              f"with finite differences {fd_cpu:.2f} s CPU ({fd_wall:.2f} s wall), "
+              f"{fd_nfev} simulations: **{compare_cpu(fd_cpu, cpu)}**"),
              ("Physical, EMPS validation error (velocity from vir, DATA_EMPS_PULSES)",
               f"**{100 * err_phys:.2f} %** against {100 * err_lin:.2f} % for linear OE")]
 
@@ -435,13 +474,14 @@ def physical_section(quick: bool, lines: list[str], rows: list[tuple[str, str]])
         fw, fc, (_fp, fn) = _timed(
             lambda st=st, exps=exps, known=known: _finite_difference_fit(st, exps, known), 1)
         lines.append(f"Physical model, 200 paper-sized experiments pooled ({name}):")
-        lines.append(f"  fit_physical                   {w:7.3f} s wall, {c:.3f} s CPU, "
+        lines.append(f"  fit_physical                   {c:7.3f} s CPU, {w:.3f} s wall, "
                      f"{m.fit['evaluations']} simulations (target ≤ 1 s)")
-        lines.append(f"  least_squares, 2-point FD      {fw:7.3f} s wall, {fc:.3f} s CPU, "
-                     f"{fn} simulations ({fc / c:.1f}× fit_physical's CPU)")
+        lines.append(f"  least_squares, 2-point FD      {fc:7.3f} s CPU, {fw:.3f} s wall, "
+                     f"{fn} simulations (fit_physical: {compare_cpu(fc, c)})")
         rows.append((f"Physical, 200 paper-sized experiments pooled ({name})",
-                     f"{w:.3f} s (**{fc / c:.1f}× less CPU** than finite differences: "
-                     f"{fw:.3f} s, {fn} simulations)"))
+                     f"{c:.3f} s CPU ({w:.3f} s wall), {m.fit['evaluations']} simulations; "
+                     f"finite differences {fc:.3f} s CPU ({fw:.3f} s wall), {fn} simulations: "
+                     f"**{compare_cpu(fc, c)}**"))
 
     # coverage on the Uno rig: speed (encoder) and a known R --------------------------------
     cfg = load_config("uno-physical")

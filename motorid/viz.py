@@ -31,6 +31,7 @@ PNGs' too). :func:`update_model_views` rewrites a recording's model views after 
 
 from __future__ import annotations
 
+import math
 import os
 import socket
 import sys
@@ -357,6 +358,8 @@ def log_physical(rec: Any, result: Any, records: list[Any]) -> None:
 
     rec.log("physical/card", rr.TextDocument(card_markdown(model), media_type="text/markdown"),
             static=True)
+    if not all(math.isfinite(v) for v in model.point.values()):
+        return   # read back from models.json without its undetermined parameters
     for r in records[:MODEL_VIEW_EXPERIMENTS]:
         pieces = r.pieces_kt
         if not pieces or int(pieces[0][0][0]) != 0:   # simulated from rest: the first piece

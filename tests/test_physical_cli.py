@@ -71,6 +71,23 @@ def test_fit_session_again_with_more_knowledge(physical_session, tmp_path):
         assert abs(p[name]["value"] - true) < 4 * p[name]["std"], name
 
 
+def test_models_json_holds_no_number_for_what_speed_alone_leaves_open(physical_session,
+                                                                      tmp_path):
+    import shutil
+
+    folder = tmp_path / "session"
+    shutil.copytree(physical_session[0], folder)
+    r = motorid("fit", str(folder), "--model", "physical", "--no-plots", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    phys = json.loads((folder / "models.json").read_text())["physical"]
+    for name in ("R", "L", "K", "J", "b"):           # speed alone, nothing known
+        assert phys["parameters"][name]["status"] == "not determined"
+        assert phys["parameters"][name]["value"] is None
+        assert phys["point"][name] is None, name
+    assert all(v is None for row in phys["covariance"] for v in row)
+    assert phys["derived"]["gain"]["value"] > 0      # the combinations are still there
+
+
 @pytest.mark.parametrize("args, message", [
     (["run", "--sim", "--friction"], "--friction applies with --model physical"),
     (["run", "--sim", "--model", "physical", "--known", "Q=1"], "'Q' is not a parameter"),

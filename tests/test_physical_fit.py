@@ -110,6 +110,10 @@ def test_speed_alone_gives_the_gain_and_two_poles_and_no_resistance_or_inductanc
     assert abs(m["tau_slow"].value + 1 / s[1]) < 4 * m["tau_slow"].std
     advice = " ".join(m.identifiability["advice"])
     assert "R" in advice and "current" in advice
+    # a structure without Coulomb friction: the advice speaks of no friction torque
+    assert "Coulomb" not in advice and "friction torque" not in advice
+    assert "R·a, L·a, J/a, b/a (K unchanged)" in advice
+    assert "two poles, and nothing else in this structure tells them apart" in advice
 
 
 def test_one_input_magnitude_leaves_a_dead_zone_indistinguishable_from_a_gain():
@@ -236,10 +240,50 @@ def test_round_trip_through_json(uno_model):
 
     m = uno_model
     again = PhysicalModel.from_dict(json.loads(json.dumps(m.to_dict())))
-    assert again.structure == m.structure and again.point == m.point
+    assert again.structure == m.structure
+    assert again.determined == m.determined
     assert again.parameters == m.parameters and again.derived == m.derived
-    np.testing.assert_array_equal(again.covariance, m.covariance)
+    assert again.to_dict() == m.to_dict()
     assert m.to_dict()["linear"]["theta"] == m.to_linear().to_dict()["theta"]
+
+
+def test_json_holds_no_number_for_an_undetermined_parameter():
+    import json
+
+    u = np.repeat(np.random.default_rng(0).choice([3.0, 9.0], 200), 10)
+    y = simulate_physical(Structure(), UNO_TRUTH, u, 1e-3)
+    y = y + 0.02 * np.random.default_rng(1).standard_normal(len(y))
+    m = fit_physical(Experiment(u, y, 1e-3))
+    assert m.undetermined == ("R", "L", "K", "J", "b")
+    d = json.loads(json.dumps(m.to_dict(), allow_nan=False))   # strict JSON: null, not NaN
+    assert d["point"] == {n: None for n in ("R", "L", "K", "J", "b")}
+    assert d["free"] == ["R", "L", "K", "J", "b"]
+    assert all(v is None for row in d["covariance"] for v in row)
+    assert all(v is None for row in d["crb"] or [] for v in row)
+    assert all(np.isnan(v) for row in m.to_mat()["covariance"] for v in row)
+    again = PhysicalModel.from_dict(d)
+    assert again.to_dict() == d                     # the round trip keeps the nulls
+    assert again.undetermined == m.undetermined and again.derived == m.derived
+    # the linear part (gain and poles: determined) is still there, as fitted
+    np.testing.assert_array_equal(again.to_linear().theta, m.to_linear().theta)
+    with pytest.raises(ValueError, match="holds no value for R, L, K, J, b"):
+        again.simulate(u)
+
+
+def test_json_keeps_the_determined_rows_of_the_covariance():
+    # the Uno's b is 0.3 % of the damping: with R alone, K, J, b and Fc stay undetermined
+    m = fit_physical(uno_experiments(5, exact=True), FRICTION, known={"R": 3.0})
+    d = m.to_dict()
+    gone = set(m.undetermined)
+    assert {"K", "J", "b", "Fc"} <= gone and "u_dz" not in gone
+    assert {n for n, v in d["point"].items() if v is None} == gone
+    assert d["point"]["R"] == 3.0 and d["point"]["u_dz"] == pytest.approx(0.3, rel=1e-4)
+    for a, name in enumerate(m.free):
+        for b, other in enumerate(m.free):
+            if name in gone or other in gone:
+                assert d["covariance"][a][b] is None
+            else:
+                assert d["covariance"][a][b] == pytest.approx(m.covariance[a, b], rel=1e-15)
 
 
 def test_kv_from_a_datasheet_stands_for_k():

@@ -1060,6 +1060,8 @@ def delta_method(model: PhysicalModel, f: Callable[[Mapping[str, float]], float]
         return None, None, False
     if not model.free or model.covariance is None:
         return value, None, not model.undetermined
+    if not all(math.isfinite(p[n]) for n in model.free):
+        return None, None, False   # read back from models.json: no covariance to carry
     rel = np.array([abs(p[n]) or 1e-9 for n in model.free])
     g = _gradient(f, p, model.free, rel)
     undetermined = set(model.undetermined)
@@ -1116,9 +1118,11 @@ def _advice(structure, known, free, undetermined, has_current, batches) -> list[
     y = np.concatenate([b.y.ravel() for b in batches])
     magnitudes = np.unique(np.round(np.abs(u[np.abs(u) > 0]), 9))
     both_ways = bool((u > 0).any() and (u < 0).any() or (y > 0).any() and (y < 0).any())
+    torques = {("none", False): "", ("none", True): " and the torque offset /a"}.get(
+        (structure.friction, structure.offset), " and the friction torques /a")
     if structure.kind == "motor" and "R" in undetermined and not has_current:
         out.append("From voltage and speed alone a common scale is missing: R·a, L·a, J/a, "
-                   "b/a and the friction torques /a (K unchanged) give the same speed for any "
+                   f"b/a{torques} (K unchanged) give the same speed for any "
                    "a > 0. Give one of them — an ohmmeter reading of R is easiest (known "
                    "R=2.1, --known R=2.1) — or measure the current.")
     if structure.kind == "motor" and "K" in undetermined and not has_current:
@@ -1129,10 +1133,12 @@ def _advice(structure, known, free, undetermined, has_current, batches) -> list[
                          ("b (b=0 when the viscous friction is small against the back-EMF "
                           "damping K²/R, as in most small motors)" if n == "b" else n)
                          for n in options)
+        why = "the linear part of the speed gives only the gain and two poles, and " + (
+            "the Coulomb friction acting on the shaft (at reversals and stops) did not "
+            "separate them in these data" if structure.friction != "none" else
+            "nothing else in this structure tells them apart")
         out.append("The split of the damping between the viscous friction b and the "
-                   "back-EMF damping K²/R is not determined: the linear part of the speed "
-                   "gives only the gain and two poles, and the Coulomb friction acting on the "
-                   "shaft (at reversals and stops) did not separate them in these data. "
+                   f"back-EMF damping K²/R is not determined: {why}. "
                    f"Give one of {hint}; or measure the current.")
     if structure.deadzone and len(magnitudes) == 1 and (undetermined - {"R", "L"}):
         out.append(f"The input takes one magnitude only (|u| = {magnitudes[0]:g}): a dead zone "

@@ -196,7 +196,9 @@ class PhysicalModel:
     point : dict
         Every parameter's value at the fit (known ones included). Where a parameter is not
         determined this is one point of the set of equally good ones: it simulates the data as
-        well as any other, but it is not a measurement and is never reported as one.
+        well as any other, but it is not a measurement and is never reported as one —
+        :meth:`to_dict` (``models.json``) writes ``null`` for it, and a model read back with
+        :meth:`from_dict` holds NaN there (it gives its linear part, not its simulation).
     parameters : dict of Quantity
         The structure's parameters in order.
     derived : dict of Quantity
@@ -204,7 +206,9 @@ class PhysicalModel:
     free : tuple of str
         The fitted (not known) parameters, the order of ``covariance`` and ``crb``.
     covariance, crb : ndarray or None
-        Covariance of the free parameters from the Jacobian, and the Cramér–Rao bound.
+        Covariance of the free parameters from the Jacobian, and the Cramér–Rao bound. The
+        rows and columns of undetermined parameters describe the search, not a measurement:
+        :meth:`to_dict` and :meth:`to_mat` write them as null / NaN.
     identifiability : dict
         ``undetermined`` (names), ``null_dimension``, ``advice`` (sentences), ``summary``.
     fit : dict
@@ -224,6 +228,9 @@ class PhysicalModel:
     known: dict[str, float] = field(default_factory=dict)
     covariance_factor: np.ndarray | None = field(default=None, repr=False, compare=False)
     """``C`` with ``covariance = C Cᵀ`` (variances as sums of squares); not serialised."""
+    linear_part: dict[str, Any] | None = field(default=None, repr=False, compare=False)
+    """The linear part as written by :meth:`to_dict` (set by :meth:`from_dict`, where the
+    point of an undetermined parameter is not kept)."""
 
     kind = "physical"
 
@@ -258,6 +265,12 @@ class PhysicalModel:
 
         ``x0`` (motor ``[i, ω]``, mechanical ``[v]``) starts from another state.
         """
+        missing = [n for n in self.structure.parameters if not math.isfinite(self.point[n])]
+        if missing:
+            raise ValueError(f"this model holds no value for {', '.join(missing)} (not "
+                             "determined by the data, so not kept in models.json): it cannot "
+                             "simulate; fit it again to simulate, or use to_linear() for its "
+                             "linear part")
         u = np.asarray(u, dtype=float)
         one = u.ndim == 1
         u2 = np.atleast_2d(u)
@@ -284,6 +297,8 @@ class PhysicalModel:
 
         p = self.point
         st = self.structure
+        if self.linear_part is not None and not all(math.isfinite(v) for v in p.values()):
+            return Model.from_dict(self.linear_part)
         if st.kind == "motor":
             b = p["b_pos"] if st.friction == "asymmetric" else p["b"]
             motor = DCMotor(J=p["J"], b=b, R=p["R"], L=p["L"], K1=p["K"], K2=p["K"])
@@ -363,14 +378,18 @@ class PhysicalModel:
     def to_dict(self) -> dict[str, Any]:
         """Plain-JSON description (``models.json``'s ``physical``); :meth:`from_dict` reads it."""
         def mat(a):
-            return None if a is None else np.where(np.isfinite(a), a, np.nan).tolist()
+            if a is None:
+                return None
+            a = self._reported(a)
+            return [[float(v) if math.isfinite(v) else None for v in row] for row in a]
 
         return {
             "kind": self.kind,
             "structure": self.structure.to_dict(),
             "description": self.structure.describe(),
             "dt": self.dt,
-            "point": {k: float(v) for k, v in self.point.items()},
+            "point": {k: None if k in self.undetermined else _num(v)
+                      for k, v in self.point.items()},
             "known": {k: float(v) for k, v in self.known.items()},
             "parameters": {n: q.to_dict() for n, q in self.parameters.items()},
             "derived": {n: q.to_dict() for n, q in self.derived.items()},
@@ -381,6 +400,15 @@ class PhysicalModel:
             "fit": self.fit,
             "linear": self.to_linear().to_dict(),
         }
+
+    def _reported(self, a: np.ndarray) -> np.ndarray:
+        """``a`` (covariance or CRB of ``free``) with NaN in the rows and columns of the
+        parameters the data do not determine."""
+        a = np.array(a, dtype=float)
+        gone = [q for q, n in enumerate(self.free) if n in self.undetermined]
+        a[gone, :] = np.nan
+        a[:, gone] = np.nan
+        return a
 
     def to_mat(self) -> dict[str, Any]:
         """A MATLAB struct (for :func:`scipy.io.savemat`): each quantity as a struct of
@@ -403,8 +431,8 @@ class PhysicalModel:
             "derived": {n: quantity(q) for n, q in self.derived.items()},
             "free": " ".join(self.free),
             "covariance": (np.zeros((P, P)) if self.covariance is None
-                           else np.asarray(self.covariance, dtype=float)),
-            "crb": np.zeros((P, P)) if self.crb is None else np.asarray(self.crb, dtype=float),
+                           else self._reported(self.covariance)),
+            "crb": np.zeros((P, P)) if self.crb is None else self._reported(self.crb),
             "A": np.asarray(lin.a, dtype=float).reshape(1, -1),
             "B": np.asarray(lin.b, dtype=float).reshape(1, -1),
         }
@@ -418,12 +446,13 @@ class PhysicalModel:
 
         return PhysicalModel(
             structure=Structure(**d["structure"]), dt=float(d["dt"]),
-            point={k: float(v) for k, v in d["point"].items()},
+            point={k: np.nan if v is None else float(v) for k, v in d["point"].items()},
             parameters={n: Quantity.from_dict(q) for n, q in d["parameters"].items()},
             derived={n: Quantity.from_dict(q) for n, q in d["derived"].items()},
             free=tuple(d.get("free", ())), covariance=arr(d.get("covariance")),
             crb=arr(d.get("crb")), identifiability=dict(d.get("identifiability") or {}),
-            fit=dict(d.get("fit") or {}), known=dict(d.get("known") or {}))
+            fit=dict(d.get("fit") or {}), known=dict(d.get("known") or {}),
+            linear_part=d.get("linear"))
 
     def __repr__(self) -> str:
         vals = ", ".join(f"{n}={q.value:.4g}" if q.value is not None else f"{n}=?"
