@@ -88,6 +88,43 @@ def test_models_json_holds_no_number_for_what_speed_alone_leaves_open(physical_s
     assert phys["derived"]["gain"]["value"] > 0      # the combinations are still there
 
 
+def test_fit_csv_with_a_current_column_determines_the_resistance_and_inductance(tmp_path,
+                                                                                capsys):
+    import dataclasses
+
+    import numpy as np
+
+    from motorid.cli import main
+    from motorid.config import load_config
+    from motorid.rig import MotorRig
+
+    uno = load_config("uno-physical")
+    rig = MotorRig(uno.sim.motor, 1e-3, dataclasses.replace(uno.sim.rig, encoder_cpr=0,
+                                                            pwm_max=0), seed=3)
+    exc = dataclasses.replace(uno.excitation, low=-4.0, high=9.0, seed=3)
+    u = rig.applied_voltage(exc.generate(3000, 1e-3))
+    rig.start_experiment()
+    smp = rig.sample(u)
+    rng = np.random.default_rng(3)
+    y = smp.y + 0.5 * rng.standard_normal(len(u))          # rad/s
+    i = smp.i + 0.01 * rng.standard_normal(len(u))         # A
+    t = 5.0 + 1e-3 * np.arange(len(u))
+    csv = tmp_path / "rig.csv"
+    np.savetxt(csv, np.column_stack([t, u, np.zeros_like(u), y, i]), delimiter=",",
+               header="time,volts,spare,speed,amps", comments="")
+    out = tmp_path / "model.json"
+    code = main(["fit", "--csv", str(csv), "--u", "volts", "--y", "speed", "--t", "time",
+                 "--i", "amps", "--model", "physical", "--friction", "--deadzone",
+                 "--save", str(out)])
+    assert code == 0
+    assert "armature resistance" in capsys.readouterr().out
+    p = json.loads(out.read_text())["physical"]["parameters"]
+    for name, true, rel in (("R", 3.0, 0.01), ("L", 1.5e-3, 0.05), ("K", 0.1, 0.01)):
+        assert p[name]["status"] == "estimated", name     # speed alone leaves them open
+        assert abs(p[name]["value"] / true - 1) < rel, (name, p[name]["value"])
+        assert abs(p[name]["value"] - true) < 4 * p[name]["std"], name
+
+
 @pytest.mark.parametrize("args, message", [
     (["run", "--sim", "--friction"], "--friction applies with --model physical"),
     (["run", "--sim", "--model", "physical", "--known", "Q=1"], "'Q' is not a parameter"),

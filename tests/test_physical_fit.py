@@ -88,6 +88,56 @@ def test_noise_free_mechanical_structure_with_direction_dependent_friction():
     assert m["M"].unit == "kg" and m["Fc_pos"].unit == "N"
 
 
+def test_noise_free_motor_with_direction_dependent_friction_gives_every_parameter_to_1e_6():
+    # the Uno rig with its friction and viscous damping different backward: speed and current
+    rig_opts = dataclasses.replace(UNO.sim.rig, encoder_cpr=0, pwm_max=0, friction=0.02,
+                                   friction_negative=0.012, viscous_negative=4e-5)
+    rig = MotorRig(UNO.sim.motor, 1e-3, rig_opts, seed=0)
+    st = Structure(friction="asymmetric", deadzone=True)
+    truth = {"R": 3.0, "L": 1.5e-3, "K": 0.1, "J": 2e-4, "b_pos": 1e-5, "b_neg": 4e-5,
+             "Fc_pos": 0.02, "Fc_neg": 0.012, "u_dz": 0.3}
+    exc = dataclasses.replace(UNO.excitation, low=-4.0, high=9.0, seed=4)
+    exps = []
+    for e in range(3):
+        u = rig.applied_voltage(exc.generate(1000, 1e-3))
+        if e:
+            rig.rest(0.5)
+        rig.start_experiment()
+        smp = rig.sample(u)
+        exps.append(Experiment(u, smp.y, 1e-3, i=smp.i))
+    m = fit_physical(exps, st, true=truth)
+    assert m.undetermined == ()
+    assert set(_rel(m, truth)) == set(truth)
+    assert max(_rel(m, truth).values()) <= 1e-6
+
+
+def test_the_start_comes_from_the_linear_output_error_model():
+    from motorid import ident
+    from motorid.ident.physical import estimate
+
+    rng = np.random.default_rng(7)
+    u = [np.repeat(rng.choice([3.0, 9.0], 100), 10) for _ in range(2)]
+    clean = [simulate_physical(Structure(), UNO_TRUTH, x, 1e-3) for x in u]
+    exps = [Experiment(x, y + 0.05 * rng.standard_normal(len(y)), 1e-3)
+            for x, y in zip(u, clean, strict=True)]
+    oe = ident.fit(exps, method="oe", na=2, nb=2, nk=1)
+    s_oe = np.sort(np.log(np.asarray(oe.poles).real) / 1e-3)      # fast, slow (1/s)
+    gain, slow, fast = estimate._linear_starts(exps, Structure())[0]
+    assert gain == pytest.approx(float(oe.static_gain), rel=1e-12)
+    assert (fast, slow) == pytest.approx(tuple(s_oe), rel=1e-12)
+    # and the physical start (R known) has that gain and those poles (to the 1e-2-weighted
+    # pull toward the prior that maps them to R, L, K, J, b); SRIV's fast pole is 5e-5 away
+    sriv = ident.fit(exps, method="sriv", na=2, nb=2, nk=1)
+    s_sriv = np.sort(np.log(np.asarray(sriv.poles).real) / 1e-3)
+    assert abs(s_sriv[0] / s_oe[0] - 1) > 2e-5
+    items = list(exps)
+    p = estimate._start(items, estimate._batches(items), Structure(), {"R": 3.0}, False)
+    motor = DCMotor(J=p["J"], b=p["b"], R=p["R"], L=p["L"], K1=p["K"], K2=p["K"])
+    s = np.sort(np.linalg.eigvals(motor.state_space()[0][:2, :2]).real)
+    assert motor.static_gain == pytest.approx(float(oe.static_gain), rel=1e-5)
+    np.testing.assert_allclose(s, s_oe, rtol=1e-5)
+
+
 # -- identifiability, said plainly ----------------------------------------------------------------
 
 def test_speed_alone_gives_the_gain_and_two_poles_and_no_resistance_or_inductance():
