@@ -198,6 +198,8 @@ class StudyResult:
     """``(t, u, y)`` of one recorded experiment, for the report's plot of one experiment."""
     not_at_rest: list[dict[str, Any]] = field(default_factory=list)
     """Experiments whose first sample shows the motor still turning (see :data:`REST_TOLERANCE`)."""
+    speed_unit: str | None = "rad/s"
+    """Unit of the measured speed y (``None``: a CSV file's own, not declared)."""
     initial_states: dict[str, int] = field(default_factory=dict)
     """Pieces fitted with their initial state estimated: ``after_gap`` (a piece after lost
     samples), ``not_at_rest`` (an experiment's first piece with the motor still turning,
@@ -781,7 +783,9 @@ def fit_csv(path: str | Path, u: str, y: str, fit: FitConfig, *, dt: float | Non
     """
     records, dt = read_csv_records(path, u, y, dt=dt, t=t, derivative=derivative,
                                    experiment=experiment)
-    return fit_records_of(records, fit, dt, detrend=detrend)
+    result = fit_records_of(records, fit, dt, detrend=detrend)
+    result.speed_unit = None       # a CSV file does not declare the unit of y
+    return result
 
 
 def fit_records_of(records: Sequence[ExperimentRecord], fit: FitConfig, dt: float, *,

@@ -110,12 +110,29 @@ def _theta_cells(row: dict[str, Any]) -> list[str]:
     return [f"{_fmt(v)} ± {sd:.2g}" for v, sd in zip(row["theta"], std, strict=True)]
 
 
-def not_at_rest_line(rows: list[dict[str, Any]]) -> str:
-    """One sentence naming the experiments that started with the motor still turning."""
+def format_period(dt: float, name: str = "dt", sep: str = " ") -> str:
+    """A sample period for people: ``"dt = 0.001 s"``; a median of a time column off the grid
+    by rounding (0.000999984) prints as ``"dt ≈ 0.001 s"``."""
+    short = f"{dt:.4g}"
+    return f"{name}{sep}{'=' if float(short) == dt else '≈'}{sep}{short} s"
+
+
+def console_width() -> int:
+    """Width of the printed tables: the terminal's, else ``COLUMNS``, else 120 (output to a
+    file or a pipe)."""
+    import shutil
+
+    return max(60, shutil.get_terminal_size((120, 24)).columns)
+
+
+def not_at_rest_line(rows: list[dict[str, Any]], unit: str | None = "rad/s") -> str:
+    """One sentence naming the experiments that started with the motor still turning;
+    ``unit`` of the speed (``None``: the data's own, as for a CSV file)."""
     worst = max(rows, key=lambda r: r["share_of_peak"])
     ids = ", ".join(str(r["experiment"]) for r in rows[:8]) + (" …" if len(rows) > 8 else "")
+    speed = f"{worst['start_speed']:.3g} " + (unit or "in the units of y")
     return (f"{len(rows)} experiment(s) ({ids}) started with the motor still turning (up to "
-            f"{worst['start_speed']:.3g} rad/s, {100 * worst['share_of_peak']:.0f} % of the peak "
+            f"{speed}, {100 * worst['share_of_peak']:.0f} % of the peak "
             "speed); IV, SRIV and OE estimated their initial state, which costs information: "
             "lengthen [experiment] rest, or start a recorded file where the motor stands still")
 
@@ -127,21 +144,9 @@ def print_results(result: StudyResult, console: Any = None, title: str | None = 
     from rich.table import Table
 
     if console is None:
-        import shutil
-
-        console = Console(width=max(120, shutil.get_terminal_size((120, 24)).columns))
+        console = Console(width=console_width())
     names = result.param_names
-    table = Table(title=title or f"identified models (na={result.na}, nb={result.nb}, "
-                                 f"nk={result.nk}, h={result.dt:g} s)")
-    table.add_column("estimate", no_wrap=True)
-    for p in names:
-        table.add_column(p, justify="right", no_wrap=True)
-    table.add_column("fit %", justify="right")
-    table.add_column("RMSE pred", justify="right")
-    table.add_column("RMSE sim", justify="right")
-    table.add_column("gain", justify="right")
-    if result.true is not None:
-        table.add_column("‖θ−θ₀‖", justify="right")
+    rows = []
     for row in results_rows(result):
         label = SHORT.get(row["key"], row["label"])
         if row["key"] == "mean":
@@ -152,8 +157,32 @@ def print_results(result: StudyResult, console: Any = None, title: str | None = 
         if result.true is not None:
             cells.append(_fmt(row["theta_error"]))
         style = "dim" if row["source"] == "paper" else ("bold" if row["key"] == "true" else None)
-        table.add_row(*cells, style=style)
-    console.print(table)
+        rows.append((cells, style))
+    heads = ["estimate", *names, "fit %", "RMSE pred", "RMSE sim", "gain"]
+    if result.true is not None:
+        heads.append("‖θ−θ₀‖")
+    title = title or (f"identified models (na={result.na}, nb={result.nb}, nk={result.nk}, "
+                      f"{format_period(result.dt, 'h', '')})")
+    widths = [max([len(head)] + [len(cells[c]) for cells, _ in rows])
+              for c, head in enumerate(heads)]
+    if sum(widths) + 3 * len(widths) + 1 <= console.width:
+        parts = [(title, list(range(len(heads))))]
+    else:   # too wide: θ in one table, the figures of merit in another (never squeezed)
+        n_theta = len(names)
+        parts = [(title + ": θ", list(range(n_theta + 1))),
+                 (title + ": fit", [0, *range(n_theta + 1, len(heads))])]
+    for caption, columns in parts:
+        table = Table(title=caption)
+        for c in columns:
+            theta = 0 < c <= len(names)
+            # θ ± σ may wrap at its space; its value and every other cell keep their width
+            tokens = max(len(cells[c].split(" ")[0]) for cells, _ in rows) if rows else 0
+            table.add_column(heads[c], justify="left" if c == 0 else "right",
+                             no_wrap=not theta, min_width=max(tokens, len(heads[c])) if theta
+                             else widths[c])
+        for cells, style in rows:
+            table.add_row(*[cells[c] for c in columns], style=style)
+        console.print(table)
     console.print("[dim]θ ± one standard deviation from each estimate's covariance (the "
                   "mean's: its standard error); fit % is the NRMSE fit of the simulation "
                   "from u on all the data (100 % = perfect).[/dim]")
@@ -165,8 +194,8 @@ def print_results(result: StudyResult, console: Any = None, title: str | None = 
     if "mean" in result.models and any(m in result.models for m in ("iv", "sriv", "oe")):
         console.print(f"[yellow]Note:[/yellow] {BIAS_NOTE}")
     if result.not_at_rest:
-        console.print(f"[yellow]Warning:[/yellow] {escape(not_at_rest_line(result.not_at_rest))}",
-                      soft_wrap=True)
+        line = not_at_rest_line(result.not_at_rest, result.speed_unit)
+        console.print(f"[yellow]Warning:[/yellow] {escape(line)}", soft_wrap=True)
     for what, why in list(result.failures.items())[:5]:
         console.print(f"[red]fit failed[/red] {what}: {why}")
     if result.validation:
@@ -712,6 +741,23 @@ def keep_earlier_estimates(folder: Path, result: StudyResult) -> str | None:
     return f"kept the earlier {', '.join(n.upper() for n in kept)} estimate(s) in models.json"
 
 
+def _nonlinear_remark(physical: Any) -> str:
+    """After the preferred linear estimate: why its gain differs from the physical model's
+    when that one has friction or a dead zone ('' otherwise)."""
+    if physical is None:
+        return ""
+    st = physical.structure
+    what = [w for w, on in (("Coulomb friction", st.friction != "none"),
+                            ("the dead zone", st.deadzone)) if on]
+    if not what:
+        return ""
+    gain = physical.derived.get("gain")
+    g = (f", G0 = {_fmt(gain.value)} {gain.unit}" if gain is not None and
+         gain.value is not None else "")
+    return (f" The linear models leave out {' and '.join(what)}, which bias their gain; the "
+            f"physical model above fits {'them' if len(what) > 1 else 'it'}{g}.")
+
+
 def write_report(folder: Path, result: StudyResult, meta: dict[str, Any],
                  plots: bool = True, views: StudyViews | None = None) -> Path:
     """Write ``report.md`` (and its PNGs) into a session folder."""
@@ -760,15 +806,15 @@ def write_report(folder: Path, result: StudyResult, meta: dict[str, Any],
     if summ.get("method"):
         tcs = ", ".join(_fmt(x, 3) for x in summ["time_constants"]) or "—"
         lines += [f"Preferred estimate: **{LABELS.get(summ['method'], summ['method'])}** — "
-                  f"static gain {_fmt(summ['static_gain'])} (rad/s)/V, time constants {tcs} s.",
-                  ""]
+                  f"static gain {_fmt(summ['static_gain'])} (rad/s)/V, time constants {tcs} s."
+                  + _nonlinear_remark(result.physical), ""]
     for caption, name in images:
         lines += [f"![{caption}]({name})", ""]
     lines += ["Open the recording with `motorid view " + str(folder) + "`; re-fit with "
               "`motorid fit " + str(folder) + "`.", ""]
     if result.not_at_rest:
         lines += ["## Experiments that did not start from rest", "",
-                  not_at_rest_line(result.not_at_rest), ""]
+                  not_at_rest_line(result.not_at_rest, result.speed_unit), ""]
     if result.failures:
         lines += ["## Fits that failed", ""]
         lines += [f"- {k}: {v}" for k, v in result.failures.items()]

@@ -73,3 +73,15 @@ def test_shipped_data_is_found_by_name_from_any_folder(tmp_path, monkeypatch):
         assert resolve_csv(name).endswith("DATA_EMPS.csv.gz")
     assert resolve_csv("emps-pulses").endswith("DATA_EMPS_PULSES.csv.gz")
     assert resolve_csv("mine.csv") == "mine.csv"   # not shipped: left to the reader
+
+
+def test_a_linear_fit_of_the_emps_speaks_of_its_own_units(capsys):
+    # m/s data from a CSV file: the not-at-rest warning gives no rad/s, and the median time
+    # step (0.000999984 s) prints rounded
+    code = main(["fit", "--csv", "emps", "--u", "vir", "--y", "qm", "--t", "t", "--derivative",
+                 "--orders", "1", "1", "1"])
+    assert code == 0
+    out = capsys.readouterr().out
+    warning = next(ln for ln in out.splitlines() if "still turning" in ln)
+    assert "in the units of y" in warning and "rad/s" not in warning
+    assert "dt ≈ 0.001 s" in out and "0.000999984" not in out

@@ -213,3 +213,59 @@ def test_refit_keeps_the_estimates_it_does_not_compute(paper_result, tmp_path):
     kept = list(tmp_path.glob("models-*.json"))
     assert len(kept) == 1 and note.endswith(kept[0].name)
     assert json.loads(kept[0].read_text())["orders"] == {"na": 2, "nb": 2, "nk": 1}
+
+
+def test_a_narrow_console_splits_the_table_and_squeezes_no_column(paper_result):
+    from rich.console import Console
+
+    result = paper_result[0]
+    console = Console(record=True, width=80)
+    print_results(result, console=console)
+    text = console.export_text()
+    assert "┃┃" not in text and "││" not in text and "…" not in text
+    for head in ("estimate", "a1", "a2", "b1", "b2", "fit %", "RMSE pred", "RMSE sim", "gain"):
+        assert f" {head} " in text, head
+    assert max(len(ln) for ln in text.splitlines()) <= 80
+    oe = result.models["oe"]
+    fit_row = [ln for ln in text.splitlines() if "pooled OE" in ln][-1]
+    assert f"{result.metrics['oe']['fit_percent']:.2f}" in fit_row
+    assert f"{oe.theta[0]:.4f}" in text
+
+
+def test_the_not_at_rest_warning_speaks_of_the_datas_unit():
+    from motorid.report import not_at_rest_line
+
+    rows = [{"experiment": 3, "start_speed": 0.00685, "share_of_peak": 0.05}]
+    assert "up to 0.00685 rad/s, 5 % of the peak" in not_at_rest_line(rows)
+    line = not_at_rest_line(rows, None)
+    assert "up to 0.00685 in the units of y, 5 %" in line and "rad/s" not in line
+
+
+def test_the_preferred_estimate_says_that_friction_biases_the_linear_gain(paper_result,
+                                                                         tmp_path):
+    from motorid.ident import Experiment
+    from motorid.ident.physical import Structure, fit_physical, simulate_physical
+
+    st = Structure(friction="coulomb")
+    truth = {"R": 1.348, "L": 0.5, "K": 0.1, "J": 0.01, "b": 0.178, "Fc": 0.004}
+    rng = np.random.default_rng(2)
+    u = [np.repeat(rng.choice([-1.0, 0.4, 1.0], 40), 25) for _ in range(2)]
+    exps = [Experiment(x, simulate_physical(st, truth, x, 0.01), 0.01) for x in u]
+    result = copy.copy(paper_result[0])
+    result.physical = fit_physical(exps, st, known={"R": 1.348})
+    meta = {"id": "x", "status": "complete"}
+    text = write_report(tmp_path, result, meta, plots=False).read_text()
+    line = next(ln for ln in text.splitlines() if ln.startswith("Preferred estimate"))
+    gain = result.physical["gain"]
+    assert "The linear models leave out Coulomb friction, which bias their gain" in line
+    assert f"G0 = {gain.value:.4f} {gain.unit}" in line
+    plain = write_report(tmp_path, paper_result[0], meta, plots=False).read_text()
+    assert "leave out" not in plain
+
+
+def test_a_period_from_a_time_column_prints_rounded():
+    from motorid.report import format_period
+
+    assert format_period(1e-3) == "dt = 0.001 s"
+    assert format_period(0.000999984) == "dt ≈ 0.001 s"      # the EMPS's median step
+    assert format_period(0.1, "h", "") == "h=0.1 s"

@@ -175,7 +175,7 @@ def _emit_json(result: Any, source: dict[str, Any], written: list[str]) -> None:
 def _fit_csv(args: argparse.Namespace) -> int:
     from motorid.analysis import fit_records_of, with_orders
     from motorid.config import FitConfig
-    from motorid.report import print_results
+    from motorid.report import format_period, print_results
     from motorid.session import write_json_atomic
 
     fit = with_orders(FitConfig(), args.orders, args.method)
@@ -183,6 +183,7 @@ def _fit_csv(args: argparse.Namespace) -> int:
     records, dt = _csv_records(args, args.csv)
     with quiet_numerics():
         result = fit_records_of(records, fit, dt, detrend=args.detrend)
+        result.speed_unit = None       # a CSV file does not declare the unit of y
         why = nothing_fitted(result)
         if why is not None:
             raise UsageError(f"{args.csv}: {why}")
@@ -201,7 +202,7 @@ def _fit_csv(args: argparse.Namespace) -> int:
     n = int(sum(result.n_samples))
     experiments = f", {len(records)} experiments" if len(records) > 1 else ""
     print_results(result, title=f"{Path(args.csv).name}: {n} samples{experiments}, "
-                                f"dt = {result.dt:g} s")
+                                f"{format_period(result.dt)}")
     if save is not None:
         print(f"models written to {args.save}")
     return EXIT_OK

@@ -234,6 +234,7 @@ def _fit_csv(args: argparse.Namespace) -> int:
     from motorid.datasheet import card_json
     from motorid.ident import Experiment
     from motorid.ident.physical import fit_physical
+    from motorid.report import format_period
     from motorid.session import write_json_atomic
 
     if not args.u or not args.y:
@@ -271,7 +272,7 @@ def _fit_csv(args: argparse.Namespace) -> int:
     structure = structure_from_args(args, args.measurement or "speed")
     known = _known(args, structure)
     print(f"fitting the physical model to {Path(args.csv).name}: {len(u)} samples, "
-          f"dt = {dt:g} s …", file=sys.stderr)
+          f"{format_period(dt)} …", file=sys.stderr)
     model = fit_physical(pieces, structure, known)
     notes = [] if len(pieces) == 1 else [f"the time column has {len(pieces) - 1} gap(s): "
                                          f"{len(pieces)} pieces, each simulated from rest"]
