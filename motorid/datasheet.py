@@ -191,10 +191,33 @@ def card_text(model: PhysicalModel, *, no_load_at: float | None = None) -> str:
     lines.append(fmt(head))
     lines.append(fmt(["-" * w for w in widths]))
     lines += [fmt(c) for c in table]
+    warning = contradicted_line(model)
+    if warning:
+        lines += ["", warning]
     lines += _undetermined_lines(model)
     lines.append("")
     lines += _fit_lines(model)
     return "\n".join(lines)
+
+
+CONTRADICTED_Z = 3.0
+"""An estimate this many standard deviations from the true value, with values given as known,
+makes the card question those values."""
+
+
+def contradicted_line(model: PhysicalModel) -> str | None:
+    """When the truth is known (a simulated rig) and estimates lie more than
+    :data:`CONTRADICTED_Z` standard deviations from it while some values were given as known:
+    one sentence saying that a given value is the likely cause (``None`` otherwise)."""
+    given = [n for n, q in model.parameters.items() if q.status == "known"]
+    off = [(n, q.z) for n, q in model.parameters.items()
+           if q.status == "estimated" and q.z is not None and abs(q.z) > CONTRADICTED_Z]
+    if not given or not off:
+        return None
+    far = ", ".join(f"{n} {z:+.0f}σ" for n, z in off)
+    values = ", ".join(f"{n}={model.parameters[n].value:g}" for n in given)
+    return (f"Against the true values, {far}: a value given as known ({values}) is likely "
+            "wrong — the fit holds it fixed and the others absorb its error.")
 
 
 def _undetermined_lines(model: PhysicalModel) -> list[str]:
@@ -227,6 +250,9 @@ def card_markdown(model: PhysicalModel, *, no_load_at: float | None = None) -> s
         cells.append(r.status)
         lines.append("| " + " | ".join(c or " " for c in cells) + " |")
     lines.append("")
+    warning = contradicted_line(model)
+    if warning:
+        lines += [f"**{warning}**", ""]
     und = _undetermined_lines(model)
     if und:
         lines += [ln.strip() if not ln.startswith("  ") else f"- {ln.strip()}" for ln in und[1:]]

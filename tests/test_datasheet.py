@@ -65,3 +65,17 @@ def test_format_value_prefixes_and_digits():
     assert format_value(0.02, 0.0003, "N·m") == ("20.00", "0.30", "mN·m")
     assert format_value(95.49, 0.013, "rpm/V") == ("95.490", "0.013", "rpm/V")
     assert format_value(None, None, "Ω") == ("—", "", "Ω")
+
+
+def test_a_known_value_the_truth_contradicts_is_flagged():
+    u = np.repeat(np.random.default_rng(0).choice([3.0, 9.0], 200), 10)
+    y = simulate_physical(Structure(), TRUTH, u, 1e-3)
+    y = y + 0.02 * np.random.default_rng(1).standard_normal(len(y))
+    # b = 0 given, while the motor's b is 1e-5 (0.3 % of the damping): K and J absorb it
+    wrong = fit_physical(Experiment(u, y, 1e-3), known={"R": 3.0, "b": 0.0}, true=TRUTH)
+    assert abs(wrong["K"].z) > 100 and abs(wrong["J"].z) > 10
+    line = "a value given as known (R=3, b=0) is likely wrong"
+    assert line in card_text(wrong) and line in card_markdown(wrong)
+    assert "K +" in card_text(wrong).split("Against the true values, ")[1]
+    right = fit_physical(Experiment(u, y, 1e-3), known={"R": 3.0, "b": 1e-5}, true=TRUTH)
+    assert "likely wrong" not in card_text(right) and "likely wrong" not in card_markdown(right)
