@@ -198,6 +198,8 @@ class StudyResult:
     """``(t, u, y)`` of one recorded experiment, for the report's plot of one experiment."""
     not_at_rest: list[dict[str, Any]] = field(default_factory=list)
     """Experiments whose first sample shows the motor still turning (see :data:`REST_TOLERANCE`)."""
+    speed_unit: str | None = "rad/s"
+    """Unit of the measured speed y (``None``: a CSV file's own, not declared)."""
     initial_states: dict[str, int] = field(default_factory=dict)
     """Pieces fitted with their initial state estimated: ``after_gap`` (a piece after lost
     samples), ``not_at_rest`` (an experiment's first piece with the motor still turning,
@@ -558,7 +560,7 @@ def session_records(data: SessionData) -> list[ExperimentRecord]:
     for i, ex in enumerate(data.experiments()):
         g = gaps_meta[i] if i < len(gaps_meta) else ex.gaps
         records.append(ExperimentRecord(ex.experiment_id, None, ex.k, ex.t, ex.u, ex.y,
-                                        gaps=int(g)))
+                                        gaps=int(g), i=ex.i, r=ex.r))
     return records
 
 
@@ -781,7 +783,9 @@ def fit_csv(path: str | Path, u: str, y: str, fit: FitConfig, *, dt: float | Non
     """
     records, dt = read_csv_records(path, u, y, dt=dt, t=t, derivative=derivative,
                                    experiment=experiment)
-    return fit_records_of(records, fit, dt, detrend=detrend)
+    result = fit_records_of(records, fit, dt, detrend=detrend)
+    result.speed_unit = None       # a CSV file does not declare the unit of y
+    return result
 
 
 def fit_records_of(records: Sequence[ExperimentRecord], fit: FitConfig, dt: float, *,

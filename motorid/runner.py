@@ -11,6 +11,10 @@ the wall clock, the experiments that ended within the last 0.2 s are fitted toge
 batched call before the sinks hear of them. At the end :func:`motorid.analysis.analyse` fits
 the pooled estimators on the same records, reusing their per-experiment fits.
 
+The motor current is recorded whenever the device has a current channel (its INFO says
+so) and ``[experiment] current`` is not ``false``; ``RunContext.channels`` then holds
+``"i"`` and every record carries ``i``.
+
 Data flows one way: transport → runner → sinks; nothing a sink does reaches back.
 """
 
@@ -18,13 +22,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from motorid import ident
 from motorid.analysis import StudyResult, analyse, fit_records, param_names
 from motorid.config import Config
+from motorid.signals import Excitation
 from motorid.sink import ExperimentRecord, LiveEstimate, RunContext, Sink
+from motorid.speed_loop import SpeedLoopGains
 from motorid.transport.base import (
     ExperimentRequest,
     ExperimentStats,
@@ -33,11 +40,21 @@ from motorid.transport.base import (
     TransportError,
 )
 
-__all__ = ["Runner", "VoltageLimitExceeded", "FIT_BATCH_SECONDS", "FIT_BATCH_MAX"]
+__all__ = ["Runner", "ClosedLoopPlan", "VoltageLimitExceeded", "FIT_BATCH_SECONDS", "FIT_BATCH_MAX"]
 
 FIT_BATCH_SECONDS = 0.2
 FIT_BATCH_MAX = 512
 """Faster than real time, per-experiment fits are batched at most this often / this many."""
+
+
+@dataclass(frozen=True)
+class ClosedLoopPlan:
+    """A closed-loop study: the setpoint the device generates (rad/s) and the gains of
+    its PI speed loop, within ``voltage_limit`` V."""
+
+    setpoint: Excitation
+    gains: SpeedLoopGains
+    voltage_limit: float
 
 
 class VoltageLimitExceeded(RuntimeError):
@@ -76,6 +93,9 @@ class Runner:
         Every consumer of the run, called in this order (see :mod:`motorid.sink`).
     rls_forgetting : float
         Forgetting factor of the live recursive estimate.
+    closed_loop : ClosedLoopPlan, optional
+        Run every experiment in closed loop: the device's PI speed loop with these gains,
+        following this setpoint (instead of the config's excitation).
 
     Notes
     -----
@@ -87,8 +107,10 @@ class Runner:
     """
 
     def __init__(self, transport: Transport, config: Config, sinks: Sequence[Sink] = (),
-                 rls_forgetting: float = 1.0) -> None:
+                 rls_forgetting: float = 1.0, closed_loop: ClosedLoopPlan | None = None
+                 ) -> None:
         self.transport = transport
+        self.closed_loop = closed_loop
         self.config = config
         self.sinks = list(sinks)
         self.rls_forgetting = rls_forgetting
@@ -110,9 +132,12 @@ class Runner:
         info = self.transport.open()
         virtual = bool(info.extra.get("virtual_time"))
         true_model = self.transport.true_model(ex.sample_period)
+        current = ex.current and info.supports("current")
         ctx = RunContext(info, cfg, ex.sample_period, param_names(fit.na, fit.nb),
                          list(fit.methods), max(fit.na, fit.nb + fit.nk - 1), true_model,
-                         realtime=not virtual)
+                         realtime=not virtual,
+                         channels=(("i",) if current else ()) + (("r",) if self.closed_loop
+                                                                  else ()))
         self._welford = _Welford(fit.na + fit.nb)
         rls = ident.RecursiveLeastSquares(fit.na, fit.nb, fit.nk, forgetting=self.rls_forgetting)
         running: int | None = None  # the experiment in progress, for an abort's counts
@@ -125,8 +150,7 @@ class Runner:
                 if e > 0 and ex.rest > 0 and not virtual:
                     self.transport.zero_output()
                     time.sleep(ex.rest)
-                request = ExperimentRequest(e, ex.sample_period, ex.samples, cfg.excitation,
-                                            ex.voltage_limit, ex.block_size)
+                request = self._request(e, current)
                 blocks: list[SampleBlock] = []
                 rls.new_experiment()
                 expected_k = 0
@@ -142,6 +166,8 @@ class Runner:
                     blocks.append(block)
                 running = None
                 record = ExperimentRecord.from_blocks(e, blocks, self.transport.last_stats)
+                if not current:
+                    record.i = None  # not asked for ([experiment] current, --no-current)
                 self.records.append(record)
                 rls_theta = np.array(rls.theta, dtype=float)
                 pending.append((record, rls_theta if np.isfinite(rls_theta).all() else None))
@@ -168,6 +194,17 @@ class Runner:
         for s in self.sinks:
             s.finish(result)
         return result
+
+    def _request(self, e: int, current: bool) -> ExperimentRequest:
+        ex = self.config.experiment
+        plan = self.closed_loop
+        if plan is None:
+            return ExperimentRequest(e, ex.sample_period, ex.samples, self.config.excitation,
+                                     ex.voltage_limit, ex.block_size, current=current)
+        # block_size 0: the transport fits the block to the wider rows (setpoint column)
+        return ExperimentRequest(e, ex.sample_period, ex.samples, plan.setpoint,
+                                 min(plan.voltage_limit, ex.voltage_limit), 0,
+                                 current=current, mode="closed_loop", controller=plan.gains)
 
     def _check_limit(self, e: int, block: SampleBlock) -> None:
         limit = self.config.experiment.voltage_limit

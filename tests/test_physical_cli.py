@@ -23,9 +23,10 @@ def motorid(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def physical_session(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     cwd = tmp_path_factory.mktemp("run")
+    # speed only (the sim has a current channel, which would determine everything)
     r = motorid("run", "--sim", "--config", "uno-physical", "--experiments", "3", "--no-plots",
                 "--model", "physical", "--friction", "--deadzone", "--known", "R=3",
-                "--out", "out", cwd=cwd)
+                "--no-current", "--out", "out", cwd=cwd)
     assert r.returncode == 0, r.stderr
     (folder,) = (cwd / "out").iterdir()
     return folder, r
@@ -68,6 +69,60 @@ def test_fit_session_again_with_more_knowledge(physical_session, tmp_path):
     # with b given, K, J and Fc follow
     for name, true in (("K", 0.1), ("J", 2e-4), ("Fc", 0.02)):
         assert p[name]["status"] == "estimated"
+        assert abs(p[name]["value"] - true) < 4 * p[name]["std"], name
+
+
+def test_models_json_holds_no_number_for_what_speed_alone_leaves_open(physical_session,
+                                                                      tmp_path):
+    import shutil
+
+    folder = tmp_path / "session"
+    shutil.copytree(physical_session[0], folder)
+    r = motorid("fit", str(folder), "--model", "physical", "--no-plots", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    phys = json.loads((folder / "models.json").read_text())["physical"]
+    for name in ("R", "L", "K", "J", "b"):           # speed alone, nothing known
+        assert phys["parameters"][name]["status"] == "not determined"
+        assert phys["parameters"][name]["value"] is None
+        assert phys["point"][name] is None, name
+    assert all(v is None for row in phys["covariance"] for v in row)
+    assert phys["derived"]["gain"]["value"] > 0      # the combinations are still there
+
+
+def test_fit_csv_with_a_current_column_determines_the_resistance_and_inductance(tmp_path,
+                                                                                capsys):
+    import dataclasses
+
+    import numpy as np
+
+    from motorid.cli import main
+    from motorid.config import load_config
+    from motorid.rig import MotorRig
+
+    uno = load_config("uno-physical")
+    rig = MotorRig(uno.sim.motor, 1e-3, dataclasses.replace(uno.sim.rig, encoder_cpr=0,
+                                                            pwm_max=0), seed=3)
+    exc = dataclasses.replace(uno.excitation, low=-4.0, high=9.0, seed=3)
+    u = rig.applied_voltage(exc.generate(3000, 1e-3))
+    rig.start_experiment()
+    smp = rig.sample(u)
+    rng = np.random.default_rng(3)
+    y = smp.y + 0.5 * rng.standard_normal(len(u))          # rad/s
+    i = smp.i + 0.01 * rng.standard_normal(len(u))         # A
+    t = 5.0 + 1e-3 * np.arange(len(u))
+    csv = tmp_path / "rig.csv"
+    np.savetxt(csv, np.column_stack([t, u, np.zeros_like(u), y, i]), delimiter=",",
+               header="time,volts,spare,speed,amps", comments="")
+    out = tmp_path / "model.json"
+    code = main(["fit", "--csv", str(csv), "--u", "volts", "--y", "speed", "--t", "time",
+                 "--i", "amps", "--model", "physical", "--friction", "--deadzone",
+                 "--save", str(out)])
+    assert code == 0
+    assert "armature resistance" in capsys.readouterr().out
+    p = json.loads(out.read_text())["physical"]["parameters"]
+    for name, true, rel in (("R", 3.0, 0.01), ("L", 1.5e-3, 0.05), ("K", 0.1, 0.01)):
+        assert p[name]["status"] == "estimated", name     # speed alone leaves them open
+        assert abs(p[name]["value"] / true - 1) < rel, (name, p[name]["value"])
         assert abs(p[name]["value"] - true) < 4 * p[name]["std"], name
 
 
