@@ -847,7 +847,6 @@ def _metrics(result: StudyResult, data: list, true: Any) -> dict[str, dict[str, 
     if true is not None:
         models = {"true": true, **models}
     groups = [ident.Experiment(u, y, data[0].dt, at_rest=rest) for u, y, rest in _by_length(data)]
-    y_all = np.concatenate([g.y.ravel() for g in groups])
     n_step = result.step_samples
     y_true_step = true.step_response(n_step) if true is not None else None
     for name, m in models.items():
@@ -857,8 +856,7 @@ def _metrics(result: StudyResult, data: list, true: Any) -> dict[str, dict[str, 
         try:
             row["rmse_prediction"] = _num(metrics.rmse_prediction(m, groups))
             row["rmse_simulation"] = _num(metrics.rmse_simulation(m, groups))
-            y_sim = np.concatenate([metrics.simulation(m, g).ravel() for g in groups])
-            row["fit_percent"] = _num(metrics.fit_percent(y_all, y_sim))
+            row["fit_percent"] = _num(metrics.simulation_fit_percent(m, groups))
         except (ValueError, np.linalg.LinAlgError) as err:
             row["error"] = str(err)
         row["static_gain"] = _num(m.static_gain)

@@ -329,6 +329,20 @@ class Plan:
                 else self.recommendation.to_dict(), "notes": list(self.notes)}
 
 
+def _longer_reason(best: Prediction, fewest: Prediction, target: float) -> str:
+    """Why the recommendation is longer than the design that meets the target in the
+    fewest samples: that design leaves a pole above :data:`POLE_STD_LIMIT`."""
+    ps = np.nan_to_num(fewest.pole_std, nan=np.inf)
+    i = int(np.argmax(ps))
+    pole = math.exp(-fewest.dt / fewest.time_constants[i])
+    return (f"the recommendation takes {best.total_samples:,} samples, not the "
+            f"{fewest.total_samples:,} of {fewest.kind}, {fewest.experiments:,} × "
+            f"{fewest.samples:,}, that meets the {100 * target:g} % target: there the pole at "
+            f"z = {pole:.4g} (τ{i + 1}) has a standard deviation of {ps[i]:.3g}, and every "
+            f"pole must be determined to {POLE_STD_LIMIT:g} for this linearised prediction "
+            "to hold (an OE fit beyond it can wander to other poles)")
+
+
 def _prediction(cfg: Config, model: Model, kind: str, samples: int, experiments: int,
                 noise: Noise | None, rig: Any = None) -> Prediction:
     u = design_input(cfg, kind, samples, rig)
@@ -404,7 +418,7 @@ def plan(cfg: Config, *, model: Model | None = None, noise: Noise | None = None,
             rows.append(_prediction(cfg, model, k, n_samples, n_exp, noise, rig))
         except (ConfigError, ValueError) as err:
             refused[k] = str(err)
-    candidates = []
+    candidates, unconstrained = [], []
     shortest = max(MIN_SAMPLES, 2 * (model.na + model.nb) + model.orders.first_row)
     longest = MAX_SAMPLES
     if (noise.quantum if noise is not None else cfg.sim.rig.encoder_cpr):
@@ -422,9 +436,14 @@ def plan(cfg: Config, *, model: Model | None = None, noise: Noise | None = None,
             if not math.isfinite(one.relative):
                 continue
             design = one.scaled(one.experiments_for(target))
+            if np.all(np.isfinite(design.time_constants)):
+                unconstrained.append(design)
             while not design.linear and design.experiments < 10**7:
                 design = one.scaled(2 * design.experiments)   # until every pole is pinned
             if design.linear:
                 candidates.append(design)
     best = min(candidates, key=lambda p: (p.total_samples, p.experiments), default=None)
+    fewest = min(unconstrained, key=lambda p: (p.total_samples, p.experiments), default=None)
+    if best is not None and fewest is not None and fewest.total_samples < best.total_samples:
+        notes.append(_longer_reason(best, fewest, target))
     return Plan(cfg.name, source or "the given model", model, target, rows, refused, best, notes)

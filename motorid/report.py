@@ -1,7 +1,8 @@
 """Presenting a study: the console table, ``report.md`` and its PNG plots (matplotlib).
 
 The table puts, for every estimate, ``theta`` (motorid's convention ``[a1 … a_na, b1 …
-b_nb]``), its RMSE of one-step prediction and of simulation on all the data, the static gain
+b_nb]``), its RMSE of one-step prediction and of simulation and its simulation fit % on
+the fitted rows of all the data, the static gain
 and, for simulated rigs, the distance to the true parameters. For the paper's config it
 also shows the paper's own eq. (14)–(16) (converted from its ``P = [−a1, −a2, b1, b2]``).
 """
@@ -156,7 +157,8 @@ def print_results(result: StudyResult, console: Any = None, title: str | None = 
     console.print(table)
     console.print("[dim]θ ± one standard deviation from each estimate's covariance (the "
                   "mean's: its standard error); fit % is the NRMSE fit of the simulation "
-                  "from u on all the data (100 % = perfect).[/dim]")
+                  "from u (100 % = perfect), scored like RMSE sim: on the fitted rows, a "
+                  "record not at rest from its estimated initial state.[/dim]")
     if result.paper:
         console.print("[dim]The paper prints P = [−a1, −a2, b1, b2]; its rows are converted to "
                       "θ. Its RMSE is of prediction; ours (RMSE pred) is of one-step "

@@ -195,6 +195,22 @@ def test_detrend_on_the_dc_motor_generator_file(datasets_dir, tmp_path, capsys):
         raw["validation"]["models"]["oe"]["fit_percent"] + 10
 
 
+def test_the_fit_percent_of_a_detrended_file_is_scored_from_its_estimated_state(
+        datasets_dir, tmp_path, capsys):
+    # detrended, the record does not start at rest: its first samples are the initial
+    # state's own past, and scoring an extrapolation there gave OE −96.7 %
+    path = datasets_dir / "dcmotor-generator" / "decimated500.csv"
+    assert main(["fit", "--csv", str(path), "--u", "x_input", "--y", "y_output", "--dt", "1",
+                 "--detrend", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    fits = {name: row["fit_percent"] for name, row in doc["metrics"].items()}
+    assert fits == pytest.approx({"arx": 54.282, "iv": 54.654, "sriv": 54.588, "oe": 54.862},
+                                 abs=0.01)
+    rmse = doc["metrics"]["oe"]["rmse_simulation"]
+    y = np.loadtxt(path, delimiter=",", skiprows=2)[2:, 2]      # OE (2, 2, 1): rows k ≥ 2
+    assert fits["oe"] == pytest.approx(100 * (1 - rmse / np.std(y)), abs=1e-6)
+
+
 def test_fit_json_is_strict_and_documented_keys_are_there(tmp_path, capsys):
     u, y = _paper_prbs(1000, 3)
     _write_csv(tmp_path / "d.csv", {"u": u, "y": y})

@@ -96,3 +96,7 @@ def test_a_csv_with_one_sample_lost_every_30_is_fitted_without_bias(tmp_path):
     err = np.abs(np.array(oe["theta"]) - TRUTH.theta) / np.sqrt(np.diag(oe["covariance"]))
     assert np.all(err < 4), err
     assert m["initial_states"]["after_gap"] == 99 and oe["initial_states"] == 99
+    # fit % is scored like RMSE sim: on the fitted rows, each piece from its estimated
+    # state (it read 75.0 % when each piece's first samples got an extrapolated transient)
+    assert m["metrics"]["oe"]["fit_percent"] == pytest.approx(97.408, abs=0.01)
+    assert m["metrics"]["arx"]["fit_percent"] == pytest.approx(97.269, abs=0.01)

@@ -136,3 +136,30 @@ def test_plan_for_a_sessions_identified_model(tmp_path, capsys):
     assert doc["designs"][0]["experiments"] == 20
     np.testing.assert_allclose(doc["designs"][0]["theta_std"],
                                np.sqrt(np.diag(fitted["covariance"])), rtol=1e-6)
+
+
+def test_a_longer_recommendation_says_which_pole_rule_made_it_longer(capsys):
+    # on the uno rig one 125-sample PRBS meets 0.5 % on the gain and τ1, but leaves the
+    # electrical pole's standard deviation at 0.98: the plan must say so, not just
+    # recommend 256 times as many samples
+    argv = ["plan", "--config", "uno", "--excitation", "prbs", "step", "--experiments", "5",
+            "--target", "0.5%"]
+    assert main([*argv, "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    best = doc["recommendation"]
+    why = [n for n in doc["notes"] if n.startswith("the recommendation takes")]
+    assert len(why) == 1
+    assert why[0].startswith(f"the recommendation takes {best['total_samples']:,} samples, "
+                             "not the 125 of prbs, 1 × 125, that meets the 0.5 % target")
+    assert "pole at z = 0.1376 (τ2) has a standard deviation of 0.979" in why[0]
+    assert "every pole must be determined to 0.05" in why[0]
+    assert max(best["pole_std"]) <= 0.05
+    assert main(argv) == 0
+    lines = [x for x in capsys.readouterr().out.splitlines() if "recommendation takes" in x]
+    assert lines == [f"Note: {why[0]}"]
+
+
+def test_no_reason_is_given_when_the_fewest_samples_already_pin_every_pole(capsys):
+    assert main(["plan", "--config", "paper", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert not [n for n in doc["notes"] if n.startswith("the recommendation takes")]

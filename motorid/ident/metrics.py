@@ -34,7 +34,8 @@ from motorid.ident.initial_state import fit_transient, transient_basis
 from motorid.ident.model import Model
 
 __all__ = [
-    "rmse", "fit_percent", "rmse_prediction", "rmse_simulation", "residuals", "simulation",
+    "rmse", "fit_percent", "rmse_prediction", "rmse_simulation", "simulation_fit_percent",
+    "residuals", "simulation",
     "CorrelationTest", "whiteness_test", "cross_correlation_test", "feedback_test",
     "integrator_test", "aic", "bic", "fpe", "OrderSelection", "select_order",
     "COST_RATIO_WARNING", "FEEDBACK_P_VALUE",
@@ -136,6 +137,27 @@ def rmse_prediction(model: Model, experiments: Experiment | Sequence[Experiment]
 def rmse_simulation(model: Model, experiments: Experiment | Sequence[Experiment]) -> float:
     """RMSE of the simulation from the input alone (fitted rows; see :func:`simulation`)."""
     return _rmse_over(model, experiments, "simulation")
+
+
+def simulation_fit_percent(model: Model,
+                           experiments: Experiment | Sequence[Experiment]) -> float:
+    """NRMSE fit (:func:`fit_percent`) of the simulation over every experiment.
+
+    Scored on the rows :func:`rmse_simulation` scores (``k ≥ max(na, nk + nb − 1)``) and
+    with the same simulation: from rest, or from the estimated initial state of a record
+    marked ``at_rest=False``. The first samples of such a record are that state's own
+    past, which the model cannot simulate; counting them would score an extrapolation.
+
+    Raises
+    ------
+    ValueError
+        The output is constant on those rows.
+    """
+    k0 = _rows(model)
+    items = as_experiments(experiments)
+    r = np.concatenate([np.ravel(residuals(model, e, "simulation")) for e in items])
+    y = np.concatenate([np.ravel(np.asarray(e.y, dtype=float)[..., k0:]) for e in items])
+    return fit_percent(y, y - r)
 
 
 @dataclass(frozen=True)
