@@ -60,6 +60,7 @@ __all__ = [
     "validation_rows",
     "validate_result",
     "VALIDATION_COLUMNS",
+    "validation_notes",
     "PAPER_RESULTS",
     "LABELS",
     "RunningEstimates",
@@ -478,6 +479,20 @@ def validation_rows(result: StudyResult) -> list[tuple[str, list[str]]]:
         out.append((name, [fit_pct, f"{v['rmse_simulation']:.4g}", fmt_p(v["whiteness"]),
                            fmt_p(v["independence"])]))
     return out
+
+
+def validation_notes(result: StudyResult) -> list[str]:
+    """One line per reason a validation test is not given (the "—" cells of
+    :func:`validation_rows`), each naming the estimates it applies to."""
+    if not result.validation:
+        return []
+    reasons: dict[tuple[str, str], list[str]] = {}
+    for name, v in result.validation["models"].items():
+        for test in ("whiteness", "independence"):
+            why = v.get(f"{test}_reason")
+            if v.get(test) is None and why:
+                reasons.setdefault((test, why), []).append(name)
+    return [f"{test} ({', '.join(names)}): {why}" for (test, why), names in reasons.items()]
 
 
 def validate_result(result: StudyResult, records: Sequence[ExperimentRecord], dt: float,

@@ -22,6 +22,7 @@ from motorid.analysis import (
     StudyResult,
     StudyViews,
     Validation,
+    validation_notes,
     validation_rows,
     warning_lines,
 )
@@ -179,6 +180,8 @@ def print_results(result: StudyResult, console: Any = None, title: str | None = 
         for name, cells in validation_rows(result):
             vt.add_row(SHORT.get(name, name), *cells)
         console.print(vt)
+        for line in validation_notes(result):
+            console.print(f"[dim]{escape(line)}[/dim]", soft_wrap=True)
     for line in warning_lines(result):       # one line each, wrapped by the terminal
         console.print(f"[yellow]Warning:[/yellow] {escape(line)}", soft_wrap=True)
 
@@ -784,6 +787,9 @@ def write_report(folder: Path, result: StudyResult, meta: dict[str, Any],
         lines += [f"| {LABELS.get(n, n)} | " + " | ".join(c) + " |"
                   for n, c in validation_rows(result)]
         lines.append("")
+        notes = validation_notes(result)
+        if notes:
+            lines += [f"- {n}" for n in notes] + [""]
     warnings = warning_lines(result)
     if warnings:
         lines += ["## Warnings", ""] + [f"- {w}" for w in warnings] + [""]

@@ -7,6 +7,7 @@ import json
 import pytest
 
 from motorid.cli import main
+from motorid.ident.validation import CONSTANT_INPUT
 
 
 @pytest.fixture(scope="module")
@@ -34,6 +35,15 @@ def test_refit_validated_on_another_session_reports_everywhere(two_sessions, cap
                                                                    rel=0.05)
     report = (train / "report.md").read_text()
     assert f"## Validation on {test}" in report and "| output error (OE) |" in report
+    # a step session's input is constant on the scored rows: the independence test has
+    # no degrees of freedom, and the table, models.json and report.md say so
+    for name, row in v["models"].items():
+        assert row["independence"] is None and row["whiteness_reason"] is None, name
+        assert row["independence_reason"] == CONSTANT_INPUT, name
+    names = ", ".join(v["models"])
+    line = f"independence ({names}): {CONSTANT_INPUT}"
+    assert line in printed.splitlines()
+    assert f"- {line}" in report.splitlines()
 
 
 def test_refit_json_replaces_the_table(two_sessions, capsys):

@@ -29,10 +29,16 @@ from motorid.ident.metrics import (
 )
 from motorid.ident.model import Model
 
-__all__ = ["validate", "TEST_LEVEL"]
+__all__ = ["validate", "TEST_LEVEL", "CONSTANT_INPUT"]
 
 TEST_LEVEL = 0.01
 """A residual test fails below this p-value."""
+
+CONSTANT_INPUT = ("not tested: the input is constant on the scored rows (a step is not rich "
+                  "enough: its cross-correlation with past inputs is the residuals' mean at "
+                  "every lag, no degrees of freedom); validate on a PRBS, multisine or chirp "
+                  "record")
+"""Why the independence test is not given on a step record."""
 
 
 def _test(test: Any) -> dict[str, Any]:
@@ -58,7 +64,9 @@ def validate(model: Model, experiments: Experiment | Sequence[Experiment],
     dict
         ``fit_percent``, ``rmse_simulation``, ``n_samples``, and ``whiteness`` and
         ``independence``: ``{"lags": [first, last], "statistic", "p_value", "passed",
-        "max_correlation", "bound"}`` (None when the records are too short to test).
+        "max_correlation", "bound"}``, or None with the reason in ``whiteness_reason`` and
+        ``independence_reason`` (records too short, residuals all zero, or, for
+        independence, an input constant on the scored rows: :data:`CONSTANT_INPUT`).
 
     Raises
     ------
@@ -88,10 +96,18 @@ def validate(model: Model, experiments: Experiment | Sequence[Experiment],
         "rmse_simulation": float(np.sqrt(np.mean(r_all**2))),
         "fit_percent": float(fit_percent(y_all, y_all - r_all)) if np.ptp(y_all) > 0 else None,
         "whiteness": None, "independence": None,
+        "whiteness_reason": None, "independence_reason": None,
     }
     n_lags = min(lags, min(len(r) for r in res) - 1)
-    if n_lags >= 1 and np.any(r_all):
+    if n_lags < 1:
+        why = f"the records are too short to test (at most {k0 + 2} samples)"
+        out["whiteness_reason"] = out["independence_reason"] = why
+    elif not np.any(r_all):
+        out["whiteness_reason"] = out["independence_reason"] = "the residuals are all zero"
+    else:
         out["whiteness"] = _test(whiteness_test(res, n_lags))
         if any(np.ptp(u) > 0 for u in us):
             out["independence"] = _test(cross_correlation_test(res, us, n_lags))
+        else:
+            out["independence_reason"] = CONSTANT_INPUT
     return out
