@@ -11,6 +11,8 @@ each case and the ratio new / old per round and its median.
 Cases (the paper's system and step design, σ = 0.012):
 
 - ``fit_each(method="oe")`` on 2,000 experiments × 32 samples (batched Gauss–Newton);
+- the same with ``max_iterations=30``, the earlier code's default (the fits it stopped
+  there, unconverged, now go on: this row shows the cost of the rest of the changes);
 - pooled ``fit(method="oe")`` on the paper's study, 200 experiments × 32 samples;
 - ``fit_each(method="sriv")`` on the same 2,000 experiments.
 
@@ -67,16 +69,19 @@ def best(fn):
 
 
 t_oe, oe = best(lambda: fit_each(batch, method="oe"))
+t_cap, _ = best(lambda: fit_each(batch, method="oe", max_iterations=30))
 t_pool, pool = best(lambda: fit(study, method="oe"))
 t_sriv, _ = best(lambda: fit_each(batch, method="sriv"))
 iters = getattr(oe, "iterations", None)
 print(json.dumps({"motorid": motorid.__file__, "oe_each": t_oe, "oe_pooled": t_pool,
-                  "sriv_each": t_sriv, "oe_each_theta": np.asarray(oe.theta).tolist(),
+                  "sriv_each": t_sriv, "oe_each_30": t_cap,
+                  "oe_each_theta": np.asarray(oe.theta).tolist(),
                   "oe_each_iterations": None if iters is None else float(np.mean(iters)),
                   "oe_pooled_theta": [float(x) for x in pool.theta]}))
 """
 
-CASES = (("oe_each", "OE fit_each, 2,000 × 32"), ("oe_pooled", "pooled OE, 200 × 32 study"),
+CASES = (("oe_each", "OE fit_each, 2,000 × 32"),
+         ("oe_each_30", "  the same, ≤ 30 iterations"), ("oe_pooled", "pooled OE, 200 × 32 study"),
          ("sriv_each", "SRIV fit_each, 2,000 × 32"))
 
 
