@@ -483,7 +483,8 @@ def validation_rows(result: StudyResult) -> list[tuple[str, list[str]]]:
 
 def validation_notes(result: StudyResult) -> list[str]:
     """One line per reason a validation test is not given (the "—" cells of
-    :func:`validation_rows`), each naming the estimates it applies to."""
+    :func:`validation_rows`), each naming the estimates it applies to (their keys, or
+    "every estimate")."""
     if not result.validation:
         return []
     reasons: dict[tuple[str, str], list[str]] = {}
@@ -492,7 +493,9 @@ def validation_notes(result: StudyResult) -> list[str]:
             why = v.get(f"{test}_reason")
             if v.get(test) is None and why:
                 reasons.setdefault((test, why), []).append(name)
-    return [f"{test} ({', '.join(names)}): {why}" for (test, why), names in reasons.items()]
+    every = len(result.validation["models"])
+    return [f"{test} p — ({'every estimate' if len(names) == every else ', '.join(names)}): "
+            f"{why}" for (test, why), names in reasons.items()]
 
 
 def validate_result(result: StudyResult, records: Sequence[ExperimentRecord], dt: float,

@@ -40,8 +40,7 @@ def test_refit_validated_on_another_session_reports_everywhere(two_sessions, cap
     for name, row in v["models"].items():
         assert row["independence"] is None and row["whiteness_reason"] is None, name
         assert row["independence_reason"] == CONSTANT_INPUT, name
-    names = ", ".join(v["models"])
-    line = f"independence ({names}): {CONSTANT_INPUT}"
+    line = f"independence p — (every estimate): {CONSTANT_INPUT}"
     assert line in printed.splitlines()
     assert f"- {line}" in report.splitlines()
 
