@@ -60,6 +60,7 @@ __all__ = [
     "validation_rows",
     "validate_result",
     "VALIDATION_COLUMNS",
+    "validation_notes",
     "PAPER_RESULTS",
     "LABELS",
     "RunningEstimates",
@@ -482,6 +483,23 @@ def validation_rows(result: StudyResult) -> list[tuple[str, list[str]]]:
     return out
 
 
+def validation_notes(result: StudyResult) -> list[str]:
+    """One line per reason a validation test is not given (the "—" cells of
+    :func:`validation_rows`), each naming the estimates it applies to (their keys, or
+    "every estimate")."""
+    if not result.validation:
+        return []
+    reasons: dict[tuple[str, str], list[str]] = {}
+    for name, v in result.validation["models"].items():
+        for test in ("whiteness", "independence"):
+            why = v.get(f"{test}_reason")
+            if v.get(test) is None and why:
+                reasons.setdefault((test, why), []).append(name)
+    every = len(result.validation["models"])
+    return [f"{test} p — ({'every estimate' if len(names) == every else ', '.join(names)}): "
+            f"{why}" for (test, why), names in reasons.items()]
+
+
 def validate_result(result: StudyResult, records: Sequence[ExperimentRecord], dt: float,
                     source: str, moving: Iterable[int] | None = None) -> dict[str, Any]:
     """Score every model of ``result`` on held-out records (written to ``result.validation``).
@@ -851,7 +869,6 @@ def _metrics(result: StudyResult, data: list, true: Any) -> dict[str, dict[str, 
     if true is not None:
         models = {"true": true, **models}
     groups = [ident.Experiment(u, y, data[0].dt, at_rest=rest) for u, y, rest in _by_length(data)]
-    y_all = np.concatenate([g.y.ravel() for g in groups])
     n_step = result.step_samples
     y_true_step = true.step_response(n_step) if true is not None else None
     for name, m in models.items():
@@ -861,8 +878,7 @@ def _metrics(result: StudyResult, data: list, true: Any) -> dict[str, dict[str, 
         try:
             row["rmse_prediction"] = _num(metrics.rmse_prediction(m, groups))
             row["rmse_simulation"] = _num(metrics.rmse_simulation(m, groups))
-            y_sim = np.concatenate([metrics.simulation(m, g).ravel() for g in groups])
-            row["fit_percent"] = _num(metrics.fit_percent(y_all, y_sim))
+            row["fit_percent"] = _num(metrics.simulation_fit_percent(m, groups))
         except (ValueError, np.linalg.LinAlgError) as err:
             row["error"] = str(err)
         row["static_gain"] = _num(m.static_gain)
