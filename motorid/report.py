@@ -1,7 +1,8 @@
 """Presenting a study: the console table, ``report.md`` and its PNG plots (matplotlib).
 
 The table puts, for every estimate, ``theta`` (motorid's convention ``[a1 … a_na, b1 …
-b_nb]``), its RMSE of one-step prediction and of simulation on all the data, the static gain
+b_nb]``), its RMSE of one-step prediction and of simulation and its simulation fit % on
+the fitted rows of all the data, the static gain
 and, for simulated rigs, the distance to the true parameters. For the paper's config it
 also shows the paper's own eq. (14)–(16) (converted from its ``P = [−a1, −a2, b1, b2]``).
 """
@@ -21,6 +22,7 @@ from motorid.analysis import (
     StudyResult,
     StudyViews,
     Validation,
+    validation_notes,
     validation_rows,
     warning_lines,
 )
@@ -185,7 +187,8 @@ def print_results(result: StudyResult, console: Any = None, title: str | None = 
         console.print(table)
     console.print("[dim]θ ± one standard deviation from each estimate's covariance (the "
                   "mean's: its standard error); fit % is the NRMSE fit of the simulation "
-                  "from u on all the data (100 % = perfect).[/dim]")
+                  "from u (100 % = perfect), scored like RMSE sim: on the fitted rows, a "
+                  "record not at rest from its estimated initial state.[/dim]")
     if result.paper:
         console.print("[dim]The paper prints P = [−a1, −a2, b1, b2]; its rows are converted to "
                       "θ. Its RMSE is of prediction; ours (RMSE pred) is of one-step "
@@ -206,6 +209,8 @@ def print_results(result: StudyResult, console: Any = None, title: str | None = 
         for name, cells in validation_rows(result):
             vt.add_row(SHORT.get(name, name), *cells)
         console.print(vt)
+        for line in validation_notes(result):
+            console.print(f"[dim]{escape(line)}[/dim]", soft_wrap=True)
     for line in warning_lines(result):       # one line each, wrapped by the terminal
         console.print(f"[yellow]Warning:[/yellow] {escape(line)}", soft_wrap=True)
 
@@ -828,6 +833,9 @@ def write_report(folder: Path, result: StudyResult, meta: dict[str, Any],
         lines += [f"| {LABELS.get(n, n)} | " + " | ".join(c) + " |"
                   for n, c in validation_rows(result)]
         lines.append("")
+        notes = validation_notes(result)
+        if notes:
+            lines += [f"- {n}" for n in notes] + [""]
     warnings = warning_lines(result)
     if warnings:
         lines += ["## Warnings", ""] + [f"- {w}" for w in warnings] + [""]
