@@ -190,6 +190,19 @@ def test_a_closed_loop_run_carries_setpoints_and_the_setpoint_column():
         build_run(fast, UNO_V2)
 
 
+def test_a_default_block_leaves_room_in_the_frame_for_a_reply():
+    # at 5 kHz a 20 ms block would be 100 rows; in closed loop with the current a row is
+    # 8 bytes and a frame holds 29: by default a block takes 21 (three quarters), so that
+    # an ACK or HEARTBEAT queued beside it does not make the device drop it
+    request = ExperimentRequest(4, 2e-4, 5000, Step(50.0, delay=10), 10.0, mode="closed_loop",
+                                controller=GAINS, current=True)
+    assert build_run(request, UNO_V2).block_size == 21 == 3 * 29 // 4
+    open_loop = ExperimentRequest(4, 2e-4, 5000, Step(5.0), 10.0)
+    assert build_run(open_loop, UNO_V2).block_size == 43 == 3 * 58 // 4
+    explicit = ExperimentRequest(4, 2e-4, 5000, Step(5.0), 10.0, block_size=58)
+    assert build_run(explicit, UNO_V2).block_size == 58
+
+
 def test_a_streamed_run_starts_after_its_lead_and_keeps_blocks_small_for_its_buffer():
     request = ExperimentRequest(5, 0.0005, None, None, 10.0, source=iter([1.0]),
                                 underrun_voltage=-1.0)

@@ -230,7 +230,11 @@ def build_run(request: ExperimentRequest, info: DeviceInfo,
     if request.block_size:
         block = request.block_size
     else:
-        block = default_block_size(request.sample_period, largest)
+        # a block that fills a whole frame fits only an empty transmit buffer, so a reply the
+        # device sends meanwhile (ACK, HEARTBEAT) makes it wait or be dropped at the highest
+        # rates: by default a block takes at most three quarters of a frame's rows
+        block = default_block_size(request.sample_period,
+                                   min(largest, max(1, 3 * max_rows(version, channels) // 4)))
         if request.streamed and info.setpoint_buffer:
             block = max(1, min(block, info.setpoint_buffer // 4))
     if not 1 <= block <= largest:
