@@ -95,8 +95,8 @@ VARIANTS = [
     dict(baud=1_000_000, rate=5000, block=32, current=False),
     dict(baud=1_000_000, rate=5000, block=32, current=True),
     dict(baud=1_000_000, rate=5000, block=8, current=True),
-    dict(baud=1_000_000, rate=5000, block=29, current=True, mode="closed_loop"),
-    dict(baud=1_000_000, rate=5000, block=28, current=True, mode="closed_loop"),
+    dict(baud=1_000_000, rate=5000, block=21, current=True, mode="closed_loop"),  # host default
+    dict(baud=1_000_000, rate=5000, block=16, current=True, mode="closed_loop"),
     dict(baud=1_000_000, rate=5000, block=16, current=True, mode="closed_loop", stream=True),
     dict(baud=1_000_000, rate=5000, block=16, current=True, stream=True),
     dict(baud=115_200, rate=1000, block=32, current=False),
