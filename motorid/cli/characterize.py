@@ -20,6 +20,8 @@ from motorid.cli.common import (
     err,
     load_study_config,
     quiet_numerics,
+    reach_device,
+    stop_code,
 )
 from motorid.interrupts import Terminated
 
@@ -130,15 +132,9 @@ def cmd(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     say = (lambda line: None) if args.quiet else (
         lambda line: print(line, file=sys.stderr, flush=True))
-    try:
-        transport.open()
-    except TransportError as e:
-        transport.close()
-        err(f"{e} (nothing was recorded)")
-        return EXIT_FAILED
-    except (KeyboardInterrupt, Terminated) as stop:
-        transport.close()
-        return _stop_code(stop)
+    code = reach_device(transport)
+    if code is not None:
+        return code
     with transport:
         try:
             session = SessionWriter(args.out, scheme, cfg.to_dict(), command=sys.argv)
@@ -155,7 +151,7 @@ def cmd(args: argparse.Namespace) -> int:
             n = session.meta["samples"]["received"]
             what = "interrupted" if isinstance(stop, KeyboardInterrupt) else str(stop)
             print(f"{what}: output zeroed, {n} samples kept in {session.path}", file=sys.stderr)
-            return _stop_code(stop)
+            return stop_code(stop)
         except TransportError as e:
             err(f"{e} (session {session.path} kept, marked aborted)")
             return EXIT_FAILED
@@ -174,11 +170,6 @@ def cmd(args: argparse.Namespace) -> int:
         print(f"session complete: {session.path}", file=sys.stderr)
     return EXIT_OK
 
-
-def _stop_code(stop: BaseException) -> int:
-    from motorid.cli.common import EXIT_INTERRUPTED
-
-    return stop.exit_code if isinstance(stop, Terminated) else EXIT_INTERRUPTED
 
 
 def _write(session: Any, c: Any, card: dict[str, Any]) -> None:

@@ -125,3 +125,29 @@ def nothing_fitted(result: Any) -> str | None:
     return (f"nothing was fitted: {samples}, and orders {result.na} {result.nb} {result.nk} "
             f"need more than {need} contiguous samples in an experiment; record longer "
             "experiments or lower the orders (--orders NA NB NK)")
+
+
+def stop_code(stop: BaseException) -> int:
+    """The exit status of a command that Ctrl+C (130), SIGTERM (143) or SIGHUP (129) ended."""
+    from motorid.interrupts import Terminated
+
+    return stop.exit_code if isinstance(stop, Terminated) else EXIT_INTERRUPTED
+
+
+def reach_device(transport: Any) -> int | None:
+    """Open ``transport`` before any session folder exists, so that a wrong port or a silent
+    node is one line and leaves no empty session; ``None`` when it is open, else the exit
+    status (the transport closed again)."""
+    from motorid.interrupts import Terminated
+    from motorid.transport import TransportError
+
+    try:
+        transport.open()
+    except TransportError as e:
+        transport.close()
+        err(f"{e} (nothing was recorded)")
+        return EXIT_FAILED
+    except (KeyboardInterrupt, Terminated) as stop:
+        transport.close()
+        return stop_code(stop)
+    return None

@@ -10,13 +10,14 @@ from motorid.argtypes import can_node, count, nonempty, positive_int
 from motorid.cli import physical
 from motorid.cli.common import (
     EXIT_FAILED,
-    EXIT_INTERRUPTED,
     EXIT_OK,
     EXIT_USAGE,
     err,
     load_study_config,
     nothing_fitted,
     quiet_numerics,
+    reach_device,
+    stop_code,
 )
 from motorid.control.quantities import setpoint_profile
 from motorid.interrupts import Terminated
@@ -220,15 +221,9 @@ def cmd(args: argparse.Namespace) -> int:
             return EXIT_USAGE
     # reach the device before a session folder exists: a wrong port or a silent node is one
     # line and no empty session
-    try:
-        transport.open()
-    except TransportError as e:
-        transport.close()
-        err(f"{e} (nothing was recorded)")
-        return EXIT_FAILED
-    except (KeyboardInterrupt, Terminated) as stop:
-        transport.close()
-        return _stop_code(stop)
+    code = reach_device(transport)
+    if code is not None:
+        return code
     if closed is not None:
         from motorid.control import ControllerMismatch
 
@@ -273,7 +268,7 @@ def cmd(args: argparse.Namespace) -> int:
             what = "interrupted" if isinstance(stop, KeyboardInterrupt) else str(stop)
             print(f"{what}: output zeroed, {n} samples kept in {session.path}; "
                   f"fit them with `motorid fit {session.path}`", file=sys.stderr)
-            return _stop_code(stop)
+            return stop_code(stop)
         except (TransportError, VoltageLimitExceeded, SessionError) as e:
             err(f"{e} (session {session.path} kept, marked aborted)")
             return EXIT_FAILED
@@ -338,9 +333,6 @@ def _closed_loop_results(sink: Any, show: bool, code: int) -> int:
     return code
 
 
-def _stop_code(stop: BaseException) -> int:
-    return stop.exit_code if isinstance(stop, Terminated) else EXIT_INTERRUPTED
-
 
 def _write_results(args: argparse.Namespace, session: Any, result: Any, runner: Any,
                    rerun: Any) -> int:
@@ -357,7 +349,7 @@ def _write_results(args: argparse.Namespace, session: Any, result: Any, runner: 
         what = "interrupted" if isinstance(stop, KeyboardInterrupt) else str(stop)
         print(f"{what} while writing the results; the session {session.path} is complete "
               f"and {refit}", file=sys.stderr)
-        return _stop_code(stop)
+        return stop_code(stop)
     except OSError as e:
         err(f"{e}; the session {session.path} is complete and {refit}")
         return EXIT_FAILED
