@@ -131,7 +131,7 @@ def test_an_unplugged_device_aborts_the_session_and_keeps_every_sample(baseline,
     assert meta["status"] == "aborted" and meta["error"]
     assert "marked aborted" in rest
     rows = chunk_rows(path)
-    assert len(rows) == meta["samples"]["received"] > 30_000
+    assert len(rows) == meta["samples"]["received"] >= 30_000  # the first window: 30 s
     np.testing.assert_array_equal(rows[:, 1], np.arange(len(rows)))
 
 

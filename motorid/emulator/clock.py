@@ -5,8 +5,10 @@ process on a shared machine: when it is not scheduled for a while, host bytes (h
 wait unread while wall time runs on, and the emulated device would then find its
 host-silence watchdog expired although the host sent on time. :class:`EmulatorClock`
 therefore leaves out of device time every span by which the emulator overslept a wait of
-its own by more than :data:`OVERSLEEP_MARGIN`: to the device, and to the host that reads its
-timestamps, nothing happened then. A host that really falls silent still trips the
+its own by more than :data:`OVERSLEEP_MARGIN`, and every stretch longer than
+:data:`WORK_MARGIN` between two of its own looks at the clock while it was not waiting (a
+process stopped or descheduled in the middle of its work): to the device, and to the host
+that reads its timestamps, nothing happened then. A host that really falls silent still trips the
 watchdog, since the emulator is running meanwhile.
 
 >>> clock = EmulatorClock(time_scale=2.0)
@@ -21,10 +23,14 @@ from __future__ import annotations
 import select
 import time
 
-__all__ = ["EmulatorClock", "OVERSLEEP_MARGIN"]
+__all__ = ["EmulatorClock", "OVERSLEEP_MARGIN", "WORK_MARGIN"]
 
 OVERSLEEP_MARGIN = 0.02
 """Seconds an emulator may wake late from a wait before the rest counts as not scheduled."""
+
+WORK_MARGIN = 0.05
+"""Seconds an emulator may work between two looks at its clock (outside a wait) before the
+rest counts as not scheduled: far more than any step of its loop takes."""
 
 
 class EmulatorClock:
@@ -49,10 +55,20 @@ class EmulatorClock:
         self.time_scale = float(time_scale)
         self.paused = 0.0
         self._t0 = time.monotonic()
+        self._seen: float | None = None
+
+    def _look(self, t: float) -> None:
+        """A look at the clock at wall time ``t`` outside a wait: a stretch since the last
+        look longer than :data:`WORK_MARGIN` is time the emulator did not run."""
+        if self._seen is not None and t - self._seen > WORK_MARGIN:
+            self.paused += t - self._seen - WORK_MARGIN
+        self._seen = t
 
     def now(self) -> float:
         """The device time now."""
-        return self.start_time + (time.monotonic() - self._t0 - self.paused) * self.time_scale
+        t = time.monotonic()
+        self._look(t)
+        return self.start_time + (t - self._t0 - self.paused) * self.time_scale
 
     def wall_until(self, device_time: float) -> float:
         """Wall seconds until ``device_time`` (negative if past)."""
@@ -62,8 +78,11 @@ class EmulatorClock:
         """:func:`select.select` for at most ``timeout`` s; oversleeping it (beyond
         :data:`OVERSLEEP_MARGIN`) is left out of device time."""
         before = time.monotonic()
+        self._look(before)
         ready = select.select(rlist, wlist, [], timeout)
-        overslept = time.monotonic() - before - timeout - OVERSLEEP_MARGIN
+        after = time.monotonic()
+        overslept = after - before - timeout - OVERSLEEP_MARGIN
         if overslept > 0:  # ready or not, it could not run for that long
             self.paused += overslept
+        self._seen = after
         return ready

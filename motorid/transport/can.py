@@ -30,6 +30,7 @@ from typing import Any
 
 import can
 
+from motorid.interrupts import deferred
 from motorid.protocol.can import (
     LAYOUTS_V2,
     CanCommand,
@@ -287,7 +288,8 @@ class CanTransport(DeviceProtocolTransport):
             raise DeviceNotFound(f"cannot open CAN channel {where}: {text}; {hint}") from None
         self._reader = _BusReader(self._bus, self.node, self._software_filter,
                                   self._assembler.counters, self._observe_frame)
-        self._reader.start()
+        with deferred():  # a signal must not leave the reader half started
+            self._reader.start()
 
     def _disconnect(self) -> None:
         reader, self._reader = self._reader, None

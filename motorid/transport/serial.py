@@ -16,6 +16,7 @@ import threading
 
 import serial
 
+from motorid.interrupts import deferred
 from motorid.protocol.frames import StreamDecoder, encode_message
 from motorid.protocol.messages import (
     PROTOCOL_VERSION,
@@ -124,7 +125,8 @@ class SerialTransport(DeviceProtocolTransport):
         self._stopping.clear()
         self._reader = threading.Thread(target=self._read_loop, name=f"motorid-read {self.port}",
                                         daemon=True)
-        self._reader.start()
+        with deferred():  # a signal must not leave the reader half started
+            self._reader.start()
 
     def _disconnect(self) -> None:
         self._stopping.set()
@@ -134,7 +136,8 @@ class SerialTransport(DeviceProtocolTransport):
                 ser.cancel_read()
             except (AttributeError, NotImplementedError, serial.SerialException, OSError):
                 pass
-        if self._reader is not None and self._reader is not threading.current_thread():
+        if self._reader is not None and self._reader.is_alive() \
+                and self._reader is not threading.current_thread():
             self._reader.join(timeout=1.0)
         if ser is not None:
             try:
