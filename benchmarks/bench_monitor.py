@@ -28,7 +28,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from motorid.config import load_config  # noqa: E402
-from motorid.monitor.baseline import fit_baseline  # noqa: E402
+from motorid.monitor.baseline import BaselineError, fit_baseline  # noqa: E402
 from motorid.monitor.core import Monitor, MonitorSettings  # noqa: E402
 from motorid.monitor.profile import SIM_PROFILE, streamed_input  # noqa: E402
 from motorid.rig import ParameterDrift  # noqa: E402
@@ -61,9 +61,12 @@ def record_baseline(seed: int, out: Path) -> Path:
 
 def monitored(cfg, baseline, seconds: float, seed: int, stop_at_alarm: bool = False,
               progress: bool = False):
-    """Run the monitor for ``seconds`` of device time; the alarms and the wall time."""
+    """Run the monitor for ``seconds`` of device time; the alarms, the wall time, the
+    monitor, and the closest each test came to its threshold (the largest ratio of its
+    statistic to its threshold, and when)."""
     monitor = Monitor(baseline, MonitorSettings())
     alarms = []
+    closest = {"parameters": (0.0, 0.0), "residuals": (0.0, 0.0)}
     t0 = time.perf_counter()
     with create_transport("sim", config=cfg) as tr:
         req = ExperimentRequest(1, DT, None, None, 10.0,
@@ -72,7 +75,13 @@ def monitored(cfg, baseline, seconds: float, seed: int, stop_at_alarm: bool = Fa
         last = 0.0
         try:
             for block in blocks:
-                _, events = monitor.update(block)
+                reports, events = monitor.update(block)
+                for r in reports:
+                    if r.excited and r.d2 / r.d2_threshold > closest["parameters"][0]:
+                        closest["parameters"] = (r.d2 / r.d2_threshold, r.t)
+                ratio = monitor.cusum.statistic / monitor.cusum.h
+                if ratio > closest["residuals"][0]:
+                    closest["residuals"] = (ratio, float(block.t[-1]))
                 alarms += [e for e in events if e["event"] == "alarm"]
                 if stop_at_alarm and alarms:
                     break
@@ -84,14 +93,15 @@ def monitored(cfg, baseline, seconds: float, seed: int, stop_at_alarm: bool = Fa
                     break
         finally:
             blocks.close()
-    return alarms, time.perf_counter() - t0, monitor
+    return alarms, time.perf_counter() - t0, monitor, closest
 
 
 def false_alarms(args: argparse.Namespace) -> None:
     with tempfile.TemporaryDirectory() as tmp:
-        base = fit_baseline(record_baseline(1, Path(tmp)))
+        base = fit_baseline(record_baseline(args.seed, Path(tmp)))
     seconds = args.hours * 3600
-    alarms, wall, monitor = monitored(_config(2), base, seconds, seed=2, progress=True)
+    alarms, wall, monitor, closest = monitored(_config(args.seed + 1), base, seconds,
+                                               seed=args.seed + 1, progress=True)
     rate = MonitorSettings().false_alarms * 86400
     by = {}
     for a in alarms:
@@ -101,6 +111,9 @@ def false_alarms(args: argparse.Namespace) -> None:
           f"by test: {by or 'none'}; {monitor.n_samples} samples in {wall:.0f} s wall")
     for a in alarms:
         print(f"  {a['message']}")
+    for test, (ratio, t) in closest.items():
+        print(f"  closest to an alarm, the {test} test: {ratio:.2f} of its threshold at "
+              f"{t / 3600:.2f} h")
 
 
 SCENARIOS = (("b +10 %", ParameterDrift("b", 0.10, at=60.0)),
@@ -113,11 +126,17 @@ def delays(args: argparse.Namespace) -> None:
     results: dict[str, list[float]] = {name: [] for name, _ in SCENARIOS}
     tests: dict[str, dict[str, int]] = {name: {} for name, _ in SCENARIOS}
     early = 0
+    refused = []
     with tempfile.TemporaryDirectory() as tmp:
         for seed in range(args.first_seed, args.first_seed + args.seeds):
-            base = fit_baseline(record_baseline(100 + seed, Path(tmp)))
+            try:
+                base = fit_baseline(record_baseline(100 + seed, Path(tmp)))
+            except BaselineError as e:
+                refused.append(seed)
+                print(f"  seed {seed}: baseline refused ({e})", flush=True)
+                continue
             for name, drift in SCENARIOS:
-                alarms, _, _ = monitored(_config(200 + seed, (drift,)), base, horizon,
+                alarms, _, _, _ = monitored(_config(200 + seed, (drift,)), base, horizon,
                                          seed=seed, stop_at_alarm=True)
                 if alarms and alarms[0]["t"] < drift.at:
                     early += 1
@@ -129,8 +148,9 @@ def delays(args: argparse.Namespace) -> None:
                     tests[name][test] = tests[name].get(test, 0) + 1
             print(f"  seed {seed}: " + ", ".join(f"{n} {results[n][-1]:.1f} s"
                                                  for n, _ in SCENARIOS), flush=True)
-    print(f"\ndetection delay after a step at 60 s, median over {args.seeds} seeds "
-          f"(false-alarm rate 1/day; {early} alarm(s) before the step):")
+    print(f"\ndetection delay after a step at 60 s, median over "
+          f"{args.seeds - len(refused)} seeds (false-alarm rate 1/day; {early} alarm(s) "
+          f"before the step; baselines refused: {refused or 'none'}):")
     print("| drift | median delay | range | detected | first alarm by |")
     print("|---|---|---|---|---|")
     for name, _ in SCENARIOS:
@@ -254,6 +274,8 @@ def main() -> None:
     sub = p.add_subparsers(dest="what", required=True)
     f = sub.add_parser("false-alarms")
     f.add_argument("--hours", type=float, default=24.0)
+    f.add_argument("--seed", type=int, default=1,
+                   help="the baseline's seed; the monitored run has the next")
     d = sub.add_parser("delays")
     d.add_argument("--seeds", type=int, default=20)
     d.add_argument("--first-seed", type=int, default=0)

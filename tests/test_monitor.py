@@ -15,9 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.signal import lfilter
-from scipy.stats import chi2
+from scipy.stats import chi2, ncx2
 
 from motorid.config import ConfigError, config_from_dict, load_config
+from motorid.monitor.baseline import Baseline
+from motorid.monitor.core import Monitor, MonitorSettings
 from motorid.monitor.drift import (
     Cusum,
     _siegmund_arl,
@@ -30,6 +32,7 @@ from motorid.monitor.regression import RowBuilder, Structure
 from motorid.monitor.window import SlidingWindow
 from motorid.motor import DCMotor
 from motorid.rig import MotorRig, ParameterDrift, RigOptions
+from motorid.transport.base import SampleBlock
 
 REPO = Path(__file__).resolve().parent.parent
 MOTORID = [sys.executable, "-m", "motorid"]
@@ -115,9 +118,10 @@ def test_a_window_recovers_an_exact_model_and_holds_only_its_sub_windows():
 def test_the_parameter_test_leaves_out_what_the_window_does_not_resolve():
     cov0 = np.diag([1.0, 1.0])
     # the second direction is known 1e6 times worse: left out, χ² with 1 degree of freedom
-    d2, q = resolved_distance(np.array([3.0, 1e3]), np.diag([1.0, 1e6]), np.zeros(2), cov0,
-                              max_ratio=100.0)
-    assert q == 1 and d2 == pytest.approx(9.0 / 2.0)
+    d2, q, lam_min = resolved_distance(np.array([3.0, 1e3]), np.diag([1.0, 1e6]),
+                                       np.zeros(2), cov0, max_ratio=100.0)
+    # the kept direction's variance is the window's 1 plus the baseline's 1: λ = 2
+    assert q == 1 and d2 == pytest.approx(9.0 / 2.0) and lam_min == pytest.approx(2.0)
     assert resolved_distance(np.zeros(2), np.diag([1e9, 1e9]), np.zeros(2), cov0, 100.0)[1] == 0
 
 
@@ -128,9 +132,36 @@ def test_thresholds_come_from_the_false_alarm_rate():
     with pytest.raises(ValueError, match="COUNT/UNIT"):
         parse_rate("daily")
     assert chi2_threshold(rate, 5.0, 6) == pytest.approx(chi2.isf(5.0 / 86400, 6))
+    assert chi2_threshold(rate, 5.0, 6, 9.0) == pytest.approx(ncx2.isf(5.0 / 86400, 6, 9.0))
     h = cusum_threshold(rate, 1.0)
     assert _siegmund_arl(h, 0.5) == pytest.approx(2 * 86400, rel=1e-9)
+    # the chosen rate is the monitor's: each test gets half of it
+    monitor = Monitor(_baseline(np.eye(6) * 1e-6), MonitorSettings(false_alarms=rate))
+    assert monitor.cusum.h == pytest.approx(cusum_threshold(rate / 2, 1.0))
+    assert _siegmund_arl(monitor.cusum.h, 0.5) == pytest.approx(4 * 86400, rel=1e-9)
+    # all 6 directions, the best known as well as by the baseline (λ = 2): allowance 3²/2
+    assert monitor._threshold(6, 2.0) == pytest.approx(ncx2.isf(2.5 / 86400, 6, 4.5))
 
+
+def test_the_parameter_threshold_holds_for_one_baseline_whose_error_is_3_sigma():
+    # One user's baseline, off by 3 of its σ along the direction a window knows best; every
+    # window of the run sees the same error. The central χ² threshold (right on average over
+    # baselines) gives this user 13× the chosen rate; the threshold allowing the baseline's
+    # error up to 3σ gives less than it.
+    rng = np.random.default_rng(11)
+    cov0 = np.diag([1.0, 1.0, 1.0])
+    cov_w = np.diag([0.25, 4.0, 50.0])  # the window: 4× better, 4× and 50× worse than P₀
+    delta0 = np.array([3.0, 0.0, 0.0])
+    level = 0.01
+    e = rng.multivariate_normal(np.zeros(3), cov_w, size=20_000)
+    d2 = np.empty(len(e))
+    for i, ew in enumerate(e):
+        d2[i], q, lam_min = resolved_distance(ew, cov_w, delta0, cov0, max_ratio=100.0)
+    assert q == 3 and lam_min == pytest.approx(1.25)
+    central = np.mean(d2 > chi2_threshold(level, 1.0, 3))
+    allowed = np.mean(d2 > chi2_threshold(level, 1.0, 3, 9.0 / lam_min))
+    assert central > 10 * level
+    assert allowed < level
 
 def test_the_cusum_false_alarm_rate_is_what_its_threshold_promises():
     # one false alarm per 2000 increments, counted over 400 000 Gaussian increments
@@ -144,6 +175,59 @@ def test_the_cusum_false_alarm_rate_is_what_its_threshold_promises():
             cusum.reset()
     # Siegmund's approximation is close: 200 expected
     assert 150 <= alarms <= 250
+
+
+# -- drift episodes --------------------------------------------------------------------------
+def _baseline(cov: np.ndarray, noise: float = 0.05) -> Baseline:
+    """THETA as a baseline known to ``cov``, whose simulation residual is white ``noise``."""
+    return Baseline(Structure(2, 3, 1), 1e-3, THETA.copy(), cov, noise ** 2, 100_000)
+
+
+def _blocks(stretches: list[tuple[float, np.ndarray]], noise: float, seed: int):
+    """Blocks of 50 samples of the structure's plant, θ changing from stretch to stretch
+    (seconds, θ) with its state carried on, plus white output noise."""
+    rng = np.random.default_rng(seed)
+    n = sum(int(round(s / 1e-3)) for s, _ in stretches)
+    u = 6.0 + 0.3 * np.repeat(rng.choice([-1.0, 1.0], n // 10 + 1), 10)[:n]
+    x = np.zeros(n)
+    start = 0
+    for seconds, th in stretches:
+        a1, a2, b1, b2, b3, c = th
+        end = start + int(round(seconds / 1e-3))
+        for k in range(max(start, 3), end):
+            x[k] = (-a1 * x[k - 1] - a2 * x[k - 2] + b1 * u[k - 1] + b2 * u[k - 2]
+                    + b3 * u[k - 3] + c)
+        start = end
+    y = x + noise * rng.standard_normal(n)
+    for a in range(0, n, 50):
+        yield SampleBlock(1, a // 50, a, np.arange(a, a + 50) * 1e-3, u[a:a + 50],
+                          y[a:a + 50])
+
+
+def test_a_drift_is_one_alarm_until_it_clears_and_each_episode_counts_once():
+    # the baseline is THETA known from 120 s of the same kind of data
+    noise = 0.05
+    builder = RowBuilder(Structure(2, 3, 1), THETA)
+    window = SlidingWindow(6, window=120_000, hop=120_000)
+    for block in _blocks([(120.0, THETA)], noise, seed=3):
+        (est, *_) = window.update(builder.rows(block.u, block.y), block.t) or [None]
+    monitor = Monitor(_baseline(est.covariance, noise), MonitorSettings())
+    drifted = THETA * np.r_[1, 1, 1.1, 1.1, 1.1, 1]  # the gain up 10 %
+    events = []
+    for block in _blocks([(60.0, THETA), (60.0, drifted), (120.0, THETA), (60.0, drifted)],
+                         noise, seed=4):
+        events += [e for e in monitor.update(block)[1] if e["event"] != "exciting"]
+    kinds = [e["event"] for e in events]
+    assert kinds == ["alarm", "drift_cleared", "alarm"]
+    first, cleared, second = events
+    # the onset: within the CUSUM's first 1 s blocks after the change, by the CUSUM
+    assert 60.0 < first["t"] <= 62.0 and first["test"] == "residuals"
+    assert (first["episode"], cleared["episode"], second["episode"]) == (1, 1, 2)
+    # the drift ends at 120 s; the windows that hold enough of its samples (those ending
+    # before 150 s at most) stay above, then a whole window (30 s) of quiet tests clears it
+    assert 150.0 <= cleared["t"] <= 180.0 and cleared["began"] == first["t"]
+    assert 240.0 < second["t"] <= 242.0
+    assert monitor.alarms == 2 and monitor.drift_since == second["t"]
 
 
 # -- the command on the simulated motor --------------------------------------------------------
@@ -223,6 +307,27 @@ def test_a_step_in_b_raises_one_alarm_everywhere_and_ends_with_status_3(baseline
 
 
 @pytest.mark.slow
+def test_a_lasting_drift_is_one_alarm_and_the_monitor_stays_in_drift(baseline, tmp_path):
+    cfg = drift_config(tmp_path, "b = { change = 0.10, at = 60.0, ramp = 0.0 }")
+    out = tmp_path / "sessions"
+    r = monitor("--sim", "--config", str(cfg), "--baseline", str(baseline),
+                "--duration", "4min", out=out)
+    assert r.returncode == 0, r.stderr
+    path, meta = only_session(out)
+    events = events_of(path)
+    alarms = [e for e in events if e["event"] == "alarm"]
+    # three minutes of drift after the step: one alarm, at its onset, and no clearing
+    assert len(alarms) == 1 and 60.0 <= alarms[0]["t"] < 70.0
+    assert alarms[0]["episode"] == 1
+    assert not [e for e in events if e["event"] == "drift_cleared"]
+    assert meta["monitor"]["alarms"] == 1 and meta["summary"]["in_drift"] is True
+    assert r.stderr.count("DRIFT at") == 1
+    # the live lines after the onset say the monitor is in drift, and since when
+    late = [line for line in r.stderr.splitlines() if line.startswith(("00:02", "00:03"))]
+    assert late and all("IN DRIFT for 00:0" in line for line in late)
+
+
+@pytest.mark.slow
 def test_no_drift_means_no_alarm_and_fit_reads_a_time_range(baseline, tmp_path):
     out = tmp_path / "sessions"
     r = monitor("--sim", "--config", "uno-drift", "--baseline", str(baseline),
@@ -274,6 +379,28 @@ def test_a_baseline_of_another_motor_is_refused_in_one_line(tmp_path):
     assert r.returncode == 2
     (line,) = r.stderr.strip().splitlines()
     assert "sampled every 0.1 s, this run every 0.001 s: it is another motor" in line
+    assert not out.exists()
+
+
+def test_a_baseline_whose_instrumental_variable_fit_fails_is_refused(tmp_path):
+    # the PRBS and noise of seed 106: 20 × 1 s whose IV iteration gives an unstable model
+    text = (REPO / "configs" / "uno-drift.toml").read_text()
+    assert text.count("seed = 1\n") == 2  # the PRBS's and the rig's noise
+    cfg = tmp_path / "seed106.toml"
+    cfg.write_text(text.replace("seed = 1\n", "seed = 106\n"))
+    base = tmp_path / "base"
+    r = subprocess.run([*MOTORID, "run", "--sim", "--config", str(cfg), "--out", str(base),
+                        "--no-plots", "--quiet", "--no-viewer"], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    (session,) = base.iterdir()
+    out = tmp_path / "sessions"
+    r = monitor("--sim", "--config", str(cfg), "--baseline", str(session),
+                "--duration", "1min", out=out)
+    assert r.returncode == 2
+    (line,) = r.stderr.strip().splitlines()
+    assert f"baseline {session}: its instrumental-variable fit is unstable" in line
+    assert "record a longer or richer baseline" in line
     assert not out.exists()
 
 

@@ -133,17 +133,19 @@ def _hms(seconds: float) -> str:
     return f"{s // 3600:02d}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
-def status_line(report: Any, t_rel: float, alarms: int) -> str:
+def status_line(report: Any, t_rel: float, alarms: int,
+                in_drift_for: float | None = None) -> str:
     """The live line: the parameters against the baseline, the two statistics and their
-    thresholds."""
+    thresholds, and, while a drift goes on, for how long it has."""
+    drift = "" if in_drift_for is None else f"  IN DRIFT for {_hms(in_drift_for)}"
     if not report.excited:
-        return f"{_hms(t_rel)}  cannot tell: {report.why_not}"
+        return f"{_hms(t_rel)}  cannot tell: {report.why_not}{drift}"
     g, tau, fs = report.derived
     g0, tau0, fs0 = report.baseline_derived
     return (f"{_hms(t_rel)}  gain {g:.4g} (baseline {g0:.4g}) rad/s/V  τ {tau * 1e3:.1f} "
             f"({tau0 * 1e3:.1f}) ms  friction {fs:.3g} ({fs0:.3g}) rad/s  "
             f"d² {report.d2:.1f}/{report.d2_threshold:.1f}  "
-            f"CUSUM {report.cusum:.1f}/{report.cusum_threshold:.1f}  alarms {alarms}")
+            f"CUSUM {report.cusum:.1f}/{report.cusum_threshold:.1f}  alarms {alarms}{drift}")
 
 
 def cmd(args: argparse.Namespace) -> int:
@@ -238,6 +240,7 @@ def _monitor(args: argparse.Namespace, cfg: Any, scheme: str, transport: Any, in
                    "false_alarms_per_day": settings.false_alarms * 86400,
                    "d2_threshold": monitor.d2_threshold, "cusum_threshold": monitor.cusum.h,
                    "cusum_block": monitor.cusum_n * baseline.sample_period,
+                   "clear_after": monitor.clear_after,
                    "dither": args.dither, "profile": args.profile, "seed": args.seed},
                   transport.true_model(baseline.sample_period))
     show = not args.quiet
@@ -245,9 +248,10 @@ def _monitor(args: argparse.Namespace, cfg: Any, scheme: str, transport: Any, in
     if show:
         print(f"session {session.path}", file=sys.stderr)
         print(f"baseline {baseline.session}: thresholds d² {monitor.d2_threshold:.1f} "
-              f"(χ²_{monitor.p}, every {monitor.hop_seconds:g} s over "
-              f"{monitor.window_seconds:g} s) and CUSUM {monitor.cusum.h:.1f}, for "
-              f"{settings.false_alarms * 86400:g} false alarm(s) a day", file=sys.stderr)
+              f"(every {monitor.hop_seconds:g} s over {monitor.window_seconds:g} s, "
+              f"{monitor.p} directions; each window its own) and CUSUM "
+              f"{monitor.cusum.h:.1f}, for {settings.false_alarms * 86400:g} false alarm(s) "
+              "a day in all", file=sys.stderr)
     request = ExperimentRequest(1, baseline.sample_period, None, None, limit, source=source)
     names = baseline.structure.names
     t_start: float | None = None
@@ -269,12 +273,14 @@ def _monitor(args: argparse.Namespace, cfg: Any, scheme: str, transport: Any, in
                 for report in reports:
                     session.estimate(report, names)
                     recording.window(report)
-                    status = status_line(report, report.t - t_start, monitor.alarms)
+                    status = status_line(report, report.t - t_start, monitor.alarms,
+                                         None if monitor.drift_since is None
+                                         else report.t - monitor.drift_since)
                 for event in events:
                     event = {**event, "t_run": event["t"] - t_start}
                     session.event(event)
                     recording.event(event)
-                    if show or event["event"] == "alarm":
+                    if show or event["event"] in ("alarm", "drift_cleared"):
                         _say(event["message"], tty and show and bool(status))
                     if event["event"] == "alarm":
                         _on_drift(args.on_drift, event, session.path)
@@ -316,7 +322,8 @@ def _monitor(args: argparse.Namespace, cfg: Any, scheme: str, transport: Any, in
     n = session.meta["samples"]["received"]
     summary = {"alarms": monitor.alarms, "samples": n,
                "seconds": n * baseline.sample_period, "gaps": monitor.gaps,
-               "baseline": baseline.session, "kind": "monitor"}
+               "baseline": baseline.session, "kind": "monitor",
+               "in_drift": monitor.drift_since is not None}
     session.event({"t": None, "event": "end", "status":
                    "aborted" if error else "complete", "samples": n, "alarms": monitor.alarms,
                    "message": error or reason})

@@ -2,10 +2,12 @@
 
 The baseline session's samples (a ``motorid run`` study) are fitted with the structure of
 :mod:`motorid.monitor.regression`: least squares first, then instrumental variables twice,
-each time with the instruments simulated from the previous estimate (an iteration whose
-model is unstable, as weak instruments can make it, is not taken); its covariance is the
-same HAC covariance every monitored window gets. The noise of the simulation residual's
-block means (for the CUSUM) is measured on the same samples, in pieces of
+each time with the instruments simulated from the previous estimate; its covariance is the
+same HAC covariance every monitored window gets. A baseline whose iteration fails (an
+unstable or undetermined model: instruments too weak for the session's input) is refused,
+not replaced by an earlier, biased estimate: a monitor against a biased baseline would
+take its bias for drift, or, as measured, miss every drift. The noise of the simulation
+residual's block means (for the CUSUM) is measured on the same samples, in pieces of
 :data:`NOISE_PIECE` s.
 """
 
@@ -21,7 +23,11 @@ from motorid.monitor.regression import RowBuilder, Structure
 from motorid.monitor.window import BatchState, HacSums, accumulate
 from motorid.session import SessionError, load_session
 
-__all__ = ["Baseline", "BaselineError", "fit_baseline", "NOISE_PIECE"]
+__all__ = ["Baseline", "BaselineError", "fit_baseline", "NOISE_PIECE", "IV_ITERATIONS"]
+
+IV_ITERATIONS = 2
+"""Instrumental-variable iterations after least squares, each with the instruments
+simulated from the previous estimate."""
 
 NOISE_PIECE = 0.1
 """s: the simulation residual is averaged over pieces this long to measure its noise."""
@@ -163,7 +169,7 @@ def fit_baseline(folder: str | Path, sample_period: float | None = None,
         raise BaselineError(f"{where}: its least-squares model is unstable; record a "
                             "baseline with a PRBS that keeps the shaft turning (motorid run)")
     theta = est.theta
-    for _ in range(2):
+    for i in range(IV_ITERATIONS):
         sums = HacSums(p)
         for u, y in pieces:
             rows = RowBuilder(structure, theta, settle=False).rows(u, y)
@@ -172,7 +178,12 @@ def fit_baseline(folder: str | Path, sample_period: float | None = None,
             state.close(sums)
         step = sums.solve(0.0)
         if step is None or not _stable(structure, step.theta):
-            break  # keep the last stable estimate (weak instruments can throw IV far off)
+            what = "undetermined" if step is None else "unstable"
+            raise BaselineError(
+                f"{where}: its instrumental-variable fit is {what} (iteration {i + 1} of "
+                f"{IV_ITERATIONS}): its samples do not determine the model well enough to "
+                "monitor against; record a longer or richer baseline (motorid run with more "
+                "--experiments, or a PRBS of higher order)")
         est, theta = step, step.theta
     residual_variance = _residual_variance(structure, theta, pieces, dt)
     cal = data.meta.get("calibration") or {}

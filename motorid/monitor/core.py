@@ -18,6 +18,8 @@ import numpy as np
 
 from motorid.monitor.baseline import Baseline
 from motorid.monitor.drift import (
+    BASELINE_ALLOWANCE,
+    TEST_SHARE,
     Cusum,
     chi2_threshold,
     cusum_threshold,
@@ -51,6 +53,9 @@ class MonitorSettings:
         s of samples in each CUSUM increment.
     max_ratio : float
         :data:`MAX_VARIANCE_RATIO`.
+    clear_after : float or None
+        s during which both tests must stay below their thresholds (while the input excites
+        the model) before a drift is declared cleared; ``None``: the window's length.
     """
 
     window: float = 30.0
@@ -58,9 +63,12 @@ class MonitorSettings:
     false_alarms: float = 1.0 / 86400.0
     cusum_block: float = 1.0
     max_ratio: float = MAX_VARIANCE_RATIO
+    clear_after: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("window", "hop", "false_alarms", "cusum_block", "max_ratio"):
+        names = ("window", "hop", "false_alarms", "cusum_block", "max_ratio") + (
+            ("clear_after",) if self.clear_after is not None else ())
+        for name in names:
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.hop > self.window:
@@ -142,11 +150,11 @@ class Monitor:
         self.window = SlidingWindow(self.p, window, hop)
         self.hop_seconds = hop * dt
         self.window_seconds = window * dt
-        self.d2_threshold = chi2_threshold(s.false_alarms, self.hop_seconds, self.p)
-        """The parameter test's threshold when the window resolves every direction."""
-        self._thresholds: dict[int, float] = {}
+        self.d2_threshold = self._threshold(self.p, 1.0)
+        """The parameter test's threshold when the window resolves every direction and knows
+        the best of them as well as the baseline does (each window gets its own)."""
         self.cusum_n = max(1, int(round(s.cusum_block / dt)))
-        self.cusum = Cusum(cusum_threshold(s.false_alarms, self.cusum_n * dt))
+        self.cusum = Cusum(cusum_threshold(TEST_SHARE * s.false_alarms, self.cusum_n * dt))
         self._cu_sum = 0.0
         self._cu_psi = np.zeros(self.p)
         self._cu_valid = 0
@@ -154,7 +162,12 @@ class Monitor:
         self._expected_k: int | None = None
         self.excited: bool | None = None
         self.alarms = 0
-        self._last_alarm = {"parameters": -math.inf, "residuals": -math.inf}
+        """Drift episodes: alarms raised (one at each onset)."""
+        self.clear_after = self.window_seconds if s.clear_after is None else s.clear_after
+        self.drift_since: float | None = None
+        """Device time of the alarm that began the drift in progress (``None``: no drift)."""
+        self._quiet_since: float | None = None
+        self._last_above = -math.inf
         self.n_samples = 0
         self.gaps = 0
         self.underruns = 0
@@ -212,10 +225,10 @@ class Monitor:
             excited = False
             why = (f"only {100 * est.n_rows / max(est.n_samples, 1):.0f} % of the window has "
                    "the shaft turning the way it is driven")
-        d2, q = math.nan, 0
+        d2, q, lam_min = math.nan, 0, math.nan
         if excited:
-            d2, q = resolved_distance(est.theta, est.covariance, b.theta, b.covariance,
-                                      self.settings.max_ratio)
+            d2, q, lam_min = resolved_distance(est.theta, est.covariance, b.theta,
+                                               b.covariance, self.settings.max_ratio)
             if q == 0:
                 excited = False
                 why = (f"the input does not excite the model: this window knows no direction "
@@ -227,16 +240,16 @@ class Monitor:
         else:
             der = der_std = np.full(3, math.nan)
             d2 = math.nan
-        threshold = self._threshold(q) if q else math.nan
+        threshold = self._threshold(q, lam_min) if q else math.nan
         return WindowReport(est.t_end, est, excited, d2, threshold,
                             self.cusum.statistic, self.cusum.h, der, der_std,
                             self.baseline_derived, why, q)
 
-    def _threshold(self, q: int) -> float:
-        if q not in self._thresholds:
-            self._thresholds[q] = chi2_threshold(self.settings.false_alarms,
-                                                 self.hop_seconds, q)
-        return self._thresholds[q]
+    def _threshold(self, q: int, lam_min: float) -> float:
+        """``d²``'s threshold over ``q`` directions, the best known ``lam_min``: half the
+        rate, baseline errors up to κ of its σ allowed (:mod:`motorid.monitor.drift`)."""
+        return chi2_threshold(TEST_SHARE * self.settings.false_alarms, self.hop_seconds, q,
+                              BASELINE_ALLOWANCE ** 2 / lam_min)
 
     def _window_events(self, r: WindowReport) -> list[dict[str, Any]]:
         events: list[dict[str, Any]] = []
@@ -253,6 +266,10 @@ class Monitor:
             if ev is not None:
                 ev["theta"] = r.estimate.theta.tolist()
                 ev["std"] = r.estimate.std.tolist()
+                events.append(ev)
+        elif self.drift_since is not None:
+            ev = self._quiet(r.t, r.excited)
+            if ev is not None:
                 events.append(ev)
         return events
 
@@ -294,17 +311,40 @@ class Monitor:
             return self._alarm("residuals", t, stat, self.cusum.h)
         return None
 
+    # -- the drift episode -------------------------------------------------------------
     def _alarm(self, test: str, t: float, statistic: float, threshold: float
                ) -> dict[str, Any] | None:
-        """An alarm event, at most one per test per window (an alarm is the onset)."""
-        if t - self._last_alarm[test] < self.window_seconds:
+        """A test is above its threshold: the alarm event if this is the onset of a drift,
+        ``None`` while the drift goes on (the monitor is in drift until it clears)."""
+        self._quiet_since = None
+        self._last_above = t
+        if self.drift_since is not None:
             return None
-        self._last_alarm[test] = t
+        self.drift_since = t
         self.alarms += 1
         what = ("the window's parameters differ from the baseline's" if test == "parameters"
                 else "the baseline model's residuals have drifted")
         name = "d²" if test == "parameters" else "CUSUM"
         return {"t": t, "event": "alarm", "test": test, "statistic": statistic,
-                "threshold": threshold,
+                "threshold": threshold, "episode": self.alarms,
                 "message": f"DRIFT at t = {t:.1f} s: {what} ({name} {statistic:.1f} > "
-                           f"{threshold:.1f})"}
+                           f"{threshold:.1f}); in drift until both tests stay below their "
+                           f"thresholds for {self.clear_after:g} s"}
+
+    def _quiet(self, t: float, excited: bool) -> dict[str, Any] | None:
+        """A window below its threshold while in drift: the ``drift_cleared`` event once
+        both tests have stayed below for :attr:`clear_after` s of exciting input."""
+        if not excited:
+            self._quiet_since = None  # cannot tell is no evidence that the drift ended
+            return None
+        if self._quiet_since is None:
+            # quiet from the last hop on, or from the CUSUM's last crossing if later
+            self._quiet_since = max(t - self.hop_seconds, self._last_above)
+        if t - self._quiet_since < self.clear_after - 1e-9:
+            return None
+        began = self.drift_since
+        self.drift_since = self._quiet_since = None
+        return {"t": t, "event": "drift_cleared", "episode": self.alarms, "began": began,
+                "message": f"drift cleared at t = {t:.1f} s: both tests below their "
+                           f"thresholds for {self.clear_after:g} s (the drift began at "
+                           f"t = {began:.1f} s)"}

@@ -4,9 +4,18 @@ Two tests run side by side:
 
 - **The parameter test** compares each window's estimate with the baseline's, using both
   covariances: ``d² = (θ̂_w − θ̂₀)ᵀ (P_w + P₀)⁻¹ (θ̂_w − θ̂₀)``, χ² with ``p`` degrees of
-  freedom when nothing changed. A test runs every hop; by the union bound, a per-test level
-  of ``rate · hop`` keeps the false alarms at or below ``rate`` (overlapping windows make the
-  tests dependent, which only lowers the true rate).
+  freedom when nothing changed *on average over baselines*. For one user's baseline it is
+  not: the baseline's own error ``δ₀ = θ̂₀ − θ`` is the same in every window of the run, so
+  ``d²`` is non-central, and a window that knows a direction better than the baseline
+  (most do, in their best direction) measures mostly ``δ₀`` there. The threshold therefore
+  allows baseline errors up to ``κ`` of the baseline's σ in every direction
+  (``δ₀ᵀ P₀⁻¹ δ₀ ≤ κ²``, the same set the CUSUM's ``κ β`` allowance tolerates): in the
+  coordinates where ``P₀`` is the identity, with ``λᵢ ≥ 1`` the eigenvalues of the whitened
+  ``P_w + P₀`` the test keeps, ``d² = Σ xᵢ²`` with independent
+  ``xᵢ ~ N(−vᵢᵀδ₀/√λᵢ, (λᵢ − 1)/λᵢ)``, whose tail is bounded by that of the non-central χ²
+  with ``q`` degrees of freedom and non-centrality ``κ² / min λᵢ``. A test runs every hop;
+  by the union bound, a per-test level of ``rate · hop`` keeps its false alarms at or below
+  ``rate`` (overlapping windows make the tests dependent, which only lowers the true rate).
 - **The sequential test** is a two-sided CUSUM on the baseline model's simulation residual
   ``y − x̂`` averaged over blocks. Each block mean ``m_j`` is scaled by its noise ``σ_j``
   (measured on the baseline session), and the baseline's own uncertainty, projected on the
@@ -17,6 +26,9 @@ Two tests run side by side:
 
   Its threshold ``h`` makes the in-control run length (Siegmund's approximation for a
   CUSUM of unit-variance Gaussian increments) equal to one false alarm per ``1/rate``.
+
+The user's rate is for the monitor as a whole: each test gets half of it
+(:data:`TEST_SHARE`), so that together they raise no more than the chosen rate.
 """
 
 from __future__ import annotations
@@ -27,17 +39,21 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import brentq
-from scipy.stats import chi2
+from scipy.stats import chi2, ncx2
 
 __all__ = ["parse_rate", "chi2_threshold", "cusum_threshold", "mahalanobis",
            "resolved_distance", "Cusum",
-           "CUSUM_ALLOWANCE", "BASELINE_ALLOWANCE"]
+           "CUSUM_ALLOWANCE", "BASELINE_ALLOWANCE", "TEST_SHARE"]
 
 CUSUM_ALLOWANCE = 0.5
 """``k``: the CUSUM is tuned to a shift of one noise σ of a block mean."""
 
 BASELINE_ALLOWANCE = 3.0
-"""``κ``: baseline errors up to 3 of its σ on a block are not taken for drift."""
+"""``κ``: baseline errors up to 3 of its σ (in every direction, ``δ₀ᵀ P₀⁻¹ δ₀ ≤ κ²``) are
+not taken for drift, by either test."""
+
+TEST_SHARE = 0.5
+"""Each of the two tests gets half the chosen false-alarm rate."""
 
 _UNITS = {"s": 1.0, "min": 60.0, "h": 3600.0, "day": 86400.0, "d": 86400.0,
           "week": 604800.0}
@@ -68,9 +84,15 @@ def parse_rate(text: str) -> float:
     return count / (per * _UNITS[m.group(3)])
 
 
-def chi2_threshold(rate: float, hop: float, p: int) -> float:
-    """The ``d²`` threshold of a test every ``hop`` s at ``rate`` false alarms per s."""
+def chi2_threshold(rate: float, hop: float, p: int, noncentrality: float = 0.0) -> float:
+    """The ``d²`` threshold of a test every ``hop`` s at ``rate`` false alarms per s.
+
+    ``noncentrality`` is the largest the baseline's error can make ``d²``'s (the module
+    docstring's ``κ² / min λᵢ``); 0 gives the central χ² of a baseline known exactly.
+    """
     alpha = min(rate * hop, 0.5)
+    if noncentrality > 0:
+        return float(ncx2.isf(alpha, p, noncentrality))
     return float(chi2.isf(alpha, p))
 
 
@@ -89,8 +111,9 @@ def cusum_threshold(rate: float, block: float, k: float = CUSUM_ALLOWANCE) -> fl
 
 
 def resolved_distance(theta: np.ndarray, cov: np.ndarray, theta0: np.ndarray,
-                      cov0: np.ndarray, max_ratio: float) -> tuple[float, int]:
-    """``d²`` in the directions the window resolves, and how many there are.
+                      cov0: np.ndarray, max_ratio: float) -> tuple[float, int, float]:
+    """``d²`` in the directions the window resolves, how many there are, and the smallest
+    of their ``λᵢ`` (how much of ``d²`` the baseline's own error can be, module docstring).
 
     In the coordinates where the baseline's covariance is the identity, the directions
     (eigenvectors of ``P₀^{-1/2} (P + P₀) P₀^{-T/2}``) whose variance is at most
@@ -107,12 +130,13 @@ def resolved_distance(theta: np.ndarray, cov: np.ndarray, theta0: np.ndarray,
         sw = np.linalg.solve(low, np.linalg.solve(low, np.asarray(cov) + cov0).T)
         lam, vec = np.linalg.eigh(0.5 * (sw + sw.T))
     except np.linalg.LinAlgError:
-        return math.nan, 0
+        return math.nan, 0, math.nan
     keep = (lam > 0) & (lam <= 1.0 + max_ratio)
     if not keep.any():
-        return math.nan, 0
+        return math.nan, 0, math.nan
     proj = vec[:, keep].T @ dw
-    return float(np.sum(proj * proj / lam[keep])), int(keep.sum())
+    return (float(np.sum(proj * proj / lam[keep])), int(keep.sum()),
+            float(np.min(lam[keep])))
 
 
 def mahalanobis(theta: np.ndarray, cov: np.ndarray, theta0: np.ndarray,
