@@ -2,6 +2,7 @@
 
     python benchmarks/bench_monitor.py false-alarms --hours 24      # no drift, virtual time
     python benchmarks/bench_monitor.py delays --seeds 20            # b +10 %, K −10 %, 2× Fc
+    python benchmarks/bench_monitor.py calibration --hours 1        # where d²'s tail comes from
     python benchmarks/bench_monitor.py memory --samples 1e7         # resident memory, flat?
     python benchmarks/bench_monitor.py cost                         # CPU per sample at 1 kHz
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import statistics
 import subprocess
 import sys
@@ -114,6 +116,56 @@ def false_alarms(args: argparse.Namespace) -> None:
     for test, (ratio, t) in closest.items():
         print(f"  closest to an alarm, the {test} test: {ratio:.2f} of its threshold at "
               f"{t / 3600:.2f} h")
+
+
+def calibration(args: argparse.Namespace) -> None:
+    """Where the parameter test's tail comes from, per baseline (no drift): how close d²
+    came to the central χ² threshold of the whole rate (as the monitor had it) and to
+    today's; whether the windows' HAC covariance is right (the d² of two windows 30 s apart,
+    in which the baseline's error cancels, is χ² if it is: mean d²/q 1); and the baseline's
+    error, the windows' pooled estimate minus θ̂₀ in the baseline's σ (``√χ²₆``, about 2.4
+    for a baseline whose covariance is right)."""
+    from scipy.stats import chi2
+
+    from motorid.monitor.drift import resolved_distance
+
+    rate = MonitorSettings().false_alarms
+    for seed in [int(s) for s in args.seeds.split(",")]:
+        with tempfile.TemporaryDirectory() as tmp:
+            base = fit_baseline(record_baseline(seed, Path(tmp)))
+        monitor = Monitor(base, MonitorSettings())
+        windows = []
+        with create_transport("sim", config=_config(seed + 1000)) as tr:
+            req = ExperimentRequest(1, DT, None, None, 10.0, source=streamed_input(
+                SIM_PROFILE, DT, 0.3, 10.0, seed=seed + 1000))
+            blocks = tr.run(req)
+            try:
+                for block in blocks:
+                    windows += [r for r in monitor.update(block)[0] if r.excited]
+                    if block.t[-1] >= args.hours * 3600:
+                        break
+            finally:
+                blocks.close()
+        old = max(r.d2 / chi2.isf(rate * monitor.hop_seconds, r.resolved) for r in windows)
+        new = max(r.d2 / r.d2_threshold for r in windows)
+        step = round(monitor.window_seconds / monitor.hop_seconds)
+        pairs = [resolved_distance(a.estimate.theta, a.estimate.covariance, b.estimate.theta,
+                                   b.estimate.covariance, monitor.settings.max_ratio)[:2]
+                 for a, b in zip(windows[:-step], windows[step:], strict=True)
+                 if abs(b.t - a.t - monitor.window_seconds) < 1e-6]
+        pairs = [(d2, q) for d2, q in pairs if q]
+        ratio = np.mean([d2 / q for d2, q in pairs])
+        tail = np.mean([chi2.sf(d2, q) < 0.01 for d2, q in pairs])
+        every = windows[::step]
+        info = sum(np.linalg.inv(r.estimate.covariance) for r in every)
+        pooled = np.linalg.solve(info, sum(np.linalg.solve(r.estimate.covariance,
+                                                           r.estimate.theta) for r in every))
+        err = pooled - base.theta
+        print(f"seed {seed}: {len(windows)} windows in {args.hours:g} h; largest d² / "
+              f"threshold: {old:.2f} of the central χ² at the whole rate, {new:.2f} of "
+              f"today's; windows 30 s apart: mean d²/q {ratio:.2f}, {100 * tail:.1f} % beyond "
+              f"the 1 % point ({len(pairs)} pairs); the baseline's error "
+              f"{math.sqrt(err @ np.linalg.solve(base.covariance, err)):.1f} σ", flush=True)
 
 
 SCENARIOS = (("b +10 %", ParameterDrift("b", 0.10, at=60.0)),
@@ -284,11 +336,14 @@ def main() -> None:
     m = sub.add_parser("memory")
     m.add_argument("--samples", default="1e7")
     m.add_argument("--no-rerun", action="store_true", help="leave the recording out")
+    k = sub.add_parser("calibration")
+    k.add_argument("--hours", type=float, default=1.0)
+    k.add_argument("--seeds", default="1,3,5,7", help="baseline seeds, comma-separated")
     c = sub.add_parser("cost")
     c.add_argument("--samples", default="3e5")
     args = p.parse_args()
-    {"false-alarms": false_alarms, "delays": delays, "memory": memory, "cost": cost}[
-        args.what](args)
+    {"false-alarms": false_alarms, "delays": delays, "memory": memory, "cost": cost,
+     "calibration": calibration}[args.what](args)
 
 
 if __name__ == "__main__":
