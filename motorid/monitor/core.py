@@ -4,8 +4,9 @@
 the rows of each block (:mod:`motorid.monitor.regression`), the sliding window
 (:mod:`motorid.monitor.window`), and the two tests (:mod:`motorid.monitor.drift`). Its
 :meth:`Monitor.update` returns what happened in the block: the windows that ended
-(:class:`WindowReport`) and the events (alarms, and the input becoming too poor, or rich
-enough again, to tell).
+(:class:`WindowReport`) and the events (an alarm at the onset of a drift and
+``drift_cleared`` at its end, and the input becoming too poor, or rich enough again, to
+tell).
 """
 
 from __future__ import annotations
@@ -151,8 +152,8 @@ class Monitor:
         self.hop_seconds = hop * dt
         self.window_seconds = window * dt
         self.d2_threshold = self._threshold(self.p, 1.0)
-        """The parameter test's threshold when the window resolves every direction and knows
-        the best of them as well as the baseline does (each window gets its own)."""
+        """The parameter test's largest threshold: a window that resolves every direction and
+        knows the best of them far better than the baseline (each window gets its own)."""
         self.cusum_n = max(1, int(round(s.cusum_block / dt)))
         self.cusum = Cusum(cusum_threshold(TEST_SHARE * s.false_alarms, self.cusum_n * dt))
         self._cu_sum = 0.0
