@@ -78,3 +78,14 @@ def test_fit_csv_prints_the_one_line_warning(tmp_path, capsys):
     out = capsys.readouterr().out
     lines = [ln for ln in out.splitlines() if "closed-loop" in ln]
     assert len(lines) == 1 and lines[0].startswith("Warning: the data look closed-loop")
+
+
+def test_an_open_loop_run_with_unmodelled_friction_is_not_taken_for_closed_loop(tmp_path,
+                                                                                 capsys):
+    # uno-drift: Coulomb friction and a dead zone the linear model misses, the same PRBS in
+    # all 20 experiments; its feedback test gives p ≈ 5e-5 (above the threshold)
+    assert main(["run", "--sim", "--config", "uno-drift", "--out", str(tmp_path),
+                 "--no-plots"]) == 0
+    out = capsys.readouterr()
+    assert "closed-loop" not in out.out + out.err
+    assert "mean squared residual" in out.out + out.err   # the real mismatch is still said

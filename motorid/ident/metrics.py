@@ -49,8 +49,13 @@ COST_RATIO_WARNING = 1.5
 :attr:`motorid.ident.Model.cost_ratio`): under white output noise a converged OE or SRIV
 fit of the right orders stays at or below 1."""
 
-FEEDBACK_P_VALUE = 1e-3
-""":func:`feedback_test` calls the data closed-loop below this p-value."""
+FEEDBACK_P_VALUE = 1e-6
+""":func:`feedback_test` calls the data closed-loop below this p-value. The χ² of the test
+assumes the residual is noise; a model that misses a nonlinearity (Coulomb friction, a dead
+zone) leaves a deterministic error, and an input repeated in every experiment (the same
+PRBS 20 times) correlates it with later inputs coherently, giving p ≈ 1e-4 on open-loop
+data. Fed-back data give p below 1e-10 (a P controller at kp = 2: < 1e-16), so 1e-6
+separates them."""
 
 
 def _pair(y: np.ndarray, y_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
