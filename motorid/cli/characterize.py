@@ -99,21 +99,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd, realtime=False, experiments=None, excitation=None)
 
 
-def _known(args: argparse.Namespace, structure: Any) -> dict[str, float]:
-    from motorid.ident.physical import normalise_known
-
-    known = dict(args.known or [])
-    if len(known) != len(args.known or []):
-        raise UsageError("--known gives a parameter twice")
-    try:
-        return normalise_known(structure, known)
-    except ValueError as e:
-        raise UsageError(f"--known: {e}") from None
-
-
 def cmd(args: argparse.Namespace) -> int:
     """``motorid characterize``."""
     from motorid.characterize import CharacterizeError, characterization_json, characterize
+    from motorid.cli.physical import known_parameters
     from motorid.cli.run import make_transport
     from motorid.config import ConfigError
     from motorid.ident.physical import Structure
@@ -122,7 +111,7 @@ def cmd(args: argparse.Namespace) -> int:
 
     try:
         cfg = load_study_config(args.config, args)
-        known = _known(args, Structure(kind="motor", friction="coulomb", deadzone=True))
+        known = known_parameters(args, Structure(kind="motor", friction="coulomb", deadzone=True))
         scheme, transport = make_transport(args, cfg)
     except (ConfigError, UsageError, ValueError, TypeError) as e:
         err(str(e))

@@ -137,7 +137,9 @@ def structure_from_args(args: argparse.Namespace, measurement: str, substeps: in
         raise UsageError(str(e)) from None
 
 
-def _known(args: argparse.Namespace, structure) -> dict[str, float]:
+def known_parameters(args: argparse.Namespace, structure: Any) -> dict[str, float]:
+    """``--known NAME=VALUE …`` as the fit's known values for ``structure`` (a
+    :class:`UsageError` names a parameter given twice or one the structure lacks)."""
     from motorid.ident.physical import normalise_known
 
     known = dict(args.known or [])
@@ -199,7 +201,7 @@ def _fit_session(args: argparse.Namespace) -> int:
     device = transport.get("device") or {}
     structure = structure_from_args(args, physical_measurement(device.get("encoder_cpr")),
                                     cfg.sim.rig.substeps if simulated else 20)
-    known = _known(args, structure)
+    known = known_parameters(args, structure)
     fit = with_orders(cfg.fit, args.orders, args.method)
     result = refit_session(data, fit, config=cfg)
     records = session_records(data)
@@ -270,7 +272,7 @@ def _fit_csv(args: argparse.Namespace) -> int:
     pieces = [Experiment(u[a:b], y[a:b], dt, t=t[a:b], i=None if i is None else i[a:b])
               for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b - a >= 3]
     structure = structure_from_args(args, args.measurement or "speed")
-    known = _known(args, structure)
+    known = known_parameters(args, structure)
     print(f"fitting the physical model to {Path(args.csv).name}: {len(u)} samples, "
           f"{format_period(dt)} …", file=sys.stderr)
     model = fit_physical(pieces, structure, known)
@@ -311,7 +313,7 @@ class PhysicalSink(SinkBase):
         self.error: str | None = None
         self.ctx: Any = None
         # the structure's parameter names do not depend on the measurement: check --known now
-        _known(args, structure_from_args(args, "speed"))
+        known_parameters(args, structure_from_args(args, "speed"))
 
     def start(self, ctx: Any) -> None:
         self.ctx = ctx
@@ -329,7 +331,7 @@ class PhysicalSink(SinkBase):
             structure = structure_from_args(
                 self.args, physical_measurement(ctx.info.encoder_cpr),
                 ctx.config.sim.rig.substeps if simulated else 20)
-            known = _known(self.args, structure)
+            known = known_parameters(self.args, structure)
             truth = physical_truth(ctx.config, structure) if simulated else None
             print(f"fitting the physical model to {len(self.records)} experiment(s) …",
                   file=sys.stderr)

@@ -44,9 +44,10 @@ def plot_tune(path: str | Path, controller: Any, response: Any) -> Path:
     ax[2].set_ylabel("speed (rad/s)")
     ax[2].set_xlabel("time (s)")
     ax2 = ax[2].twinx()
-    ax2.plot(response.t, response.u, color="C2", lw=0.8, alpha=0.6, label="u")
+    ax2.plot(response.t, response.u, color="C2", lw=0.8, alpha=0.6, label="predicted u (V)")
     ax2.set_ylabel("u (V)")
-    ax[2].legend(loc="lower right")
+    lines = ax[2].get_lines() + ax2.get_lines()   # one legend for both axes
+    ax[2].legend(lines, [ln.get_label() for ln in lines], loc="lower right")
     path = Path(path)
     with replacing(path) as tmp:
         fig.savefig(tmp, format="png", dpi=90)
