@@ -243,10 +243,13 @@ def _structure(config: Config, encoder_cpr: int | None, simulated: bool):
 def fit_characterization(records: Sequence[ExperimentRecord], plan: Sequence[DesignedExperiment],
                          dt: float, structure: Any, *, current: CurrentCheck,
                          known: Mapping[str, float] | None = None,
-                         true: Mapping[str, float] | None = None) -> tuple[Any, HeldOutCheck
-                                                                           | None, list[str]]:
+                         true: Mapping[str, float] | None = None,
+                         max_evaluations: int = 200) -> tuple[Any, HeldOutCheck | None,
+                                                              list[str]]:
     """Fit the physical model to the records the plan does not hold out, then check it on
-    the held-out one. Returns ``(model, check, notes)``.
+    the held-out one. Returns ``(model, check, notes)``; a fit that stopped at its limit of
+    ``max_evaluations`` simulations says so in the notes (and the parameters it did not
+    converge along are not determined, with that reason).
 
     Raises
     ------
@@ -269,7 +272,14 @@ def fit_characterization(records: Sequence[ExperimentRecord], plan: Sequence[Des
     if not experiments:
         raise CharacterizeError("no experiment has samples from rest to fit; the link lost "
                                 "them: check the cable and run again")
-    model = fit_physical(experiments, structure, known, true=true)
+    model = fit_physical(experiments, structure, known, true=true,
+                         max_evaluations=max_evaluations)
+    if model.fit.get("stopped_at_limit"):
+        along = model.identifiability.get("unconverged", [])
+        notes.append(f"the fit stopped at its limit of {model.fit['evaluation_limit']} "
+                     "evaluations before it converged"
+                     + (f" along {', '.join(along)} (left not determined)" if along else "")
+                     + "; give known values (--known) or run again")
     check = None
     held = [j for j, p in enumerate(plan) if p.held_out and j in by_id]
     if held:

@@ -16,6 +16,9 @@ so ``idpoly(m.A, m.B, m.C, m.D, m.F, m.NoiseVariance, m.Ts)`` rebuilds it (and
 ``setcov`` its covariance). With the session's samples, ``data`` is an iddata-like struct:
 ``y`` and ``u`` (cell arrays, one column vector per experiment), ``Ts``, ``Tstart``,
 ``ExperimentName``, names and units, so ``iddata(data.y, data.u, data.Ts)`` rebuilds it.
+Where the session measured the motor current, ``data.i`` holds it beside ``y`` (amperes,
+``CurrentName``, ``CurrentUnit``; an experiment without it has an empty cell), so
+``iddata([data.y{k} data.i{k}], data.u{k}, data.Ts)`` is experiment k with both outputs.
 
 From Python, :func:`load_models` rebuilds :class:`motorid.ident.Model` objects from
 ``models.json`` (plain JSON, no code is run) and :func:`transfer_function` gives
@@ -31,7 +34,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["export_mat", "mat_model", "mat_data", "load_models", "transfer_function",
-           "OUTPUT_ERROR_METHODS", "UNITS"]
+           "OUTPUT_ERROR_METHODS", "UNITS", "CURRENT_UNITS"]
 
 OUTPUT_ERROR_METHODS = frozenset({"oe", "sriv", "true"})
 """Estimates whose structure is output error (``B/F``); the others are ARX (``B/A``)."""
@@ -39,6 +42,9 @@ OUTPUT_ERROR_METHODS = frozenset({"oe", "sriv", "true"})
 UNITS = {"InputName": "u", "InputUnit": "V", "OutputName": "speed", "OutputUnit": "rad/s",
          "TimeUnit": "seconds"}
 """Names and units of motorid's signals (input voltage, shaft speed)."""
+
+CURRENT_UNITS = {"CurrentName": "current", "CurrentUnit": "A"}
+"""Name and unit of the measured motor current (``data.i``), where a session has it."""
 
 
 def _matlab_name(name: str) -> str:
@@ -82,7 +88,8 @@ def mat_model(name: str, m: Any) -> dict[str, Any]:
 
 
 def mat_data(records: Sequence[Any], dt: float) -> dict[str, Any]:
-    """The iddata-like struct of a study's samples: one experiment per cell."""
+    """The iddata-like struct of a study's samples: one experiment per cell (with the
+    current ``i`` where any record carries it)."""
     ys = np.empty((1, len(records)), dtype=object)
     us = np.empty((1, len(records)), dtype=object)
     t0 = np.zeros((1, len(records)))
@@ -92,9 +99,16 @@ def mat_data(records: Sequence[Any], dt: float) -> dict[str, Any]:
         us[0, i] = np.asarray(r.u, dtype=float).reshape(-1, 1)
         t0[0, i] = float(r.t[0]) if len(r.t) else 0.0
         names[0, i] = f"exp{int(r.experiment_id):04d}"
-    return {"y": ys, "u": us, "Ts": float(dt), "Tstart": t0, "ExperimentName": names, **UNITS,
-            "Note": "one experiment per cell, sampled at Ts; where a block was lost the "
-                    "samples on either side follow each other (samples.csv's k tells where)"}
+    out = {"y": ys, "u": us, "Ts": float(dt), "Tstart": t0, "ExperimentName": names, **UNITS,
+           "Note": "one experiment per cell, sampled at Ts; where a block was lost the "
+                   "samples on either side follow each other (samples.csv's k tells where)"}
+    if any(getattr(r, "i", None) is not None for r in records):
+        cur = np.empty((1, len(records)), dtype=object)
+        for k, r in enumerate(records):
+            i = getattr(r, "i", None)
+            cur[0, k] = np.asarray([] if i is None else i, dtype=float).reshape(-1, 1)
+        out.update(i=cur, **CURRENT_UNITS)
+    return out
 
 
 def export_mat(models: dict[str, Any], path: str | Path, records: Sequence[Any] | None = None,

@@ -166,6 +166,30 @@ class _Wiring:
             yield block
 
 
+
+@pytest.mark.slow
+def test_a_friction_free_motor_holds_friction_and_dead_zone_at_zero_and_converges():
+    """The simavr harness's motor (b = 14 % of the damping, no Coulomb friction, no dead zone;
+    a 1,200-count encoder and a noise-free ACS712, as firmware/sim has): the least-squares
+    Coulomb friction and dead zone would be below 0, so the fit ends with both on their bound.
+    The search must hold them there and converge in the other directions; it once stopped
+    short, with J or b (or all five) "not determined" though each was within 1 %."""
+    cfg = _uno(J=2e-5, b=2e-4, R=2.0, L=2e-3, K1=0.05, K2=0.05, encoder_cpr=1200, pwm_max=256,
+               friction=0.0, deadzone=0.0)
+    cfg = replace(cfg, sim=replace(cfg.sim, current=replace(cfg.sim.current, noise_std=0.0)))
+    c = _characterize(cfg)
+    model = c.model
+    assert model.fit["converged"] and not model.fit["stopped_at_limit"]
+    held = model.fit["optimizer"].rsplit("(", 1)[-1]       # "(Fc, u_dz held at their bound)"
+    assert "Fc" in held and "held at" in held, model.fit["optimizer"]
+    assert model.identifiability["unconverged"] == []
+    truth = {"R": 2.0, "L": 2e-3, "K": 0.05, "J": 2e-5, "b": 2e-4}
+    for name, value in truth.items():
+        assert model[name].status == "estimated", (name, model[name].note)
+        assert model[name].value == pytest.approx(value, rel=0.05), name
+    stall_torque = 0.05 * 12.0 / 2.0
+    assert model["Fc"].value is None or model["Fc"].value < 0.05 * stall_torque
+
 @pytest.mark.parametrize("fault", ["unwired", "swapped"])
 def test_a_miswired_sensor_is_named_and_the_fit_does_what_it_can(fault):
     cfg = load_config("uno")
@@ -321,3 +345,24 @@ def test_no_experiment_from_rest_is_one_line():
                            np.ones(95), np.ones(95))
     with pytest.raises(CharacterizeError, match="no experiment has samples from rest"):
         fit_characterization([rec], plan, 1e-3, "motor", current=check_current([rec]))
+
+
+def test_a_fit_stopped_at_its_evaluation_limit_says_so_on_the_card():
+    from motorid.characterize import fit_characterization
+
+    c = _characterize(load_config("uno"), n_samples=600)
+    model, _check, notes = fit_characterization(c.records, c.plan, 1e-3, c.model.structure,
+                                                current=c.current, max_evaluations=3)
+    assert model.fit["stopped_at_limit"] and model.fit["evaluation_limit"] == 3
+    assert model.fit["optimizer"].startswith("stopped at its limit of 3 evaluations")
+    along = model.identifiability["unconverged"]
+    assert along   # three simulations are not enough to converge along every direction
+    for name in along:
+        assert model[name].value is None
+        assert model[name].note.startswith("the search stopped at its limit of 3 evaluations "
+                                           "before converging along it")
+    (line,) = [n for n in notes if "limit" in n]
+    assert line.startswith("the fit stopped at its limit of 3 evaluations before it converged "
+                           f"along {', '.join(along)} (left not determined)")
+    # the full fit of the same records converged: nothing said about a limit
+    assert not c.model.fit["stopped_at_limit"] and not [n for n in c.notes if "limit" in n]

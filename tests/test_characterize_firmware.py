@@ -1,7 +1,11 @@
 """``motorid characterize`` through the real firmware: the ELF in simavr (the harness's
 Uno, firmware/sim), against the harness's plant, with the current the firmware samples on
 A0. Runs once the firmware measures the current (its INFO offers the ``current``
-capability); until then it skips and says so."""
+capability); until then it skips and says so.
+
+The plant has no Coulomb friction and no dead zone, so the fit ends with both on their bound
+(0): it must hold them there and converge in the other directions, not stop short (the
+search once did, in about half the runs, and left J or b not determined)."""
 
 from __future__ import annotations
 
@@ -24,11 +28,6 @@ def firmware_build(tmp_path_factory):
     return build_firmware(tmp_path_factory.getbasetemp())
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "known defect, issue 14 open: through simavr the card leaves J or b 'not determined' in "
-    "about half the runs (the run's data depend on how the harness's wall-clock pacing meets "
-    "the host, and the physical fit stops at its evaluation limit); R, L and K are always "
-    "within 5 %"))
 def test_characterize_through_the_firmware_in_simavr(firmware_build, tmp_path):
     harness = load_harness()
     elf, uno_sim = firmware_build

@@ -731,10 +731,11 @@ def fit_physical(experiments: Experiment | Sequence[Experiment],
     x = x0[keep]
     nfev = 0
     status = "no free parameters"
+    limited = False
     if searched:
         passes = 2 if has_current else 1
         for _ in range(passes):
-            x, n_used, status = _optimise(problem, x, lower[keep], max_evaluations)
+            x, n_used, status, limited = _optimise(problem, x, lower[keep], max_evaluations)
             nfev += n_used
             if has_current:   # weight each channel by its residual spread, fit again
                 r, _ = problem.evaluate(x)
@@ -751,7 +752,7 @@ def fit_physical(experiments: Experiment | Sequence[Experiment],
     everything.evaluations += problem.evaluations if problem is not everything else 0
     everything.switches += problem.switches if problem is not everything else 0
     return _assemble(structure, everything, point, known, free, dt, items, true, nfev, status,
-                     time.perf_counter() - t_start)
+                     time.perf_counter() - t_start, max_evaluations if limited else None)
 
 
 def _gauge(problem: _Problem, x0: np.ndarray) -> tuple[str, ...]:
@@ -808,10 +809,42 @@ class _StatisticalStop:
         self.cost = cost
 
 
+SEARCH_ROUNDS = 8
+"""Most rounds of :func:`_optimise` (each a search in the subspace the data determine, with
+the parameters held at their bounds that the fit pushes against)."""
+
+BOUND_TOLERANCE = 1e-9
+"""A parameter within this (scaled: a share of its start) of its bound is on it."""
+
+
+def _held_on_bounds(J: np.ndarray, r: np.ndarray, on_bound: np.ndarray, sigma: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The Gauss–Newton step from a point where ``on_bound`` parameters are on their lower
+    bounds, and which of those the step would push below it (held there): the step is taken
+    in the directions the data determine (a standard deviation ``sigma / s`` below
+    :data:`UNDETERMINED_RELATIVE_STD`; along the others a step is noise, not progress), the
+    parameters pushing against their bounds are held, and the step is taken again without
+    them, until none pushes."""
+    P = J.shape[1]
+    held = np.zeros(P, dtype=bool)
+    while True:
+        cols = ~held
+        step = np.zeros(P)
+        if cols.any():
+            U, sv, Vt = np.linalg.svd(J[:, cols], full_matrices=False)
+            with np.errstate(divide="ignore"):
+                det = (sv > 0) & (sigma / np.where(sv > 0, sv, 1.0) < UNDETERMINED_RELATIVE_STD)
+            step[cols] = -(Vt[det].T @ ((U[:, det].T @ r) / sv[det]))
+        pushing = on_bound & ~held & (step < 0)
+        if not pushing.any():
+            return step, held
+        held |= pushing
+
+
 def _optimise(problem: _Problem, x0: np.ndarray, lower: np.ndarray, max_evaluations: int
-              ) -> tuple[np.ndarray, int, str]:
-    """Minimise the criterion from ``x0`` (scaled coordinates); returns ``x``, evaluations
-    and how the search ended.
+              ) -> tuple[np.ndarray, int, str, bool]:
+    """Minimise the criterion from ``x0`` (scaled coordinates); returns ``x``, evaluations,
+    how the search ended, and whether it ended at ``max_evaluations``.
 
     The search runs in the subspace of the directions the data determine: the singular value
     decomposition of the Jacobian gives, for each direction, its standard deviation
@@ -822,24 +855,45 @@ def _optimise(problem: _Problem, x0: np.ndarray, lower: np.ndarray, max_evaluati
     would follow noise down a valley. As the residual falls, more directions are determined
     and the search continues in the larger subspace, until it no longer grows (with
     noise-free data: every direction).
+
+    A parameter on its bound (a Coulomb friction of 0) that the fit pushes against is held
+    there and the subspace is taken without it (:func:`_held_on_bounds`); one that reaches
+    its bound during a search stops there (the search may still pull it back, its Jacobian
+    column is kept), and when the search ends the next round holds it if the fit pushes
+    against it. Without that, every direction of the subspace would carry a share of the
+    parameter pinned at its bound, the search would see its steps fall short of their
+    prediction, shrink its trust region and stop short of the optimum.
     """
     opts = dict(ftol=1e-12, xtol=1e-12, gtol=1e-12)
     x = np.asarray(x0, dtype=float)
+    bounded = np.isfinite(lower)
     nfev = 0
-    kept = 0
+    kept_before, held_before = 0, None
     message = "no direction is determined by the data"
-    for _ in range(6):
+    limited = False
+    for _ in range(SEARCH_ROUNDS):
         r, J = problem.evaluate(x)
-        _, sv, Vt = np.linalg.svd(J, full_matrices=False)
         sigma = max(math.sqrt(float(r @ r) / max(len(r) - len(x), 1)), problem.floor)
+        on_bound = bounded & (x <= lower + BOUND_TOLERANCE)
+        _, held = _held_on_bounds(J, r, on_bound, sigma)
+        cols = ~held
+        if not cols.any():
+            break
+        _, sv, Vt = np.linalg.svd(J[:, cols], full_matrices=False)
         with np.errstate(divide="ignore"):
             spread = np.where(sv > 0, sigma / np.where(sv > 0, sv, 1.0), np.inf)
         keep = (spread < UNDETERMINED_RELATIVE_STD) & (sv > NULL_TOLERANCE * sv[0])
-        if int(keep.sum()) <= kept or nfev >= max_evaluations:
-            break
         kept = int(keep.sum())
-        V = Vt[keep].T
+        # the same parameters held and no more directions determined than the last search
+        # had: it ended where this one would
+        same_bounds = held_before is not None and np.array_equal(held, held_before)
+        if kept == 0 or (same_bounds and kept <= kept_before) or nfev >= max_evaluations:
+            break
+        kept_before, held_before = kept, held
+        V = np.zeros((len(x), kept))
+        V[cols] = Vt[keep].T
         base = x.copy()
+        base[held] = lower[held]
 
         def at(z, base=base, V=V):
             return np.maximum(base + V @ z, lower)
@@ -856,10 +910,16 @@ def _optimise(problem: _Problem, x0: np.ndarray, lower: np.ndarray, max_evaluati
         elif res.status > 0:
             how = f"converged: {_plain(res.message)}"
         else:
-            how = f"stopped after {nfev} evaluations"
+            how = f"stopped at its limit of {max_evaluations} evaluations"
+        held_names = [n for n, h in zip(problem.free, held, strict=True) if h]
         message = how + (f" (in the {kept} of {len(x)} directions the data determine)"
-                         if kept < len(x) else "")
-    return x, nfev, message
+                         if kept < len(x) - len(held_names) else "") + (
+            f" ({', '.join(held_names)} held at {'its' if len(held_names) == 1 else 'their'} "
+            "bound)" if held_names else "")
+        if res.status == 0:
+            limited = True
+            break
+    return x, nfev, message, limited
 
 
 def _plain(message: str) -> str:
@@ -874,7 +934,10 @@ def _torque_scale(structure: Structure, p: Mapping[str, float], batches: list[_B
     return abs(float(structure.input_gain) * umax)
 
 
-def _assemble(structure, problem, point, known, free, dt, items, true, nfev, status, seconds):
+def _assemble(structure, problem, point, known, free, dt, items, true, nfev, status, seconds,
+              limit=None):
+    """The model at ``point``: ± and identifiability; ``limit`` is the evaluation limit the
+    search stopped at (``None``: it converged)."""
     P = len(free)
     r, J = problem.residuals(point, sensitivities=True) if P else problem.residuals(point, False)
     crb_point = point
@@ -943,10 +1006,13 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
         if abs(gn_step[q]) > max(UNCONVERGED_STEP * judged, NOISE_FLOOR * abs(value)) \
                 and n not in structural:
             unconverged.add(n)
+            steps = f"one more step would move it by {abs(gn_step[q]) / judged:.0f} standard errors"
+            why = (f"the search stopped at its limit of {limit} evaluations before converging "
+                   f"along it ({steps}); allow more evaluations (max_evaluations) or give more "
+                   "knowledge" if limit else
+                   f"the search did not converge along it ({steps}); give more knowledge")
             params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, None, None,
-                                 "not determined", note="the search did not converge along it "
-                                 f"(one more step would move it by {abs(gn_step[q]) / judged:.0f} "
-                                 "standard errors); give more knowledge or more evaluations")
+                                 "not determined", note=why)
             continue
         if n in structural:
             params[n] = Quantity(n, pi.symbol, pi.unit, pi.description, None, None,
@@ -1002,6 +1068,8 @@ def _assemble(structure, problem, point, known, free, dt, items, true, nfev, sta
                                 "evaluations": int(problem.evaluations), "nfev": int(nfev),
                                 "switching_periods": int(problem.switches),
                                 "optimizer": str(status), "converged": not unconverged,
+                                "stopped_at_limit": limit is not None,
+                                **({"evaluation_limit": int(limit)} if limit else {}),
                                 "seconds": round(seconds, 3),
                                 "noise": noise, "channels": {}}
     wy, wi = problem.weights
@@ -1027,24 +1095,11 @@ def _gauss_newton_step(Js: np.ndarray, r: np.ndarray, rel: np.ndarray,
                        point: Mapping[str, float], free: tuple[str, ...], info,
                        sigma: float) -> np.ndarray:
     """The Gauss–Newton step from ``point`` in the scaled coordinates of ``Js``, in the
-    directions the data determine (a standard deviation ``sigma / s`` below
-    :data:`UNDETERMINED_RELATIVE_STD`: along the others a step is noise, not progress); a
-    parameter on its bound (0) that the step would push below it is held there."""
+    directions the data determine; a parameter on its bound (0) that the step would push
+    below it is held there (:func:`_held_on_bounds`)."""
     on_bound = np.array([info[n].sign != "any" and point[n] <= 1e-8 * rel[q]
                          for q, n in enumerate(free)])
-    held = np.zeros(len(free), dtype=bool)
-    while True:
-        cols = ~held
-        step = np.zeros(len(free))
-        if cols.any():
-            U, sv, Vt = np.linalg.svd(Js[:, cols], full_matrices=False)
-            with np.errstate(divide="ignore"):
-                det = (sv > 0) & (sigma / np.where(sv > 0, sv, 1.0) < UNDETERMINED_RELATIVE_STD)
-            step[cols] = -(Vt[det].T @ ((U[:, det].T @ r) / sv[det]))
-        pushing = on_bound & ~held & (step < 0)
-        if not pushing.any():
-            return step
-        held |= pushing
+    return _held_on_bounds(Js, r, on_bound, sigma)[0]
 
 
 def delta_method(model: PhysicalModel, f: Callable[[Mapping[str, float]], float]
