@@ -163,7 +163,10 @@ def _synthetic_blocks(baseline, n_total: int, block: int = 4096, seed: int = 0):
         u = next(source)
         rows = sim.rows(u, np.zeros(block))
         y = rows.xhat + rng.normal(0.0, 0.45, block)
-        yield SampleBlock(1, k // block, k, (k + np.arange(block)) * DT, u, y)
+        # a current (the rig's steady armature current plus the sensor's noise) so that the
+        # physical parameters are estimated too, as on a device that measures it
+        i = (u - 0.3 * np.sign(u) - 0.1 * y) / 3.0 + rng.normal(0.0, 0.02, block)
+        yield SampleBlock(1, k // block, k, (k + np.arange(block)) * DT, u, y, i)
         k += block
 
 
@@ -217,7 +220,7 @@ it), measured side by side on the same blocks."""
         blocks = list(_synthetic_blocks(base, n, block=50))  # 50 ms blocks, as from a device
         monitor = Monitor(base, MonitorSettings())
         session = MonitorSession(Path(tmp) / "s", "sim", {}, ["bench"])
-        rec = MonitorRecording(session.path / "recording.rrd")
+        rec = MonitorRecording(session.path / "recording.rrd", physical=True)
         parts = {"estimates and tests": 0.0, "session chunks": 0.0, "Rerun": 0.0}
         c0 = time.process_time()
         for block in blocks:

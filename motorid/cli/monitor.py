@@ -142,8 +142,27 @@ def status_line(report: Any, t_rel: float, alarms: int) -> str:
     g0, tau0, fs0 = report.baseline_derived
     return (f"{_hms(t_rel)}  gain {g:.4g} (baseline {g0:.4g}) rad/s/V  τ {tau * 1e3:.1f} "
             f"({tau0 * 1e3:.1f}) ms  friction {fs:.3g} ({fs0:.3g}) rad/s  "
-            f"d² {report.d2:.1f}/{report.d2_threshold:.1f}  "
+            f"{_physical_part(report)}d² {report.d2:.1f}/{report.d2_threshold:.1f}  "
             f"CUSUM {report.cusum:.1f}/{report.cusum_threshold:.1f}  alarms {alarms}")
+
+
+def _physical_part(report: Any) -> str:
+    """``b +29 % (8.1σ)``: the physical parameter that moved most, when there are any."""
+    from motorid.monitor.physical import changes
+
+    phys, base = getattr(report, "physical", None), getattr(report, "baseline_physical", None)
+    if phys is None or base is None:
+        return ""
+    found = changes(phys, base)
+    return f"most moved {found[0]}  " if found else ""
+
+
+def physical_line(estimate: Any) -> str:
+    """The baseline's physical parameters in one line."""
+    from motorid.monitor.physical import PHYSICAL_NAMES, PHYSICAL_UNITS
+
+    return ", ".join(f"{n} {v:.4g} ± {s:.2g} {u}" for n, v, s, u in zip(
+        PHYSICAL_NAMES, estimate.values, estimate.std, PHYSICAL_UNITS, strict=True))
 
 
 def cmd(args: argparse.Namespace) -> int:
@@ -227,7 +246,8 @@ def _monitor(args: argparse.Namespace, cfg: Any, scheme: str, transport: Any, in
         err(str(e))
         return EXIT_USAGE
     try:
-        recording = MonitorRecording(session.path / "recording.rrd", connect=args.connect)
+        recording = MonitorRecording(session.path / "recording.rrd", connect=args.connect,
+                                     physical=baseline.physical is not None)
     except ViewerUnreachable as e:
         session.end("aborted", str(e))
         err(str(e))
@@ -248,6 +268,9 @@ def _monitor(args: argparse.Namespace, cfg: Any, scheme: str, transport: Any, in
               f"(χ²_{monitor.p}, every {monitor.hop_seconds:g} s over "
               f"{monitor.window_seconds:g} s) and CUSUM {monitor.cusum.h:.1f}, for "
               f"{settings.false_alarms * 86400:g} false alarm(s) a day", file=sys.stderr)
+        if baseline.physical is not None and baseline.physical.determined:
+            print(f"baseline physical parameters: {physical_line(baseline.physical)}",
+                  file=sys.stderr)
     request = ExperimentRequest(1, baseline.sample_period, None, None, limit, source=source)
     names = baseline.structure.names
     t_start: float | None = None

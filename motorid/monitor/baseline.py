@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from motorid.monitor.physical import PhysicalEstimate, fit_physical_baseline
 from motorid.monitor.regression import RowBuilder, Structure
 from motorid.monitor.window import BatchState, HacSums, accumulate
 from motorid.session import SessionError, load_session
@@ -51,6 +52,9 @@ class Baseline:
         The baseline session's id.
     device : dict
         What the baseline's device was (transport, calibration) for the refusal of another.
+    physical : PhysicalEstimate or None
+        The motor's physical parameters from the session's current
+        (:mod:`motorid.monitor.physical`); ``None`` when it recorded none.
     """
 
     structure: Structure
@@ -61,6 +65,7 @@ class Baseline:
     n_rows: int
     session: str = ""
     device: dict[str, Any] = field(default_factory=dict)
+    physical: PhysicalEstimate | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (``session.json``'s ``baseline``)."""
@@ -70,7 +75,8 @@ class Baseline:
                 "theta": self.theta.tolist(), "std": np.sqrt(np.diag(self.covariance)).tolist(),
                 "covariance": self.covariance.tolist(),
                 "residual_variance": self.residual_variance, "n_rows": self.n_rows,
-                "device": self.device}
+                "device": self.device,
+                "physical": None if self.physical is None else self.physical.to_dict()}
 
     def check_matches(self, sample_period: float, orders: tuple[int, int, int] | None,
                       calibration: dict[str, Any]) -> None:
@@ -180,7 +186,24 @@ def fit_baseline(folder: str | Path, sample_period: float | None = None,
               "encoder_cpr": cal.get("encoder_cpr"), "pwm_max": cal.get("pwm_max"),
               "supply_voltage": cal.get("supply_voltage")}
     return Baseline(structure, dt, theta, est.covariance, residual_variance, est.n_rows,
-                    str(data.meta.get("id", folder.name)), device)
+                    str(data.meta.get("id", folder.name)), device,
+                    _physical(data, structure, theta, dt))
+
+
+def _physical(data: Any, structure: Structure, theta: np.ndarray, dt: float
+              ) -> PhysicalEstimate | None:
+    """The physical parameters of the session's experiments that recorded the current."""
+    pieces = []
+    for e in data.experiments():
+        if e.i is None:
+            return None
+        cuts = np.flatnonzero(np.diff(e.k) != 1) + 1
+        for a, b in zip([0, *cuts.tolist()], [*cuts.tolist(), len(e.k)], strict=True):
+            if b - a > structure.lags + 4:
+                u, y, i = e.u[a:b], e.y[a:b], e.i[a:b]
+                rows = RowBuilder(structure, theta, settle=False).rows(u, y)
+                pieces.append((u, y, i, rows.xhat, rows.valid))
+    return fit_physical_baseline(pieces, dt) if pieces else None
 
 
 def _stable(structure: Structure, theta: np.ndarray) -> bool:

@@ -23,6 +23,7 @@ from motorid.monitor.drift import (
     cusum_threshold,
     resolved_distance,
 )
+from motorid.monitor.physical import PhysicalEstimate, PhysicalMonitor
 from motorid.monitor.regression import RowBuilder
 from motorid.monitor.window import SlidingWindow, WindowEstimate
 from motorid.transport.base import SampleBlock
@@ -117,6 +118,10 @@ class WindowReport:
     why_not: str = ""
     resolved: int = 0
     """Directions of θ the parameter test used (its χ² degrees of freedom)."""
+    physical: PhysicalEstimate | None = None
+    """The window's R, L, K, J, b, Fc, u_dz (:mod:`motorid.monitor.physical`); ``None``
+    without a current channel."""
+    baseline_physical: PhysicalEstimate | None = None
 
 
 @dataclass
@@ -163,6 +168,7 @@ class Monitor:
         self.baseline_derived = derived(b.theta, b.structure.na, b.structure.nb, dt)
         self.last: WindowReport | None = None
         self._cusum_held = False
+        self.physical = PhysicalMonitor(b.physical, b.session, dt, window, hop)
 
     # -- the block -----------------------------------------------------------------------
     def update(self, block: SampleBlock) -> tuple[list[WindowReport], list[dict[str, Any]]]:
@@ -172,6 +178,7 @@ class Monitor:
             self.gaps += 1
             self.builder.restart()
             self.window.restart()
+            self.physical.restart()
             events.append({"t": float(block.t[0]), "event": "gap",
                            "missing_samples": int(block.k0 - self._expected_k),
                            "message": f"{block.k0 - self._expected_k} samples missing before "
@@ -190,6 +197,7 @@ class Monitor:
             self._underrun_told_at = float(block.t[-1])
         self.underruns = block.underruns
         rows = self.builder.rows(block.u, block.y)
+        events += self.physical.update(block, rows)
         events += self._cusum_rows(rows, block.t)
         reports = []
         for est in self.window.update(rows, block.t):
@@ -197,6 +205,7 @@ class Monitor:
             reports.append(report)
             events += self._window_events(report)
             self.last = report
+        self.physical.annotate(events, self.last.physical if self.last else None)
         return reports, events
 
     # -- the window test -----------------------------------------------------------------
@@ -230,7 +239,8 @@ class Monitor:
         threshold = self._threshold(q) if q else math.nan
         return WindowReport(est.t_end, est, excited, d2, threshold,
                             self.cusum.statistic, self.cusum.h, der, der_std,
-                            self.baseline_derived, why, q)
+                            self.baseline_derived, why, q, self.physical.report(),
+                            self.physical.baseline)
 
     def _threshold(self, q: int) -> float:
         if q not in self._thresholds:

@@ -3,9 +3,12 @@
 The folder is a motorid session (``session.json`` of the same format, so ``motorid
 sessions``, ``fit`` and ``view`` read it) with::
 
-    chunks/samples-000000.csv   samples.csv's columns, one file per CHUNK_SECONDS of device time
+    chunks/samples-000000.csv   samples.csv's columns (with ``i``, the current, when the
+                                device measures it), one file per CHUNK_SECONDS of device time
     events.jsonl                one JSON object a line: alarms, gaps, "cannot tell", the end
-    estimates.csv               one row per window: t, θ, σ, d², its threshold, CUSUM, h
+    estimates.csv               one row per window: t, θ, σ, d², its threshold, CUSUM, h,
+                                and R, L, K, J, b, Fc, u_dz with their σ (nan without
+                                a current channel)
     recording.rrd               the Rerun trends (written by motorid.monitor.viz)
 
 Every row is flushed to the operating system as its block arrives, so a reader sees the
@@ -28,10 +31,12 @@ from typing import Any
 import numpy as np
 
 from motorid import interrupts, safefile
+from motorid.monitor.physical import PHYSICAL_NAMES
 from motorid.session import (
     SAMPLES_HEADER,
     SessionError,
     SessionWriter,
+    samples_header,
     write_json_atomic,
 )
 
@@ -85,6 +90,7 @@ class MonitorSession:
         self._chunk: Any = None
         self._chunk_index = -1
         self._chunk_end = -math.inf
+        self._chunk_current = False
         self._last_meta = 0.0
         self._write_meta()
 
@@ -108,7 +114,7 @@ class MonitorSession:
             self.meta["true_model"] = true_model.to_dict()
         self._write_meta()
 
-    def _rotate(self, t: float) -> None:
+    def _rotate(self, t: float, current: bool) -> None:
         if self._chunk is not None:
             self._chunk.flush()
             os.fsync(self._chunk.fileno())
@@ -117,7 +123,8 @@ class MonitorSession:
         name = f"{CHUNKS_FOLDER}/samples-{self._chunk_index:06d}.csv"
         self._chunk = os.fdopen(safefile.create_new(self.path / name), "w",
                                 encoding="utf-8", newline="\n")
-        self._chunk.write(SAMPLES_HEADER + "\n")
+        self._chunk_current = current
+        self._chunk.write((samples_header(("i",)) if current else SAMPLES_HEADER) + "\n")
         self._chunk_end = t + self.chunk_seconds
         self.meta["monitor"]["chunks"].append({"file": name, "t0": t, "t1": None})
 
@@ -131,14 +138,22 @@ class MonitorSession:
             try:
                 while start < n:
                     if self._chunk is None or t[start] >= self._chunk_end:
-                        self._rotate(float(t[start]))
+                        self._rotate(float(t[start]), block.i is not None)
                     stop = start + int(np.searchsorted(t[start:], self._chunk_end))
                     stop = max(stop, start + 1)
                     ks = range(block.k0 + start, block.k0 + stop)
-                    self._chunk.write("".join(
-                        f"{e},{k},{tt!r},{u!r},{y!r}\n" for k, tt, u, y in zip(
-                            ks, t[start:stop].tolist(), block.u[start:stop].tolist(),
-                            block.y[start:stop].tolist(), strict=True)))
+                    cols = [ks, t[start:stop].tolist(), block.u[start:stop].tolist(),
+                            block.y[start:stop].tolist()]
+                    if not self._chunk_current:
+                        self._chunk.write("".join(
+                            f"{e},{k},{tt!r},{u!r},{y!r}\n" for k, tt, u, y in zip(
+                                *cols, strict=True)))
+                    else:
+                        i = (block.i[start:stop].tolist() if block.i is not None
+                             else [math.nan] * (stop - start))
+                        self._chunk.write("".join(
+                            f"{e},{k},{tt!r},{u!r},{y!r},{c!r}\n" for k, tt, u, y, c in zip(
+                                *cols, i, strict=True)))
                     self.meta["monitor"]["chunks"][-1]["t1"] = float(t[stop - 1])
                     start = stop
                 self._chunk.flush()
@@ -157,15 +172,23 @@ class MonitorSession:
         self._events.flush()
 
     def estimate(self, report: Any, names: list[str]) -> None:
-        """Append one window's row to ``estimates.csv``."""
+        """Append one window's row to ``estimates.csv``: θ and σ, the tests, and the
+        physical parameters and their σ (``nan`` without a current channel)."""
         if not self._estimates_header:
             self._estimates.write(",".join(["t", *names, *(f"std_{n}" for n in names),
                                             "excited", "d2", "d2_threshold", "cusum",
-                                            "cusum_threshold"]) + "\n")
+                                            "cusum_threshold", *PHYSICAL_NAMES,
+                                            *(f"std_{n}" for n in PHYSICAL_NAMES)]) + "\n")
             self._estimates_header = True
         est = report.estimate
+        phys = getattr(report, "physical", None)
+        if phys is None:
+            values = std = [math.nan] * len(PHYSICAL_NAMES)
+        else:
+            values, std = phys.values.tolist(), phys.std.tolist()
         cells = [report.t, *est.theta.tolist(), *est.std.tolist(), int(report.excited),
-                 report.d2, report.d2_threshold, report.cusum, report.cusum_threshold]
+                 report.d2, report.d2_threshold, report.cusum, report.cusum_threshold,
+                 *values, *std]
         self._estimates.write(",".join(repr(float(c)) for c in cells) + "\n")
         self._estimates.flush()
 

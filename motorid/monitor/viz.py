@@ -3,7 +3,10 @@ against their thresholds, alarm markers, and the speed and voltage decimated to 
 
 Entity paths: ``trend/<quantity>/{window,upper,lower,baseline}`` for the static gain, the
 slowest time constant and the speed lost to friction (the band is ±2σ of the window's
-estimate), ``test/d2/{value,threshold}``, ``test/cusum/{value,threshold}``,
+estimate), ``physical/<R|L|K|J|b|Fc|u_dz>/{window,upper,lower,baseline}`` for the
+physical parameters when the device measures the current (:mod:`motorid.monitor.physical`;
+the band ±2σ of the window's estimate, the baseline the baseline session's),
+``test/d2/{value,threshold}``, ``test/cusum/{value,threshold}``,
 ``alarms/{marker,log}``, ``signal/{u,y}``. Everything is sent by columns (one call per
 window, never per sample), against the device-time timeline ``t``.
 """
@@ -16,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from motorid.monitor.physical import PHYSICAL_NAMES, PHYSICAL_UNITS
 from motorid.viz import TIMELINE, ViewerUnreachable, _lines, _points, _send, probe_viewer
 
 __all__ = ["MonitorRecording", "QUANTITIES", "DECIMATE_SECONDS", "ViewerUnreachable"]
@@ -33,7 +37,12 @@ DECIMATE_SECONDS = 0.1
 _BLUE, _GREY, _RED, _ORANGE = [31, 119, 180], [140, 140, 140], [214, 39, 40], [255, 127, 14]
 
 
-def _blueprint() -> Any:
+PHYSICAL_TITLES = {"R": "armature resistance R", "L": "armature inductance L",
+                   "K": "motor constant K", "J": "inertia J", "b": "viscous friction b",
+                   "Fc": "Coulomb friction Fc", "u_dz": "driver dead zone u_dz"}
+
+
+def _blueprint(physical: bool) -> Any:
     import rerun.blueprint as rrb
 
     trends = [rrb.TimeSeriesView(origin=f"trend/{q}", name=f"{title} ({unit})")
@@ -43,10 +52,17 @@ def _blueprint() -> Any:
              rrb.TimeSeriesView(name="CUSUM of the baseline's residuals",
                                 contents=["test/cusum/**", "alarms/marker"])]
     signals = rrb.TimeSeriesView(origin="signal", name="u (V) and y (rad/s), 10 Hz means")
-    return rrb.Blueprint(
-        rrb.Horizontal(rrb.Vertical(*trends), rrb.Vertical(*tests, signals,
-                                                           rrb.TextLogView(origin="alarms"))),
-        rrb.TimePanel(timeline=TIMELINE), collapse_panels=True)
+    columns = [rrb.Vertical(*trends)]
+    if physical:
+        columns.append(rrb.Vertical(*(
+            # seven small views: no legend on the data (the window dark blue, its ±2σ band
+            # light blue, the baseline grey, as in the trends beside them)
+            rrb.TimeSeriesView(origin=f"physical/{n}", name=f"{PHYSICAL_TITLES[n]} ({u})",
+                               plot_legend=rrb.PlotLegend(visible=False))
+            for n, u in zip(PHYSICAL_NAMES, PHYSICAL_UNITS, strict=True))))
+    columns.append(rrb.Vertical(*tests, signals, rrb.TextLogView(origin="alarms")))
+    return rrb.Blueprint(rrb.Horizontal(*columns), rrb.TimePanel(timeline=TIMELINE),
+                         collapse_panels=True)
 
 
 class MonitorRecording:
@@ -57,9 +73,12 @@ class MonitorRecording:
     path : path
     connect : str, optional
         A viewer's gRPC URL (probed first: :class:`~motorid.viz.ViewerUnreachable`).
+    physical : bool
+        Lay out the physical parameters' trends (the baseline recorded the current).
     """
 
-    def __init__(self, path: str | Path, connect: str | None = None) -> None:
+    def __init__(self, path: str | Path, connect: str | None = None,
+                 physical: bool = False) -> None:
         import rerun as rr
 
         from motorid.safefile import claim
@@ -69,12 +88,17 @@ class MonitorRecording:
         if connect:
             probe_viewer(connect)
             sinks.append(rr.GrpcSink(connect))
-        self.rec.set_sinks(*sinks, default_blueprint=_blueprint())
+        self.rec.set_sinks(*sinks, default_blueprint=_blueprint(physical))
         for q, title, _ in QUANTITIES:
             _lines(self.rec, f"trend/{q}/window", f"{title}, window", _BLUE, 2.0)
             _lines(self.rec, f"trend/{q}/upper", "+2σ", _BLUE, 0.6)
             _lines(self.rec, f"trend/{q}/lower", "−2σ", _BLUE, 0.6)
             _lines(self.rec, f"trend/{q}/baseline", f"{title}, baseline", _GREY, 1.5)
+        for n in PHYSICAL_NAMES if physical else ():
+            _lines(self.rec, f"physical/{n}/window", f"{n}, window", _BLUE, 2.0)
+            _lines(self.rec, f"physical/{n}/upper", "+2σ", _BLUE, 0.6)
+            _lines(self.rec, f"physical/{n}/lower", "−2σ", _BLUE, 0.6)
+            _lines(self.rec, f"physical/{n}/baseline", f"{n}, baseline", _GREY, 1.5)
         _lines(self.rec, "test/d2/value", "d²", _BLUE, 1.5)
         _lines(self.rec, "test/d2/threshold", "d² threshold", _RED, 1.0)
         _lines(self.rec, "test/cusum/value", "CUSUM", _ORANGE, 1.5)
@@ -122,6 +146,15 @@ class MonitorRecording:
             _send(self.rec, f"trend/{q}/upper", t, np.array([v + 2 * s]))
             _send(self.rec, f"trend/{q}/lower", t, np.array([v - 2 * s]))
             _send(self.rec, f"trend/{q}/baseline", t, np.array([report.baseline_derived[j]]))
+        phys, base = getattr(report, "physical", None), getattr(report, "baseline_physical",
+                                                                  None)
+        if phys is not None and base is not None:
+            for j, n in enumerate(PHYSICAL_NAMES):
+                v, s = phys.values[j], phys.std[j]
+                _send(self.rec, f"physical/{n}/window", t, np.array([v]))
+                _send(self.rec, f"physical/{n}/upper", t, np.array([v + 2 * s]))
+                _send(self.rec, f"physical/{n}/lower", t, np.array([v - 2 * s]))
+                _send(self.rec, f"physical/{n}/baseline", t, np.array([base.values[j]]))
         _send(self.rec, "test/d2/value", t, np.array([report.d2]))
         _send(self.rec, "test/d2/threshold", t, np.array([report.d2_threshold]))
         _send(self.rec, "test/cusum/value", t, np.array([report.cusum]))
