@@ -236,3 +236,12 @@ def test_the_session_and_recording_hold_the_physical_trends(baseline_session, tm
     for name in PHYSICAL_NAMES:
         assert {f"/physical/{name}/{part}" for part in ("window", "upper", "lower",
                                                          "baseline")} <= paths
+
+
+def test_a_baseline_without_the_current_is_said_once_and_theta_is_monitored(baseline):
+    bare = dataclasses.replace(baseline, physical=None)
+    reports, events = _run(bare, True, 33.0)
+    notices = [e for e in events if e["event"] == "no_current"]
+    assert [n["message"] for n in notices] == [NEEDS_CURRENT.format(
+        what=f"baseline {baseline.session} did not record (no i column)")]
+    assert reports and all(r.physical is None and r.excited for r in reports)

@@ -4,6 +4,8 @@
   direction) and its rows, block by block.
 - :mod:`~motorid.monitor.window` — sliding-window IV estimates with their covariance, in
   bounded memory.
+- :mod:`~motorid.monitor.physical` — with the current: the physical parameters (R, L, K,
+  J, b, Fc, dead zone) of each window and of the baseline, with their covariance.
 - :mod:`~motorid.monitor.baseline` — the baseline session fitted in that structure.
 - :mod:`~motorid.monitor.drift` — the parameter (χ²) and residual (CUSUM) tests and their
   thresholds from a false-alarm rate.
