@@ -269,7 +269,14 @@ class PhysicalRowBuilder:
         phi[m, 5] = 0.5 * (ey[c] + ey[c + 1])
         z[m, 5] = 0.5 * (ex[c] + ex[c + 1])
         phi[m, 6] = z[m, 6] = s
+        # a sample the device did not measure (nan) leaves its instant out, not the window
+        finite = (np.isfinite(phi).all(axis=1) & np.isfinite(z).all(axis=1)
+                  & np.isfinite(target)).reshape(n, ROWS_PER_SAMPLE).all(axis=1)
+        valid &= finite
         rows_valid = np.repeat(valid, ROWS_PER_SAMPLE)
+        if not finite.all():
+            bad = ~rows_valid
+            phi[bad], z[bad], target[bad] = 0.0, 0.0, 0.0
         return Rows(phi, z, target, np.zeros(2 * n), np.zeros((2 * n, 0)), rows_valid)
 
 
