@@ -59,7 +59,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser(
         "monitor", help="monitor a working motor against a baseline session; alarm on drift",
         description="Run the motor continuously on an operating profile with a small dither, "
-                    "estimate its model over a sliding window (with its covariance), and "
+                    "estimate its model over a sliding window (with its covariance; with "
+                    "the motor current, also R, L, K, J, b and Coulomb friction), and "
                     "compare it with a baseline session's: a χ² test on the parameters and a "
                     "CUSUM on the baseline model's residuals, with thresholds from the "
                     "false-alarm rate you choose. Runs until Ctrl+C (the session is then "
