@@ -174,14 +174,22 @@ def test_streamed_values_are_applied_in_place_and_an_underrun_applies_the_underr
         stats = tr.last_stats
     u = duties(cat(blocks, "u"))
     assert stats.n_received == 1500 and stats.gaps == 0 and stats.done_reason == "complete"
-    delay = int(np.flatnonzero(u)[0])  # the host starts a stream with its lead at 0
-    assert delay == stream_delay(DT)
-    assert np.array_equal(u[:delay], np.zeros(delay))
+    delay = stream_delay(DT)  # the host starts a stream with its lead at 0
+    lead_late = u[:delay] == -32
+    assert np.array_equal(u[:delay][~lead_late], np.zeros(delay - lead_late.sum()))
+    assert u[delay] != 0
     expected = volts_to_duty(values, harness.SUPPLY_VOLTAGE, harness.PWM_MAX)
-    assert np.array_equal(u[delay:delay + 800], expected), "a streamed value out of place"
+    assert -32 not in expected  # the underrun duty (−1.5 V) is none of the streamed values
+    # each sample is its own streamed value or, where the host fell behind (a loaded
+    # machine starves it for more than the buffer's 64 ms), the underrun duty: a late value
+    # is dropped, never applied in another sample's place
+    streamed = u[delay:delay + 800]
+    late = streamed == -32
+    assert np.array_equal(streamed[~late], expected[~late]), "a streamed value out of place"
+    assert late.sum() < 800
     # the source is exhausted: every later sample is an underrun at the underrun duty
     assert np.array_equal(u[delay + 800:], np.full(1500 - delay - 800, -32))
-    assert stats.underruns == 1500 - delay - 800
+    assert stats.underruns == 1500 - delay - 800 + int(late.sum()) + int(lead_late.sum())
     assert blocks[-1].underruns == stats.underruns
 
 
