@@ -176,7 +176,7 @@ def memory(args: argparse.Namespace) -> None:
         base = fit_baseline(record_baseline(1, Path(tmp)))
         monitor = Monitor(base, MonitorSettings())
         session = MonitorSession(Path(tmp) / "s", "sim", {}, ["bench"])
-        rec = None if args.no_rerun else MonitorRecording(session.path / "recording.rrd")
+        rec = None if args.no_rerun else MonitorRecording(session)
         marks = {int(n_total * f) for f in (0.01, 0.1, 0.25, 0.5, 0.75, 1.0)}
         rss = []
         t0 = time.perf_counter()
@@ -200,9 +200,11 @@ def memory(args: argparse.Namespace) -> None:
         wall = time.perf_counter() - t0
         disk = sum(p.stat().st_size for p in session.path.rglob("*") if p.is_file())
     first, last = rss[1][1], rss[-1][1]
-    print(f"memory: RSS {first:.1f} MB after {rss[1][0]:,} samples, {last:.1f} MB after "
-          f"{rss[-1][0]:,} ({last - first:+.1f} MB); {disk / 1e6:.0f} MB on disk; "
-          f"{wall:.0f} s wall")
+    what = "without the recording" if rec is None else (
+        f"with the recording in {len(rec.parts)} part(s)")
+    print(f"memory {what}: RSS {first:.1f} MB after {rss[1][0]:,} samples, {last:.1f} MB "
+          f"after {rss[-1][0]:,} ({last - first:+.1f} MB, ratio {last / first:.3f}); "
+          f"{disk / 1e6:.0f} MB on disk; {wall:.0f} s wall")
 
 
 def cost(args: argparse.Namespace) -> None:
@@ -217,7 +219,7 @@ it), measured side by side on the same blocks."""
         blocks = list(_synthetic_blocks(base, n, block=50))  # 50 ms blocks, as from a device
         monitor = Monitor(base, MonitorSettings())
         session = MonitorSession(Path(tmp) / "s", "sim", {}, ["bench"])
-        rec = MonitorRecording(session.path / "recording.rrd")
+        rec = MonitorRecording(session)
         parts = {"estimates and tests": 0.0, "session chunks": 0.0, "Rerun": 0.0}
         c0 = time.process_time()
         for block in blocks:

@@ -1,5 +1,11 @@
-"""A ``recording.rrd`` that lost its footer (its writer was killed): check it, rewrite it.
+"""A session's recording: its parts, the ones a time range needs, and their repair.
 
+A study's session (``motorid run``) has one ``recording.rrd``; a monitoring session
+(``motorid monitor``) has one part per sample chunk, ``chunks/recording-000000.rrd`` …,
+all of one recording id (the viewer merges them), part ``i`` covering the device times
+of ``chunks/samples-00000i.csv`` (:func:`session_parts`, :func:`parts_in_range`).
+
+A recording that lost its footer (its writer was killed) is checked and rewritten here.
 Rerun writes an ``.rrd`` as a stream of chunks and closes it with a footer (a manifest of
 what the file holds) when the recording is disconnected. A process killed in mid-run leaves
 every chunk it sent but no footer: ``rerun rrd verify`` fails, ``RrdReader.store()`` refuses
@@ -11,13 +17,21 @@ a temporary file in the same folder and a rename (:func:`motorid.safefile.replac
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from motorid import safefile
 
-__all__ = ["RecordingError", "has_footer", "repair_recording", "FOOTER_MAGIC"]
+__all__ = ["RecordingError", "RecordingPart", "has_footer", "repair_recording", "FOOTER_MAGIC",
+           "PARTS_FOLDER", "part_name", "session_parts", "parts_in_range"]
+
+PARTS_FOLDER = "chunks"
+"""The folder of a monitoring session that holds its recording's parts (beside the
+sample chunks)."""
 
 FOOTER_MAGIC = b"RRF2FOOT"
 """The last 12 bytes of a closed ``.rrd`` are this tag and a 4-byte version (Rerun 0.41)."""
@@ -64,3 +78,70 @@ def repair_recording(path: str | Path, timeout: float = 600.0) -> bool:
             raise RecordingError(f"{path} cannot be repaired: "
                                  f"{lines[-1] if lines else f'exit {r.returncode}'}")
     return True
+
+
+def part_name(index: int) -> str:
+    """The file name of a monitoring session's ``index``-th recording part."""
+    return f"recording-{index:06d}.rrd"
+
+
+@dataclass(frozen=True)
+class RecordingPart:
+    """One ``.rrd`` of a session's recording and the device times it covers.
+
+    Attributes
+    ----------
+    path : Path
+    t0, t1 : float
+        Device seconds from which it holds what was logged, and up to which (the next
+        part's start; ``inf`` for the last part: everything after its start is in it).
+    """
+
+    path: Path
+    t0: float
+    t1: float
+
+
+def session_parts(folder: str | Path, meta: dict[str, Any],
+                  span: tuple[float, float] | None = None) -> list[RecordingPart]:
+    """The parts of a session's recording, in time order.
+
+    Parameters
+    ----------
+    folder : path
+        The session folder.
+    meta : dict
+        Its ``session.json``: a monitoring session's chunk list gives each part's times.
+    span : (float, float), optional
+        Device seconds of a study's first and last sample (its one ``recording.rrd``).
+
+    Returns
+    -------
+    list of RecordingPart
+        Empty when the session has no recording.
+    """
+    folder = Path(folder)
+    found = sorted((folder / PARTS_FOLDER).glob("recording-" + "[0-9]" * 6 + ".rrd"))
+    if not found:
+        rrd = folder / "recording.rrd"
+        if not os.path.lexists(rrd):
+            return []
+        lo, hi = span if span is not None else (-math.inf, math.inf)
+        return [RecordingPart(rrd, lo, hi)]
+    chunks = (meta.get("monitor") or {}).get("chunks") or []
+    parts = []
+    for i, path in enumerate(found):
+        if i < len(chunks):
+            t0 = float(chunks[i]["t0"])
+            t1 = float(chunks[i + 1]["t0"]) if i + 1 < len(chunks) else math.inf
+        else:  # opened after session.json was last written
+            t0 = float(chunks[-1]["t0"]) if chunks else -math.inf
+            t1 = math.inf
+        parts.append(RecordingPart(path, t0, t1))
+    return parts
+
+
+def parts_in_range(parts: list[RecordingPart], t_from: float,
+                   t_to: float) -> list[RecordingPart]:
+    """The parts that hold anything of ``[t_from, t_to]`` (device seconds)."""
+    return [p for p in parts if p.t0 <= t_to and p.t1 >= t_from]

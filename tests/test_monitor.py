@@ -213,10 +213,16 @@ def test_a_step_in_b_raises_one_alarm_everywhere_and_ends_with_status_3(baseline
     assert len(rows) == meta["samples"]["received"] > 60_000
     np.testing.assert_array_equal(rows[:, 1], np.arange(len(rows)))
     assert len(meta["monitor"]["chunks"]) == math.ceil(len(rows) / 20_000)
-    # the recording holds the trends and the alarm marker
+    # the recording, one closed part per chunk, holds the trends and the alarm marker
     import rerun as rr
 
-    paths = {str(p) for p in rr.chunk.RrdReader(path / "recording.rrd").store().schema()
+    from motorid.recording import has_footer
+
+    parts = sorted((path / "chunks").glob("recording-*.rrd"))
+    assert len(parts) == len(meta["monitor"]["chunks"])
+    assert all(has_footer(p) for p in parts)
+    assert len({rr.chunk.RrdReader(p).recordings()[0].recording_id for p in parts}) == 1
+    paths = {str(e) for p in parts for e in rr.chunk.RrdReader(p).store().schema()
              .entity_paths()}
     assert {"/trend/gain/window", "/trend/gain/upper", "/trend/gain/baseline",
             "/test/d2/value", "/test/cusum/threshold", "/alarms/marker"} <= paths

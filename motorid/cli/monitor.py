@@ -227,7 +227,7 @@ def _monitor(args: argparse.Namespace, cfg: Any, scheme: str, transport: Any, in
         err(str(e))
         return EXIT_USAGE
     try:
-        recording = MonitorRecording(session.path / "recording.rrd", connect=args.connect)
+        recording = MonitorRecording(session, connect=args.connect)
     except ViewerUnreachable as e:
         session.end("aborted", str(e))
         err(str(e))

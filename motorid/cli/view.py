@@ -34,11 +34,20 @@ START_TIMEOUT = 60.0
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Add ``view`` and its options."""
     v = sub.add_parser("view", help="open a session's recording in the Rerun viewer",
-                       description="Open recording.rrd of a session in the Rerun viewer, or "
-                                   "with --web serve it on 127.0.0.1 and print the address "
-                                   "that opens it in a browser. Ctrl+C (or SIGTERM) stops "
-                                   "the viewer.")
+                       description="Open the recording of a session in the Rerun viewer "
+                                   "(recording.rrd of a run, every part chunks/recording-*.rrd "
+                                   "of a monitoring session), or with --web serve it on "
+                                   "127.0.0.1 and print the address that opens it in a "
+                                   "browser. --from/--to show a time range of the session. "
+                                   "Ctrl+C (or SIGTERM) stops the viewer.")
     v.add_argument("session", help="session folder")
+    v.add_argument("--from", dest="t_from", metavar="DURATION", type=_duration, default=None,
+                   help="show from this far into the session, e.g. 1h (default: its start); "
+                        "of a monitoring session only the parts of the recording that "
+                        "overlap the range are opened")
+    v.add_argument("--to", dest="t_to", metavar="DURATION", type=_duration, default=None,
+                   help="show up to this far into the session, e.g. 90min (default: its "
+                        "end)")
     v.add_argument("--web", action="store_true",
                    help="serve the web viewer on 127.0.0.1 instead of opening a window")
     v.add_argument("--port", type=tcp_port, default=9090,
@@ -48,6 +57,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="--web: port of the gRPC server the web viewer reads (default 9876; "
                         "a free one if taken)")
     v.set_defaults(func=cmd)
+
+
+def _duration(text: str) -> float:
+    from motorid.cli.monitor import parse_duration
+
+    return parse_duration(text)
 
 
 def viewer_url(web_port: int, grpc_port: int, host: str = "127.0.0.1") -> str:
@@ -165,34 +180,82 @@ def _check_recording(rrd: Path) -> str | None:
         return str(e)
 
 
-def _crash_notes(folder: Path) -> list[str]:
-    """What a crashed session's viewer should know; its recording gets its footer back."""
-    from motorid.session import SessionError, observed_meta, repair_recording_of
+def _crash_notes(folder: Path, meta: dict[str, Any], crashed: bool,
+                 parts: list[Path]) -> list[str]:
+    """What a crashed session's viewer should know; the parts of its recording that lost
+    their footer (the one being written when it crashed) get it back."""
+    from motorid.recording import RecordingError, has_footer, repair_recording
 
-    try:
-        meta, crashed = observed_meta(folder)
-    except SessionError as e:
-        return [f"the session's record cannot be read ({e}); showing the recording alone"]
     if not crashed:
         return []
     n = meta["samples"]["received"]
     notes = [f"session {folder} crashed: {meta['error']}; {n} samples recorded "
              f"(`motorid fit {folder}` repairs the record)"]
-    repaired = repair_recording_of(folder)
-    return notes + ([repaired] if repaired else [])
+    for part in parts:
+        try:
+            if not has_footer(part) and repair_recording(part):
+                notes.append(f"{part.name} rewritten with its footer")
+        except (OSError, RecordingError) as e:
+            notes.append(f"{part.name} left as it is ({e})")
+    return notes
+
+
+def _plan(args: argparse.Namespace) -> tuple[Any, list[str]]:
+    """The parts and views to open, and the notes to print.
+
+    Raises
+    ------
+    motorid.view_range.RangeError, motorid.session.SessionError, FileNotFoundError
+    """
+    from motorid.recording import session_parts
+    from motorid.session import SessionError, observed_meta
+    from motorid.view_range import ViewPlan, plan_view
+
+    folder = Path(args.session)
+    try:
+        meta, crashed = observed_meta(folder)
+    except SessionError as e:
+        if args.t_from is not None or args.t_to is not None:
+            raise SessionError(f"{e}; a time range needs the session's record") from None
+        parts = session_parts(folder, {})
+        problem = _check_recording(parts[0].path if parts else folder / "recording.rrd")
+        if problem:
+            raise FileNotFoundError(problem) from None
+        return ViewPlan(parts, (0.0, 0.0)), [f"the session's record cannot be read ({e}); "
+                                             "showing the recording alone"]
+    plan = plan_view(folder, meta, args.t_from, args.t_to)
+    for part in plan.parts:
+        problem = _check_recording(part.path)
+        if problem:
+            raise FileNotFoundError(problem)
+    notes = _crash_notes(folder, meta, crashed, [p.path for p in plan.parts]) + plan.notes
+    return plan, notes
 
 
 def cmd(args: argparse.Namespace) -> int:
     """``motorid view``."""
+    from motorid.session import SessionError
+    from motorid.view_range import RangeError
     from motorid.viz import has_display, rerun_executable
 
-    rrd = Path(args.session) / "recording.rrd"
-    problem = _check_recording(rrd)
-    if problem:
-        err(problem)
+    try:
+        plan, notes = _plan(args)
+    except (RangeError, SessionError, FileNotFoundError) as e:
+        err(str(e))
         return EXIT_USAGE
-    for note in _crash_notes(Path(args.session)):
+    for note in notes:
         print(f"note: {note}", file=sys.stderr)
+    with tempfile.TemporaryDirectory(prefix="motorid-view-") as tmp:
+        files = [str(p.path) for p in plan.parts]
+        if plan.blueprint is not None:
+            rbl = Path(tmp) / "views.rbl"
+            plan.blueprint.save("motorid", str(rbl))
+            files.append(str(rbl))
+        return _run_viewer(args, files, has_display, rerun_executable)
+
+
+def _run_viewer(args: argparse.Namespace, files: list[str], has_display: Any,
+                rerun_executable: Any) -> int:
     command = rerun_executable()
     url = None
     if args.web:
@@ -204,14 +267,14 @@ def cmd(args: argparse.Namespace) -> int:
         for note in notes:
             print(f"note: {note}", file=sys.stderr)
         command += ["--serve-web", "--bind", "127.0.0.1", "--port", str(grpc),
-                    "--web-viewer-port", str(web), str(rrd)]
+                    "--web-viewer-port", str(web), *files]
         url = (web, viewer_url(web, grpc))
     else:
         if not has_display():
             err("no display here to open the viewer; use `motorid view --web SESSION` and "
                 "open the printed address in a browser")
             return EXIT_USAGE
-        command.append(str(rrd))
+        command += files
     previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGTERM, signal.SIGHUP)}
     proc = None
     with tempfile.TemporaryFile() as log:

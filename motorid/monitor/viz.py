@@ -50,26 +50,65 @@ def _blueprint() -> Any:
 
 
 class MonitorRecording:
-    """Writes ``recording.rrd`` (and feeds a viewer at ``connect``, when given).
+    """Writes the session's recording as one ``.rrd`` part per sample chunk (and feeds a
+    viewer at ``connect``, when given).
+
+    Part ``i`` is ``chunks/recording-<i>.rrd`` and holds what was logged while chunk ``i``
+    (``chunks/samples-<i>.csv``) was written; every part is of one recording id, so the
+    viewer merges them. A part is closed (its footer written) as the next opens, so memory
+    stays bounded and a crash leaves every finished part readable. One stream writes all
+    parts, each to a new file sink: a new stream per part, like a blueprint sent again,
+    would leave two SDK threads and about 1 MB behind each time (Rerun 0.41).
 
     Parameters
     ----------
-    path : path
+    session : MonitorSession
+        The session being written: its folder, and its list of chunks (the part follows
+        it: a new part opens at the first sample of each new chunk).
     connect : str, optional
         A viewer's gRPC URL (probed first: :class:`~motorid.viz.ViewerUnreachable`).
     """
 
-    def __init__(self, path: str | Path, connect: str | None = None) -> None:
+    def __init__(self, session: Any, connect: str | None = None) -> None:
         import rerun as rr
 
-        from motorid.safefile import claim
+        from motorid.monitor.record import CHUNKS_FOLDER
 
-        self.rec = rr.RecordingStream("motorid", recording_id=uuid.uuid4())
-        sinks: list[Any] = [rr.FileSink(str(claim(Path(path))))]
+        self.folder = Path(session.path) / CHUNKS_FOLDER
+        self._chunks: list[dict[str, Any]] = session.meta["monitor"]["chunks"]
+        self._connect = connect
         if connect:
             probe_viewer(connect)
-            sinks.append(rr.GrpcSink(connect))
-        self.rec.set_sinks(*sinks, default_blueprint=_blueprint())
+        self.rec = rr.RecordingStream("motorid", recording_id=uuid.uuid4())
+        self.parts: list[Path] = []
+        self._sig: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._sig_n = 0
+        self._windows = 0
+        self._open_part()
+
+    def _open_part(self) -> None:
+        """Close the part being written (the new sink replaces it: its footer is written)
+        and open the next, with the series' styles again. Only the first part holds the
+        blueprint (``motorid view`` gives the viewer the blueprint for any part): each
+        blueprint sent leaves two SDK threads and about 1 MB behind (Rerun 0.41)."""
+        import rerun as rr
+
+        from motorid.recording import part_name
+        from motorid.safefile import claim
+
+        path = claim(self.folder / part_name(len(self.parts)))
+        sinks: list[Any] = [rr.FileSink(str(path))]
+        if self._connect:
+            sinks.append(rr.GrpcSink(self._connect))
+        if self.parts:
+            self.rec.flush()
+            self.rec.set_sinks(*sinks)
+        else:
+            self.rec.set_sinks(*sinks, default_blueprint=_blueprint())
+        self.parts.append(path)
+        self._style()
+
+    def _style(self) -> None:
         for q, title, _ in QUANTITIES:
             _lines(self.rec, f"trend/{q}/window", f"{title}, window", _BLUE, 2.0)
             _lines(self.rec, f"trend/{q}/upper", "+2σ", _BLUE, 0.6)
@@ -82,12 +121,25 @@ class MonitorRecording:
         _points(self.rec, "alarms/marker", "alarm", _RED, 6.0)
         _lines(self.rec, "signal/u", "u (V)", _ORANGE, 1.0, step=True)
         _lines(self.rec, "signal/y", "y (rad/s)", _BLUE, 1.0)
-        self._sig: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        self._sig_n = 0
-        self._windows = 0
+
+    def _follow_chunks(self) -> None:
+        """Open a part for each chunk the session opened since (the signal means before a
+        new chunk's first sample go to the part before it)."""
+        while len(self._chunks) > len(self.parts):
+            boundary = float(self._chunks[len(self.parts)]["t0"])
+            before = [(t[t < boundary], u[t < boundary], y[t < boundary])
+                      for t, u, y in self._sig]
+            after = [(t[t >= boundary], u[t >= boundary], y[t >= boundary])
+                     for t, u, y in self._sig]
+            self._sig = [s for s in before if len(s[0])]
+            self._send_signals()
+            self._open_part()
+            self._sig = [s for s in after if len(s[0])]
+            self._sig_n = sum(len(s[0]) for s in self._sig)
 
     def block(self, block: Any, sample_period: float) -> None:
-        """Decimate a block's u and y to :data:`DECIMATE_SECONDS` means."""
+        """Decimate a block's u and y to :data:`DECIMATE_SECONDS` means (after the session
+        wrote the block: a new chunk of it opens a new part)."""
         n = max(1, int(round(DECIMATE_SECONDS / sample_period)))
         k = block.k0 + np.arange(len(block))
         bins = k // n
@@ -101,6 +153,7 @@ class MonitorRecording:
             y = np.add.reduceat(block.y, starts)[keep] / n
             self._sig.append((t, u, y))
             self._sig_n += len(t)
+        self._follow_chunks()
         if self._sig_n >= 50:
             self._send_signals()
 
