@@ -118,10 +118,13 @@ def session_parts(folder: str | Path, meta: dict[str, Any],
     Returns
     -------
     list of RecordingPart
-        Empty when the session has no recording.
+        Empty when the session has no recording; a last part still empty is left out.
     """
     folder = Path(folder)
     found = sorted((folder / PARTS_FOLDER).glob("recording-" + "[0-9]" * 6 + ".rrd"))
+    # a part made but not yet written to (its writer killed between the two) holds nothing
+    while found and found[-1].stat().st_size == 0:
+        found.pop()
     if not found:
         rrd = folder / "recording.rrd"
         if not os.path.lexists(rrd):
@@ -143,5 +146,6 @@ def session_parts(folder: str | Path, meta: dict[str, Any],
 
 def parts_in_range(parts: list[RecordingPart], t_from: float,
                    t_to: float) -> list[RecordingPart]:
-    """The parts that hold anything of ``[t_from, t_to]`` (device seconds)."""
-    return [p for p in parts if p.t0 <= t_to and p.t1 >= t_from]
+    """The parts that hold anything of ``[t_from, t_to]`` (device seconds; a part holds
+    ``[t0, t1)``)."""
+    return [p for p in parts if p.t0 <= t_to and p.t1 > t_from]
