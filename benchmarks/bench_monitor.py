@@ -3,6 +3,7 @@
     python benchmarks/bench_monitor.py false-alarms --hours 24      # no drift, virtual time
     python benchmarks/bench_monitor.py delays --seeds 20            # b +10 %, K −10 %, 2× Fc
     python benchmarks/bench_monitor.py memory --samples 1e7         # resident memory, flat?
+                                                  # (without and with the recording)
     python benchmarks/bench_monitor.py cost                         # CPU per sample at 1 kHz
 
 Everything runs on the uno-drift rig (configs/uno-drift.toml) at the monitor's defaults
@@ -168,6 +169,21 @@ def _synthetic_blocks(baseline, n_total: int, block: int = 4096, seed: int = 0):
 
 
 def memory(args: argparse.Namespace) -> None:
+    """The resident memory of one process per case (RSS is per process), side by side:
+    the monitor and its session alone, then with the recording (one part per chunk)."""
+    if args.no_rerun or args.with_rerun:
+        return memory_case(args)
+    lines = {}
+    for case in ("--no-rerun", "--with-rerun"):
+        print(f"{case[2:]}:", flush=True)
+        r = subprocess.run([sys.executable, __file__, "memory", "--samples", args.samples,
+                            case], stdout=subprocess.PIPE, text=True, check=True, cwd=REPO)
+        print(r.stdout, end="", flush=True)
+        lines[case] = r.stdout.strip().splitlines()[-1]
+    print("\n".join(["side by side:", *lines.values()]))
+
+
+def memory_case(args: argparse.Namespace) -> None:
     from motorid.monitor.record import MonitorSession
     from motorid.monitor.viz import MonitorRecording
 
@@ -263,7 +279,10 @@ def main() -> None:
                    help="s after the step without an alarm that count as not detected")
     m = sub.add_parser("memory")
     m.add_argument("--samples", default="1e7")
-    m.add_argument("--no-rerun", action="store_true", help="leave the recording out")
+    m.add_argument("--no-rerun", action="store_true",
+                   help="only the case without the recording (default: both, side by side)")
+    m.add_argument("--with-rerun", action="store_true",
+                   help="only the case with the recording")
     c = sub.add_parser("cost")
     c.add_argument("--samples", default="3e5")
     args = p.parse_args()
