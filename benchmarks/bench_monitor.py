@@ -216,11 +216,14 @@ def memory_case(args: argparse.Namespace) -> None:
         wall = time.perf_counter() - t0
         disk = sum(p.stat().st_size for p in session.path.rglob("*") if p.is_file())
     first, last = rss[1][1], rss[-1][1]
+    n, mb = np.array([r[0] for r in rss[1:]], float), np.array([r[1] for r in rss[1:]])
+    slope = np.polyfit(n / 1e6, mb, 1)[0]  # over the marks from the 10 % one on
     what = "without the recording" if rec is None else (
         f"with the recording in {len(rec.parts)} part(s)")
     print(f"memory {what}: RSS {first:.1f} MB after {rss[1][0]:,} samples, {last:.1f} MB "
-          f"after {rss[-1][0]:,} ({last - first:+.1f} MB, ratio {last / first:.3f}); "
-          f"{disk / 1e6:.0f} MB on disk; {wall:.0f} s wall")
+          f"after {rss[-1][0]:,} ({last - first:+.1f} MB, ratio {last / first:.3f}; "
+          f"fitted slope {slope:+.2f} MB per 10^6 samples); {disk / 1e6:.0f} MB on disk; "
+          f"{wall:.0f} s wall")
 
 
 def cost(args: argparse.Namespace) -> None:

@@ -224,4 +224,7 @@ def test_a_killed_monitor_leaves_every_finished_part_readable_and_view_repairs_t
     assert "crashed" in r.stderr
     assert all(f"{p.name} rewritten with its footer" in r.stderr for p in unclosed)
     assert all(has_footer(p) for p in written)
-    assert rr.chunk.RrdReader(written[-1]).recordings()[0].application_id == "motorid"
+    # (the last may hold nothing yet, killed right after its file header)
+    assert {r.application_id for p in written for r in rr.chunk.RrdReader(p).recordings()
+            } == {"motorid"}
+    assert rr.chunk.RrdReader(written[-2]).recordings()[0].application_id == "motorid"
