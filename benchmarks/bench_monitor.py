@@ -3,6 +3,7 @@
     python benchmarks/bench_monitor.py false-alarms --hours 24      # no drift, virtual time
     python benchmarks/bench_monitor.py delays --seeds 20            # b +10 %, K −10 %, 2× Fc
     python benchmarks/bench_monitor.py memory --samples 1e7         # resident memory, flat?
+                                                  # (without and with the recording)
     python benchmarks/bench_monitor.py cost                         # CPU per sample at 1 kHz
 
 Everything runs on the uno-drift rig (configs/uno-drift.toml) at the monitor's defaults
@@ -171,6 +172,21 @@ def _synthetic_blocks(baseline, n_total: int, block: int = 4096, seed: int = 0):
 
 
 def memory(args: argparse.Namespace) -> None:
+    """The resident memory of one process per case (RSS is per process), side by side:
+    the monitor and its session alone, then with the recording (one part per chunk)."""
+    if args.no_rerun or args.with_rerun:
+        return memory_case(args)
+    lines = {}
+    for case in ("--no-rerun", "--with-rerun"):
+        print(f"{case[2:]}:", flush=True)
+        r = subprocess.run([sys.executable, __file__, "memory", "--samples", args.samples,
+                            case], stdout=subprocess.PIPE, text=True, check=True, cwd=REPO)
+        print(r.stdout, end="", flush=True)
+        lines[case] = r.stdout.strip().splitlines()[-1]
+    print("\n".join(["side by side:", *lines.values()]))
+
+
+def memory_case(args: argparse.Namespace) -> None:
     from motorid.monitor.record import MonitorSession
     from motorid.monitor.viz import MonitorRecording
 
@@ -179,7 +195,7 @@ def memory(args: argparse.Namespace) -> None:
         base = fit_baseline(record_baseline(1, Path(tmp)))
         monitor = Monitor(base, MonitorSettings())
         session = MonitorSession(Path(tmp) / "s", "sim", {}, ["bench"])
-        rec = None if args.no_rerun else MonitorRecording(session.path / "recording.rrd")
+        rec = None if args.no_rerun else MonitorRecording(session)
         marks = {int(n_total * f) for f in (0.01, 0.1, 0.25, 0.5, 0.75, 1.0)}
         rss = []
         t0 = time.perf_counter()
@@ -203,8 +219,13 @@ def memory(args: argparse.Namespace) -> None:
         wall = time.perf_counter() - t0
         disk = sum(p.stat().st_size for p in session.path.rglob("*") if p.is_file())
     first, last = rss[1][1], rss[-1][1]
-    print(f"memory: RSS {first:.1f} MB after {rss[1][0]:,} samples, {last:.1f} MB after "
-          f"{rss[-1][0]:,} ({last - first:+.1f} MB); {disk / 1e6:.0f} MB on disk; "
+    n, mb = np.array([r[0] for r in rss[1:]], float), np.array([r[1] for r in rss[1:]])
+    slope = np.polyfit(n / 1e6, mb, 1)[0]  # over the marks from the 10 % one on
+    what = "without the recording" if rec is None else (
+        f"with the recording in {len(rec.parts)} part(s)")
+    print(f"memory {what}: RSS {first:.1f} MB after {rss[1][0]:,} samples, {last:.1f} MB "
+          f"after {rss[-1][0]:,} ({last - first:+.1f} MB, ratio {last / first:.3f}; "
+          f"fitted slope {slope:+.2f} MB per 10^6 samples); {disk / 1e6:.0f} MB on disk; "
           f"{wall:.0f} s wall")
 
 
@@ -220,7 +241,7 @@ it), measured side by side on the same blocks."""
         blocks = list(_synthetic_blocks(base, n, block=50))  # 50 ms blocks, as from a device
         monitor = Monitor(base, MonitorSettings())
         session = MonitorSession(Path(tmp) / "s", "sim", {}, ["bench"])
-        rec = MonitorRecording(session.path / "recording.rrd", physical=True)
+        rec = MonitorRecording(session, physical=True)
         parts = {"estimates and tests": 0.0, "session chunks": 0.0, "Rerun": 0.0}
         c0 = time.process_time()
         for block in blocks:
@@ -264,7 +285,10 @@ def main() -> None:
                    help="s after the step without an alarm that count as not detected")
     m = sub.add_parser("memory")
     m.add_argument("--samples", default="1e7")
-    m.add_argument("--no-rerun", action="store_true", help="leave the recording out")
+    m.add_argument("--no-rerun", action="store_true",
+                   help="only the case without the recording (default: both, side by side)")
+    m.add_argument("--with-rerun", action="store_true",
+                   help="only the case with the recording")
     c = sub.add_parser("cost")
     c.add_argument("--samples", default="3e5")
     args = p.parse_args()

@@ -247,7 +247,7 @@ def _monitor(args: argparse.Namespace, cfg: Any, scheme: str, transport: Any, in
         err(str(e))
         return EXIT_USAGE
     try:
-        recording = MonitorRecording(session.path / "recording.rrd", connect=args.connect,
+        recording = MonitorRecording(session, connect=args.connect,
                                      physical=baseline.physical is not None)
     except ViewerUnreachable as e:
         session.end("aborted", str(e))
