@@ -179,14 +179,10 @@ def test_after_the_b_step_the_window_has_b_30_percent_up_and_the_alarm_names_b(r
                 near = (NEAR_NOISY if sensor else NEAR)[name]
                 assert r.physical.values[j] == pytest.approx(TRUE[name], rel=2 * near), name
     alarms = [e for e in events if e["event"] == "alarm"]
-    assert alarms and all(a["t"] >= STEP_AT for a in alarms)
-    by_parameters = [a for a in alarms if a["test"] == "parameters"]
-    assert by_parameters
-    for a in by_parameters:
-        assert a["moved_most"] == "b"
-        assert a["physical"]["b"]["relative"] > 0.2 and a["physical"]["b"]["sigmas"] > 3
-        assert "moved most: b +" in a["message"]
-    # the CUSUM's first alarm comes before any window holds the change, and says so
+    # one drift episode, one alarm: its onset, by the CUSUM (the windows that hold the change
+    # show b moved, above, but raise no second alarm while the monitor is in drift)
+    assert len(alarms) == 1 and alarms[0]["t"] >= STEP_AT
+    # the CUSUM's alarm comes before any window holds the change, and says so
     first = alarms[0]
     if first["test"] == "residuals" and first["t"] < STEP_AT + 5:
         assert first["moved_most"] is None
