@@ -231,7 +231,9 @@ def test_the_session_and_recording_hold_the_physical_trends(baseline_session, tm
     assert 0.2 < data[:, 5].mean() < 2.0  # A: friction and viscous torque over K
     import rerun as rr
 
-    paths = {str(p) for p in rr.chunk.RrdReader(path / "recording.rrd").store().schema()
+    parts = sorted((path / "chunks").glob("recording-*.rrd"))  # the recording's parts
+    assert len(parts) == len(meta["monitor"]["chunks"])
+    paths = {str(e) for p in parts for e in rr.chunk.RrdReader(p).store().schema()
              .entity_paths()}
     for name in PHYSICAL_NAMES:
         assert {f"/physical/{name}/{part}" for part in ("window", "upper", "lower",

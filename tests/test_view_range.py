@@ -142,7 +142,10 @@ def test_a_range_gives_every_time_series_view_that_visible_range(monitored):
     plan = plan_view(monitored, meta, 25.0, 45.0)
     assert plan.shown == (25.0, 45.0)
     views = _series_views(plan.blueprint)
-    assert len(views) == 6  # three trends, the two tests, u and y
+    # three trends, the two tests, u and y, and (uno-drift measures the current) the seven
+    # physical parameters R, L, K, J, b, Fc, u_dz
+    assert meta["monitor"]["baseline"]["physical"]
+    assert len(views) == 6 + 7
     assert {tuple(_range_ns(v)) for v in views} == {(25_000_000_000, 45_000_000_000)}
     # a --to past the end shows up to the end, and says so
     end = meta["monitor"]["chunks"][-1]["t1"]
