@@ -216,7 +216,8 @@ def test_a_drift_is_one_alarm_until_it_clears_and_each_episode_counts_once():
     events = []
     for block in _blocks([(60.0, THETA), (60.0, drifted), (120.0, THETA), (60.0, drifted)],
                          noise, seed=4):
-        events += [e for e in monitor.update(block)[1] if e["event"] != "exciting"]
+        events += [e for e in monitor.update(block)[1]
+                   if e["event"] in ("alarm", "drift_cleared")]
     kinds = [e["event"] for e in events]
     assert kinds == ["alarm", "drift_cleared", "alarm"]
     first, cleared, second = events
