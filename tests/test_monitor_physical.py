@@ -162,8 +162,8 @@ def test_each_window_gives_the_configured_motor(runs, sensor):
 
 
 @pytest.mark.parametrize("sensor", [False, True], ids=["noise-free", "current-noise"])
-def test_after_the_b_step_the_window_has_b_30_percent_up_and_the_alarm_names_b(runs, baseline,
-                                                                             sensor):
+def test_after_the_b_step_the_window_has_b_30_percent_up_and_the_drift_is_put_on_b(runs, baseline,
+                                                                                 sensor):
     reports, events = runs[sensor]
     after = [r for r in reports if r.t > STEP_AT + 30.0 - 2 * DT]  # whole windows after it
     assert len(after) == 3
@@ -187,7 +187,15 @@ def test_after_the_b_step_the_window_has_b_30_percent_up_and_the_alarm_names_b(r
     if first["test"] == "residuals" and first["t"] < STEP_AT + 5:
         assert first["moved_most"] is None
         assert "no physical parameter has moved by 3σ" in first["message"]
-    json.dumps(alarms, allow_nan=False)  # what events.jsonl holds
+    # ... and the first window wholly after the alarm names b, once for the episode
+    said = [e for e in events if e["event"] == "drift_attributed"]
+    assert len(said) == 1 and said[0]["episode"] == 1 and said[0]["moved_most"] == "b"
+    first_after = min(r.t for r in reports if r.t - 30.0 >= first["t"] - 1e-9)
+    assert said[0]["t"] == first_after
+    assert said[0]["physical"]["b"]["relative"] == pytest.approx(0.30, abs=0.02)
+    assert said[0]["message"].startswith(f"drift 1 (from t = {first['t']:.1f} s), in the "
+                                         "first window wholly after it: b +3")
+    json.dumps(alarms + said, allow_nan=False)  # what events.jsonl holds
 
 
 def test_without_a_current_channel_it_says_so_once_and_monitors_theta(baseline):

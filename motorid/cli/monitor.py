@@ -304,7 +304,7 @@ def _monitor(args: argparse.Namespace, cfg: Any, scheme: str, transport: Any, in
                     event = {**event, "t_run": event["t"] - t_start}
                     session.event(event)
                     recording.event(event)
-                    if show or event["event"] in ("alarm", "drift_cleared"):
+                    if show or event["event"] in ("alarm", "drift_attributed", "drift_cleared"):
                         _say(event["message"], tty and show and bool(status))
                     if event["event"] == "alarm":
                         _on_drift(args.on_drift, event, session.path)

@@ -174,6 +174,8 @@ class Monitor:
         """Device time of the alarm that began the drift in progress (``None``: no drift)."""
         self._quiet_since: float | None = None
         self._last_above = -math.inf
+        self._attributed = 0
+        """The last drift episode whose physical parameters were said."""
         self.n_samples = 0
         self.gaps = 0
         self.underruns = 0
@@ -220,7 +222,21 @@ class Monitor:
             events += self._window_events(report)
             self.last = report
         self.physical.annotate(events, self.last.physical if self.last else None)
+        events += self._attribute(reports)
         return reports, events
+
+    def _attribute(self, reports: list[WindowReport]) -> list[dict[str, Any]]:
+        """Once per drift episode, the physical parameter that moved, from the first window
+        that starts after the alarm (the CUSUM's alarm comes a block after a step, before any
+        window holds the change)."""
+        if self.drift_since is None or self._attributed == self.alarms:
+            return []
+        for r in reports:
+            if r.t - self.window_seconds >= self.drift_since - 1e-9:
+                self._attributed = self.alarms
+                ev = self.physical.attribution(r.physical, self.alarms, self.drift_since)
+                return [ev] if ev is not None else []
+        return []
 
     # -- the window test -----------------------------------------------------------------
     def _judge(self, est: WindowEstimate) -> WindowReport:

@@ -446,5 +446,37 @@ class PhysicalMonitor:
                                   f"the window that ended at {window.t_end:.1f} s")
 
 
+    def attribution(self, window: PhysicalEstimate | None, episode: int,
+                    began: float) -> dict[str, Any] | None:
+        """The ``drift_attributed`` event of drift ``episode`` (begun at device time
+        ``began``) from its first ``window`` wholly after the onset: the physical parameter
+        that moved most, with every parameter's change; ``None`` when not monitored or the
+        window does not determine them."""
+        if window is None or self.baseline is None:
+            return None
+        found = changes(window, self.baseline)
+        if not found:
+            return None
+        top = found[0]
+        moved = abs(top.sigmas) >= MOVED_SIGMAS
+        ev: dict[str, Any] = {
+            "t": float(window.t_end), "event": "drift_attributed", "episode": episode,
+            "moved_most": top.name if moved else None,
+            "physical": {c.name: {"value": float(window.values[PHYSICAL_NAMES.index(c.name)]),
+                                  "relative": _finite(c.relative), "sigmas": _finite(c.sigmas)}
+                         for c in found}}
+        if moved:
+            others = [str(c) for c in found[1:] if abs(c.sigmas) >= MOVED_SIGMAS]
+            ev["message"] = (f"drift {episode} (from t = {began:.1f} s), in the first window "
+                             f"wholly after it: {top}"
+                             + (f"; also {', '.join(others)}" if others else ""))
+        else:
+            ev["message"] = (f"drift {episode} (from t = {began:.1f} s): no physical parameter "
+                             f"has moved by {MOVED_SIGMAS:g}σ in the first window wholly after "
+                             "it; the change is in what the physical model leaves out (a load "
+                             "torque, the sensor)")
+        return ev
+
+
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
