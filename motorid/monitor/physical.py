@@ -443,7 +443,8 @@ class PhysicalMonitor:
             else:
                 ev["moved_most"] = None
                 ev["message"] += (f"; no physical parameter has moved by {MOVED_SIGMAS:g}σ in "
-                                  f"the window that ended at {window.t_end:.1f} s")
+                                  f"the window that ended at {window.t_end:.1f} s (the first "
+                                  "window wholly after this alarm will say which did)")
 
 
     def attribution(self, window: PhysicalEstimate | None, episode: int,
