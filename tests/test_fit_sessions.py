@@ -71,3 +71,14 @@ def test_sessions_json(two_sessions, capsys):
         assert r["method"] == "oe" and r["static_gain"] == pytest.approx(0.4, rel=0.02)
     assert main(["sessions", "--out", str(out / "none"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["sessions"] == []
+
+
+def test_a_time_range_of_a_run_session_is_refused_in_one_line(two_sessions, capsys):
+    _, (train, _) = two_sessions
+    before = (train / "models.json").read_bytes()
+    capsys.readouterr()
+    assert main(["fit", str(train), "--from", "1s", "--no-plots"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "--from/--to select a time range of a monitoring session" in err
+    assert "leave out --from/--to" in err
+    assert (train / "models.json").read_bytes() == before  # nothing rewritten

@@ -253,6 +253,11 @@ def _refit(args: argparse.Namespace) -> int:
     span = getattr(args, "t_from", None), getattr(args, "t_to", None)
     data = load_session(args.session, time_range=span if span != (None, None) else None)
     refuse_links(data.path)
+    if span != (None, None) and data.meta.get("kind") != "monitor":
+        raise UsageError(f"{data.path}: --from/--to select a time range of a monitoring "
+                         "session (motorid monitor); this one holds "
+                         f"{(data.meta.get('samples') or {}).get('experiments_complete', '')} "
+                         "experiment(s), fitted whole: leave out --from/--to")
     cfg = session_config(data.meta)
     fit = with_orders(cfg.fit, args.orders, args.method)
     notes = [repair_session(data)]
