@@ -390,7 +390,13 @@ def test_an_info_in_the_other_versions_framing_is_not_taken():
         decoder = StreamDecoder(versions=(1, 2))
         deadline = time.monotonic() + 3
         while time.monotonic() < deadline:
-            if decoder.feed(os.read(master, 256)):
+            try:
+                data = os.read(master, 256)
+            except OSError as e:  # EIO: the test closed the host's end, the link is gone
+                if e.errno == errno.EIO:
+                    return
+                raise
+            if decoder.feed(data):
                 os.write(master, encode_frame(info1, 2))
 
     thread = threading.Thread(target=confused_device, daemon=True)
