@@ -204,7 +204,9 @@ class StudyResult:
     initial_states: dict[str, int] = field(default_factory=dict)
     """Pieces fitted with their initial state estimated: ``after_gap`` (a piece after lost
     samples), ``not_at_rest`` (an experiment's first piece with the motor still turning,
-    or data detrended or cut from a longer run), ``dropped`` (pieces too short to fit)."""
+    or data detrended or cut from a longer run), ``mid_start`` (an experiment whose data
+    begin after its first sample: lost first samples, or the start of a time range),
+    ``dropped`` (pieces too short to fit)."""
     findings: list[dict[str, Any]] = field(default_factory=list)
     """Warnings about the fits and the data (:func:`motorid.ident.diagnostics.diagnose`):
     ``{"kind", "method", "message", "details"}``; ``message`` is one line."""
@@ -425,18 +427,21 @@ def analyse(records: Sequence[ExperimentRecord], fit: FitConfig, dt: float,
 def _initial_states(records: Sequence[ExperimentRecord],
                     per_exp: list[list[ident.Experiment]], min_len: int) -> dict[str, int]:
     """Counts of the pieces whose initial state the fits estimate, and of those dropped."""
-    after_gap = not_at_rest = dropped = 0
+    after_gap = not_at_rest = mid_start = dropped = 0
     for rec, pieces in zip(records, per_exp, strict=True):
         dropped += sum(1 for p in rec.pieces_kt if len(p[2]) <= min_len)
         for j, e in enumerate(pieces):
             if e.at_rest:
                 continue
-            if j == 0 and rec.pieces_kt and int(rec.pieces_kt[0][0][0]) == 0 and \
-                    len(rec.pieces_kt[0][2]) > min_len:
+            first = j == 0 and bool(rec.pieces_kt) and len(rec.pieces_kt[0][2]) > min_len
+            if first and int(rec.pieces_kt[0][0][0]) == 0:
                 not_at_rest += 1
+            elif first:   # its first samples are not in the data: lost, or before a --from
+                mid_start += 1
             else:
                 after_gap += 1
-    return {"after_gap": after_gap, "not_at_rest": not_at_rest, "dropped": dropped}
+    return {"after_gap": after_gap, "not_at_rest": not_at_rest, "mid_start": mid_start,
+            "dropped": dropped}
 
 
 def warning_lines(result: StudyResult) -> list[str]:
@@ -448,6 +453,9 @@ def warning_lines(result: StudyResult) -> list[str]:
     parts = []
     if st.get("after_gap"):
         parts.append(f"{st['after_gap']} piece(s) after lost samples")
+    if st.get("mid_start"):
+        parts.append(f"{st['mid_start']} experiment(s) whose data begin after their first "
+                     "sample (lost first samples, or a time range's start)")
     if st.get("not_at_rest") and not result.not_at_rest:   # else named in their own line
         parts.append(f"{st['not_at_rest']} experiment(s) that did not start at rest")
     if parts:

@@ -100,3 +100,19 @@ def test_a_csv_with_one_sample_lost_every_30_is_fitted_without_bias(tmp_path):
     # state (it read 75.0 % when each piece's first samples got an extrapolated transient)
     assert m["metrics"]["oe"]["fit_percent"] == pytest.approx(97.408, abs=0.01)
     assert m["metrics"]["arx"]["fit_percent"] == pytest.approx(97.269, abs=0.01)
+
+
+def test_data_that_begin_mid_experiment_are_said_as_such_not_as_lost_samples():
+    # a time range of a long run (motorid fit --from): the record's first sample is k = 5
+    rng = np.random.default_rng(11)
+    u = PRBS(order=8, clock_period=3).generate(400)
+    y = TRUTH.simulate(u) + 0.01 * rng.standard_normal(400)
+    k = np.arange(5, 400)
+    result = analyse([ExperimentRecord(0, None, k, 0.1 * k, u[k], y[k])],
+                     FitConfig(methods=("oe",)), 0.1)
+    assert result.initial_states == {"after_gap": 0, "not_at_rest": 0, "mid_start": 1,
+                                     "dropped": 0}
+    from motorid.analysis import warning_lines
+    (line,) = [ln for ln in warning_lines(result) if "initial state" in ln]
+    assert line.startswith("1 experiment(s) whose data begin after their first sample")
+    assert "lost samples" not in line.replace("lost first samples", "")
