@@ -432,10 +432,7 @@ class PhysicalMonitor:
         if not found:
             return
         for ev in alarms:
-            ev["physical"] = {
-                c.name: {"value": float(window.values[PHYSICAL_NAMES.index(c.name)]),
-                         "relative": _finite(c.relative), "sigmas": _finite(c.sigmas)}
-                for c in found}
+            ev["physical"] = _changes_json(window, found)
             top = found[0]
             if abs(top.sigmas) >= MOVED_SIGMAS:
                 ev["moved_most"] = top.name
@@ -463,9 +460,7 @@ class PhysicalMonitor:
         ev: dict[str, Any] = {
             "t": float(window.t_end), "event": "drift_attributed", "episode": episode,
             "moved_most": top.name if moved else None,
-            "physical": {c.name: {"value": float(window.values[PHYSICAL_NAMES.index(c.name)]),
-                                  "relative": _finite(c.relative), "sigmas": _finite(c.sigmas)}
-                         for c in found}}
+            "physical": _changes_json(window, found)}
         if moved:
             others = [str(c) for c in found[1:] if abs(c.sigmas) >= MOVED_SIGMAS]
             ev["message"] = (f"drift {episode} (from t = {began:.1f} s), in the first window "
@@ -477,6 +472,14 @@ class PhysicalMonitor:
                              "it; the change is in what the physical model leaves out (a load "
                              "torque, the sensor)")
         return ev
+
+
+def _changes_json(window: PhysicalEstimate, found: list[PhysicalChange]
+                  ) -> dict[str, dict[str, float | None]]:
+    """An event's ``physical``: each parameter's window value and change (JSON-ready)."""
+    return {c.name: {"value": float(window.values[PHYSICAL_NAMES.index(c.name)]),
+                     "relative": _finite(c.relative), "sigmas": _finite(c.sigmas)}
+            for c in found}
 
 
 def _finite(x: float) -> float | None:
