@@ -43,6 +43,7 @@ import importlib.util
 import itertools
 import os
 import select
+import subprocess
 import sys
 import threading
 import time
@@ -733,3 +734,14 @@ def expected_u(info: DeviceInfo, request: ExperimentRequest) -> np.ndarray:
         return duty * (info.supply_voltage / info.pwm_max)
     limit = request.voltage_limit
     return np.clip(exc.generate(n, request.sample_period), -limit, limit)
+
+
+def record_uno_drift_baseline(out: Path) -> Path:
+    """``motorid run --sim --config uno-drift`` into ``out``: a monitor's baseline session
+    (20 s of PRBS with the ACS712's current, in the rig's first minute: no drift yet)."""
+    r = subprocess.run([sys.executable, "-m", "motorid", "run", "--sim", "--config",
+                        "uno-drift", "--out", str(out), "--no-plots", "--quiet", "--no-viewer"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    (path,) = out.iterdir()
+    return path

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from backends import record_uno_drift_baseline
 from scipy.signal import lfilter
 from scipy.stats import chi2, ncx2
 
@@ -246,12 +247,7 @@ def drift_config(tmp_path: Path, drift: str) -> Path:
 def baseline(tmp_path_factory) -> Path:
     """A baseline session of the uno-drift rig (in its first 30 s: no drift yet)."""
     out = tmp_path_factory.mktemp("baseline")
-    r = subprocess.run([*MOTORID, "run", "--sim", "--config", "uno-drift", "--out", str(out),
-                        "--no-plots", "--quiet", "--no-viewer"], capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    (path,) = out.iterdir()
-    return path
+    return record_uno_drift_baseline(out)
 
 
 def monitor(*args: str, out: Path, timeout: float = 600) -> subprocess.CompletedProcess:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from backends import record_uno_drift_baseline
 
 from motorid.config import load_config
 from motorid.monitor.baseline import fit_baseline
@@ -74,12 +75,7 @@ def test_the_coefficients_give_the_motor_back():
 def baseline_session(tmp_path_factory) -> Path:
     """``motorid run --sim --config uno-drift``: 20 s of PRBS with the ACS712's current."""
     out = tmp_path_factory.mktemp("baseline")
-    r = subprocess.run([*MOTORID, "run", "--sim", "--config", "uno-drift", "--out", str(out),
-                        "--no-plots", "--quiet", "--no-viewer"], capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    (path,) = out.iterdir()
-    return path
+    return record_uno_drift_baseline(out)
 
 
 @pytest.fixture(scope="module")

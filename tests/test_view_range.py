@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pytest
+from backends import record_uno_drift_baseline
 
 from motorid.cli import main
 from motorid.recording import has_footer
@@ -29,11 +30,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def baseline(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("baseline")
-    r = subprocess.run([*MOTORID, "run", "--sim", "--config", "uno-drift", "--out", str(out),
-                        "--no-plots", "--quiet", "--no-viewer"], capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    return next(out.iterdir())
+    return record_uno_drift_baseline(out)
 
 
 @pytest.fixture(scope="module")
